@@ -1,0 +1,290 @@
+"""Generate a module of Numba kernels from a :class:`codegen.spec.ModelSpec`.
+
+Every generated kernel takes the parameter vector ``p`` as an argument (parameters change
+without regenerating) and writes into caller-provided arrays (no allocation).  Jacobians are
+exact (symbolic differentiation) and every kernel is common-subexpression eliminated.
+
+Kernels emitted (shapes: nx states, nu inputs, nw = nx + nu, nh path functions, ny = nw):
+
+    f(x, u, p, out)                          out (nx,)            = f(x, u)
+    f_jac(x, u, p, out, dx, du)              dx (nx, nx), du (nx, nu)
+    f_fwd(x, u, p, D, out, dout)             dout (nx, nw) = f_x D + f_u [0 I]  (forward sensitivity)
+    path(x, p, out) / path_jac(x, p, out, dx) / path_fwd(x, p, D, out, dout)
+    stage_output(kind, x, u, p, y) / stage_output_jac(..., y, dx, du) / stage_output_fwd(..., D, y, dy)
+        kind 0: y = (x, u)            (quadratic stage cost, controller B)
+        kind 1: y = (Phi(x), v(x, u)) (feedback-linearised cost (22a), controller A)
+    terminal_output_jac(kind, x, p, y, dx)    kind 0: y = x; kind 1: y = Phi(x)   (22b)
+    fl_control(x, v, p, out) / fl_control_jac(x, v, p, out, dx, dv)   u = u(x, v), (18)
+    fl_linear(p, A, B)                        the constant (A, B) of zdot = A z + B v, (26)
+
+followed by the model-independent RK4 kernels of ``templates/rk4_kernels.py.in``.
+
+Run ``python -m codegen`` to regenerate every shipped model into ``rti_qih/models/``.
+"""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import sympy as sp
+from sympy.printing.pycode import PythonCodePrinter
+
+from codegen.spec import ModelSpec
+
+TEMPLATE = Path(__file__).with_name("templates") / "rk4_kernels.py.in"
+KIND_QUADRATIC = 0
+KIND_FEEDBACK_LINEARISED = 1
+
+
+class _KernelPrinter(PythonCodePrinter):
+    """Python printer with small integer powers unrolled into products (Numba-friendly)."""
+
+    def _print_Pow(self, expr, rational=False):
+        base, exp = expr.as_base_exp()
+        if exp.is_Integer and 1 < abs(int(exp)) <= 4:
+            prod = "*".join([self.parenthesize(base, 100)] * abs(int(exp)))
+            return f"({prod})" if exp > 0 else f"(1.0/({prod}))"
+        if exp == sp.Rational(1, 2):
+            return f"math.sqrt({self._print(base)})"
+        return super()._print_Pow(expr, rational=rational)
+
+    def _print_Float(self, expr):
+        return repr(float(expr))
+
+    def _print_Integer(self, expr):
+        return f"{int(expr)}.0"
+
+    def _print_Rational(self, expr):
+        return f"({int(expr.p)}.0/{int(expr.q)}.0)"
+
+
+_PRINTER = _KernelPrinter({"fully_qualified_modules": True, "standard": "python3"})
+
+
+def _emit(assignments, indent="    "):
+    """Lines computing [(target, expr)] with shared subexpressions hoisted into temporaries."""
+    targets = [t for t, _ in assignments]
+    exprs = [sp.sympify(e) for _, e in assignments]
+    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
+    lines = [f"{indent}{sym} = {_PRINTER.doprint(val)}" for sym, val in temps]
+    lines += [f"{indent}{t} = {_PRINTER.doprint(e)}" for t, e in zip(targets, reduced)]
+    return lines
+
+
+def _kernel(name, args, doc, assignments):
+    body = _emit(assignments) if assignments else ["    pass"]
+    return ["", "", "@nb.njit(cache=True, fastmath=False)", f"def {name}({', '.join(args)}):",
+            f'    """{doc}"""'] + body
+
+
+class _Symbols:
+    """Substitution of spec symbols by array accesses in generated code."""
+
+    def __init__(self, spec: ModelSpec):
+        self.x = [sp.Symbol(f"x[{i}]", real=True) for i in range(len(spec.states))]
+        self.u = [sp.Symbol(f"u[{i}]", real=True) for i in range(len(spec.inputs))]
+        self.p = [sp.Symbol(f"p[{i}]", real=True) for i in range(len(spec.params))]
+        self.subs = dict(zip(spec.states, self.x))
+        self.subs.update(zip(spec.inputs, self.u))
+        self.subs.update(zip(spec.params, self.p))
+        nx, nw = len(spec.states), len(spec.states) + len(spec.inputs)
+        self.D = sp.Matrix(nx, nw, lambda i, j: sp.Symbol(f"D[{i}, {j}]", real=True))
+        self.nx, self.nu, self.nw = nx, len(spec.inputs), nw
+
+    def __call__(self, exprs):
+        return [sp.sympify(e).xreplace(self.subs) for e in exprs]
+
+
+def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix=""):
+    """Value, Jacobian and forward-sensitivity kernels of a vector function of (x[, u])."""
+    n = len(exprs)
+    e = sp.Matrix(sym(exprs)) if n else sp.zeros(0, 1)
+    xargs = ["x", "u", "p"] if uses_u else ["x", "p"]
+    out = []
+    out += _kernel(f"{name}", [*xargs, "out"], f"{doc} -> out ({n},).",
+                   [(f"out[{i}]", e[i]) for i in range(n)])
+    jx = e.jacobian(sym.x)
+    assign = [(f"out[{i}]", e[i]) for i in range(n)]
+    assign += [(f"dx[{i}, {j}]", jx[i, j]) for i in range(n) for j in range(sym.nx)]
+    args = [*xargs, "out", "dx"]
+    if uses_u:
+        ju = e.jacobian(sym.u)
+        assign += [(f"du[{i}, {j}]", ju[i, j]) for i in range(n) for j in range(sym.nu)]
+        args.append("du")
+    out += _kernel(f"{name}_jac", args, f"{doc} and its exact Jacobians dx ({n}, nx)"
+                   + (f", du ({n}, nu)." if uses_u else "."), assign)
+    # forward sensitivity: d/dw of e(X(w), u) with dX/dw = D and du/dw = [0 I]
+    dw = jx * sym.D
+    if uses_u:
+        ju = e.jacobian(sym.u)
+        for j in range(sym.nu):
+            dw[:, sym.nx + j] += ju[:, j]
+    assign = [(f"out[{i}]", e[i]) for i in range(n)]
+    assign += [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)]
+    out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
+                   f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].", assign)
+    return out
+
+
+def _dispatch(name, args, doc, branches):
+    """A kernel selecting one of several generated kernels by an integer ``kind``."""
+    lines = ["", "", "@nb.njit(cache=True)", f"def {name}(kind, {', '.join(args)}):", f'    """{doc}"""']
+    for i, (kind, call) in enumerate(branches):
+        lines.append(f"    {'if' if i == 0 else 'elif'} kind == {kind}:")
+        lines.append(f"        {call}")
+    lines += ["    else:", f"        raise ValueError('{name}: unsupported kind')"]
+    return lines
+
+
+def generate_source(spec: ModelSpec, spec_module: str) -> str:
+    """The full text of the generated module for ``spec``."""
+    spec.validate()
+    sym = _Symbols(spec)
+    nx, nu = sym.nx, sym.nu
+    fl = spec.feedback_linearisation
+    lines = [
+        f'"""Numba kernels of the model {spec.name!r}: {spec.description}.',
+        "",
+        f"GENERATED by `python -m codegen` from {spec_module} and codegen/templates/rk4_kernels.py.in;",
+        'do not edit by hand (tests/test_codegen.py fails when this file is out of date)."""',
+        "import math",
+        "",
+        "import numba as nb",
+        "import numpy as np",
+        "",
+        f"NAME = {spec.name!r}",
+        f"NX = {nx}",
+        f"NU = {nu}",
+        f"NW = {nx + nu}",
+        f"NY = {nx + nu}",
+        f"NH = {len(spec.path)}",
+        f"NP = {len(spec.params)}",
+        f"STATE_NAMES = {tuple(str(s) for s in spec.states)!r}",
+        f"INPUT_NAMES = {tuple(str(s) for s in spec.inputs)!r}",
+        f"PARAM_NAMES = {tuple(str(s) for s in spec.params)!r}",
+        f"PARAM_DEFAULTS = {tuple(float(v) for v in spec.params.values())!r}",
+        f"POSITIVE_PARAMS = {tuple(spec.positive_params)!r}",
+        f"U_MIN = {tuple(float(v) for v in spec.input_bounds[0])!r}",
+        f"U_MAX = {tuple(float(v) for v in spec.input_bounds[1])!r}",
+        f"H_MIN = {tuple(float(v) for v in spec.path_bounds[0])!r}",
+        f"H_MAX = {tuple(float(v) for v in spec.path_bounds[1])!r}",
+        f"UNITS = {dict(spec.units)!r}",
+        f"HAS_FEEDBACK_LINEARISATION = {fl is not None}",
+    ]
+    lines += _function_kernels("f", "ODE right-hand side f(x, u)", spec.rhs, sym, True)
+    lines += _function_kernels("path", "Path constraints h(x)", spec.path, sym, False)
+    quad = list(spec.states) + list(spec.inputs)
+    lines += _function_kernels("_stage_output_quadratic", "Least-squares stage output y = (x, u)",
+                               quad, sym, True)
+    lines += _function_kernels("_terminal_output_quadratic", "Terminal output y = x",
+                               list(spec.states), sym, False)
+    kinds = [KIND_QUADRATIC]
+    if fl is not None:
+        _check_feedback_linearisation(spec)
+        lines += _function_kernels("_stage_output_fl", "Stage output y = (Phi(x), v(x, u)) of (22a)",
+                                   list(fl.z) + list(fl.v_of_u), sym, True)
+        lines += _function_kernels("_terminal_output_fl", "Terminal output y = Phi(x) of (22b)",
+                                   list(fl.z), sym, False)
+        vsyms = [sp.Symbol(f"v[{i}]", real=True) for i in range(nu)]
+        u_of_v = sp.Matrix([sp.sympify(e).xreplace(sym.subs).xreplace(dict(zip(fl.v, vsyms)))
+                            for e in fl.u_of_v])
+        jx, jv = u_of_v.jacobian(sym.x), u_of_v.jacobian(vsyms)
+        lines += _kernel("fl_control", ["x", "v", "p", "out"],
+                         "Linearising feedback u = u(x, v), (18)/(27) -> out (nu,).",
+                         [(f"out[{i}]", u_of_v[i]) for i in range(nu)])
+        lines += _kernel("fl_control_jac", ["x", "v", "p", "out", "dx", "dv"],
+                         "u(x, v) and its Jacobians dx (nu, nx), dv (nu, nu).",
+                         [(f"out[{i}]", u_of_v[i]) for i in range(nu)]
+                         + [(f"dx[{i}, {j}]", jx[i, j]) for i in range(nu) for j in range(nx)]
+                         + [(f"dv[{i}, {j}]", jv[i, j]) for i in range(nu) for j in range(nu)])
+        a_lin, b_lin = _linear_z_system(spec)
+        lines += _kernel("fl_linear", ["p", "A", "B"],
+                         "Constant (A, B) of the linearised system zdot = A z + B v, (26).",
+                         [(f"A[{i}, {j}]", sym([a_lin[i, j]])[0]) for i in range(nx) for j in range(nx)]
+                         + [(f"B[{i}, {j}]", sym([b_lin[i, j]])[0]) for i in range(nx) for j in range(nu)])
+        kinds.append(KIND_FEEDBACK_LINEARISED)
+    stage = [(KIND_QUADRATIC, "_stage_output_quadratic{s}")]
+    term = [(KIND_QUADRATIC, "_terminal_output_quadratic{s}")]
+    if fl is not None:
+        stage.append((KIND_FEEDBACK_LINEARISED, "_stage_output_fl{s}"))
+        term.append((KIND_FEEDBACK_LINEARISED, "_terminal_output_fl{s}"))
+    for suffix, args in (("", ["x", "u", "p", "y"]), ("_jac", ["x", "u", "p", "y", "dx", "du"]),
+                         ("_fwd", ["x", "u", "p", "D", "y", "dy"])):
+        lines += _dispatch(f"stage_output{suffix}", args,
+                           f"Stage output{suffix} by kind (0 quadratic, 1 feedback-linearised).",
+                           [(k, f"{n.format(s=suffix)}({', '.join(args)})") for k, n in stage])
+    lines += _dispatch("terminal_output_jac", ["x", "p", "y", "dx"],
+                       "Terminal output and its Jacobian by kind (0: x, 1: Phi(x)).",
+                       [(k, f"{n.format(s='_jac')}(x, p, y, dx)") for k, n in term])
+    lines += _terminal_law(fl is not None)
+    lines.append("")
+    lines.append(TEMPLATE.read_text())
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _terminal_law(has_fl: bool):
+    """Kernel of the terminal feedback k(x): Kx (kind 0) or u(x, K Phi(x)) (kind 1, (19))."""
+    lines = ["", "", "@nb.njit(cache=True)", "def terminal_law(kind, x, K, p, u):",
+             '    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""',
+             "    if kind == 0:",
+             "        for i in range(NU):",
+             "            acc = 0.0",
+             "            for j in range(NX):",
+             "                acc += K[i, j] * x[j]",
+             "            u[i] = acc"]
+    if has_fl:
+        lines += ["    elif kind == 1:",
+                  "        z = np.empty(NX)",
+                  "        _terminal_output_fl(x, p, z)",
+                  "        v = np.empty(NU)",
+                  "        for i in range(NU):",
+                  "            acc = 0.0",
+                  "            for j in range(NX):",
+                  "                acc += K[i, j] * z[j]",
+                  "            v[i] = acc",
+                  "        fl_control(x, v, p, u)"]
+    lines += ["    else:", "        raise ValueError('terminal_law: unsupported kind')"]
+    return lines
+
+
+def _linear_z_system(spec: ModelSpec):
+    """(A, B) of zdot = A z + B v at the origin (symbolic in the parameters)."""
+    fl = spec.feedback_linearisation
+    zero = {s: 0 for s in list(spec.states) + list(fl.v)}
+    zdot = sp.Matrix(fl.z).jacobian(spec.states) * sp.Matrix(spec.rhs).xreplace(
+        dict(zip(spec.inputs, fl.u_of_v)))
+    a_lin = zdot.jacobian(spec.states).xreplace(zero)
+    b_lin = zdot.jacobian(fl.v).xreplace(zero)
+    return sp.simplify(a_lin), sp.simplify(b_lin)
+
+
+def _check_feedback_linearisation(spec: ModelSpec) -> None:
+    """Raise ValueError unless the map makes the system exactly linear and u(x, v(x, u)) = u."""
+    fl = spec.feedback_linearisation
+    nx, nu = len(spec.states), len(spec.inputs)
+    if len(fl.z) != nx or len(fl.v) != nu or len(fl.v_of_u) != nu or len(fl.u_of_v) != nu:
+        raise ValueError("feedback_linearisation: z needs nx entries; v, v_of_u, u_of_v need nu")
+    a_lin, b_lin = _linear_z_system(spec)
+    zdot = sp.Matrix(fl.z).jacobian(spec.states) * sp.Matrix(spec.rhs).xreplace(
+        dict(zip(spec.inputs, fl.u_of_v)))
+    residual = sp.simplify(zdot - a_lin * sp.Matrix(fl.z) - b_lin * sp.Matrix(fl.v))
+    if residual != sp.zeros(nx, 1):
+        raise ValueError(f"feedback_linearisation: zdot is not linear in (z, v): residual {residual.T}")
+    roundtrip = sp.simplify(sp.Matrix(fl.u_of_v).xreplace(dict(zip(fl.v, fl.v_of_u))) - sp.Matrix(spec.inputs))
+    if roundtrip != sp.zeros(nu, 1):
+        raise ValueError("feedback_linearisation: u_of_v(x, v_of_u(x, u)) != u")
+
+
+def load_spec(name: str) -> tuple[ModelSpec, str]:
+    """The spec of a shipped model and the path of its spec module (for the header)."""
+    module = importlib.import_module(f"codegen.specs.{name}")
+    return module.spec(), f"codegen/specs/{name}.py"
+
+
+def write_model(spec: ModelSpec, spec_module: str, out_dir: Path) -> Path:
+    """Write ``<out_dir>/<spec.name>_kernels.py``; return its path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{spec.name}_kernels.py"
+    path.write_text(generate_source(spec, spec_module))
+    return path
