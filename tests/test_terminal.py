@@ -1,0 +1,301 @@
+"""Terminal ingredients (Section 4, Steps 1-4; reference [6]): P, K, the level alpha, its certificate,
+condition (4), the bounds overrides, bad input, and the `terminal` report."""
+import dataclasses
+import types
+
+import numpy as np
+import pytest
+
+from rti_qih import terminal as T
+from rti_qih.cli_terminal import KAPPA_B, format_terminal_report, terminal_report
+from rti_qih.model import Model
+from rti_qih.models import robot_arm_cart as rac
+from rti_qih.models import robot_arm_cart_kernels
+
+# DESIGN §1: (28a) with the (1,2) misprint corrected (3.1613 -> 2.1613), and (29a) as printed.
+P_A_PAPER = np.array([[2.1960, 2.1613, 0, 0], [2.1613, 4.7463, 0, 0],
+                      [0, 0, 1.0642, 0.3162], [0, 0, 0.3162, 0.3365]])
+P_B_PAPER = np.array([[44.9619, 48.8059, 0, 0], [48.8059, 96.0076, 0, 0],
+                      [0, 0, 2.0011, 0.6200], [0, 0, 0.6200, 0.4978]])
+
+#: alpha_A: min over the six conditions (u1, u2, h1 each side) of min E(x) s.t. the condition reaches
+#: its bound (SLSQP from 12 starts per condition after 4096 rays x 48 radial points, seed 0).
+ALPHA_A = 2.9715936468913
+#: alpha_B: the decrease condition x'P phi(x) <= kappa x'P x binds (alpha_1 = 4.2352273849, |u2| <= 10).
+ALPHA_B = 2.1901220279
+
+
+@pytest.fixture(scope="module")
+def dA(robot):
+    return T.design_A(robot, rac.Q, rac.R)
+
+
+@pytest.fixture(scope="module")
+def dB(robot):
+    return T.design_B(robot, rac.Q, rac.R, KAPPA_B)
+
+
+def in_region(model, design, n, seed, alpha=None):
+    """n points uniform in {E <= alpha} (E quadratic for both robot designs)."""
+    alpha = design.alpha if alpha is None else alpha
+    rng = np.random.default_rng(seed)
+    w = rng.standard_normal((n, model.nx))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    w *= rng.uniform(0, 1, (n, 1)) ** (1 / model.nx)
+    return np.sqrt(alpha) * np.linalg.solve(np.linalg.cholesky(design.P).T, w.T).T
+
+
+# -- P and K ----------------------------------------------------------------------------
+def test_P_A_is_the_riccati_solution_and_matches_28a_corrected(robot, dA):
+    A, B = robot.linear_z_system()
+    K, X = T.lqr_gain(A, B, rac.Q, rac.R)
+    np.testing.assert_allclose(dA.P, X, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(dA.K, K, rtol=1e-12, atol=1e-12)
+    # 4 decimals: the print truncates some entries (2.19605 -> 2.1960, 4.74638 -> 4.7463), rounds others
+    np.testing.assert_allclose(dA.P, P_A_PAPER, rtol=0, atol=1e-4)
+    assert abs(dA.P[0, 1] - 3.1613) > 0.9  # the printed 3.1613 is a misprint
+    assert dA.P[0, 1] == pytest.approx(np.sqrt(0.1) * 6.8347, abs=5e-5)
+
+
+def test_P_B_matches_29a(dB):
+    nz = P_B_PAPER != 0
+    np.testing.assert_allclose(dB.P[nz], P_B_PAPER[nz], rtol=2e-4)
+    assert np.max(np.abs(dB.P[~nz])) < 1e-12
+
+
+def test_P_B_solves_the_shifted_lyapunov_equation(robot, dB):
+    A, B = robot.jacobians(np.zeros(4), np.zeros(2))
+    S = A + B @ dB.K + dB.kappa * np.eye(4)
+    lhs = S.T @ dB.P + dB.P @ S
+    np.testing.assert_allclose(lhs, -(dB.Q + dB.K.T @ dB.R @ dB.K), atol=1e-10)
+
+
+# -- the levels -------------------------------------------------------------------------
+def test_alpha_A_just_below_3_with_u2_binding(robot, dA):
+    """alpha_A = 2.97159364689 (paper: 3.0), binding |u2| <= 10 on both sides equally.
+
+    Method: for each condition (u1, u2 each side, h1 = x1 each side) minimise E(x) = x'P_A x subject
+    to the condition reaching its bound (SLSQP, 12 deterministic starts per condition from a dense
+    sampling of 4096 rays x 48 radial points, seed 0); alpha = the smallest.  The argmin has
+    x1 = x2 = 0, where the nonlinear term -rho m x2^2 r of (27b) vanishes, so alpha_A equals the
+    linear value 10^2 / (k2' P^-1 k2) of u2 = k2 x; it is the global minimum since that term only
+    grows the level away from x2 = 0.  Next conditions: |u1| <= 20 at 5.1363, |x1| <= 135 deg at 6.7279.
+    """
+    assert dA.alpha == pytest.approx(ALPHA_A, rel=1e-9)
+    assert 2.9 < dA.alpha < 3.0
+    assert dA.binding_constraint == "|u2| <= 10"
+    k2 = dA.K[1]
+    assert dA.alpha == pytest.approx(100.0 / (k2 @ np.linalg.solve(dA.P, k2)), rel=1e-9)
+    x = dA.argmin
+    assert dA.level(robot, x) == pytest.approx(dA.alpha, rel=1e-9)
+    assert abs(dA.law(robot, x)[1]) == pytest.approx(10.0, abs=1e-7)
+    by = dA.extra["alpha_by_condition"]
+    assert by["u1 <= 20"] == pytest.approx(5.13634357, rel=1e-7)
+    assert by["h1 <= 2.35619"] == pytest.approx(np.radians(135) ** 2 / np.linalg.inv(dA.P)[0, 0], rel=1e-9)
+    # dense sampling cross-checks the optimisation: an upper bound, within its resolution
+    for name, sampled in dA.extra["alpha_sampled"].items():
+        assert by[name] <= sampled <= 1.05 * by[name]
+    assert dA.alpha_seconds > 0
+
+
+def test_alpha_B_close_to_2_1_with_decrease_binding(robot, dB):
+    """alpha_B = 2.1901220279 (paper: 2.1), binding the decrease condition x'P phi(x) <= kappa x'P x
+    at x* = +-(0.08844, -0.15611, 0.70908, -1.56033) up to the sign of (x1, x2); alpha_1 = 4.2352273849
+    (|u2| <= 10 for u = K x; |u1| <= 20 and |x1| <= 135 deg are far beyond).  Method as for A with the
+    dimensionless margin -(4)/E = 2 (kappa - x'P phi / x'P x); repeated with 32768 rays and 64 starts
+    for three seeds it gives the same value to 1e-12.
+    """
+    assert dB.alpha == pytest.approx(ALPHA_B, rel=1e-8)
+    assert abs(dB.alpha - 2.1) / 2.1 < 0.05
+    assert dB.binding_constraint == T.DECREASE
+    assert dB.extra["alpha_1"] == pytest.approx(4.2352273849, rel=1e-8)
+    assert dB.alpha < dB.extra["alpha_1"]
+    x = dB.argmin
+    assert dB.level(robot, x) == pytest.approx(dB.alpha, rel=1e-9)
+    assert np.abs(x) == pytest.approx([0.08844, 0.15611, 0.70908, 1.56033], abs=1e-4)
+    # on the boundary of the decrease condition: x'P phi(x) = kappa x'P x
+    A, B = robot.jacobians(np.zeros(4), np.zeros(2))
+    phi = robot.f(x, dB.K @ x) - (A + B @ dB.K) @ x
+    assert x @ dB.P @ phi == pytest.approx(dB.kappa * (x @ dB.P @ x), rel=1e-7)
+
+
+def test_levels_are_deterministic(robot, dA):
+    again = T.design_A(robot, rac.Q, rac.R)
+    assert again.alpha == dA.alpha
+    np.testing.assert_array_equal(again.argmin, dA.argmin)
+
+
+def test_given_alpha_is_kept(robot):
+    d = T.design_A(robot, rac.Q, rac.R, 1.5)
+    assert d.alpha == 1.5 and d.binding_constraint is None and d.argmin is None
+    d = T.design_B(robot, rac.Q, rac.R, KAPPA_B, 2.0)
+    assert d.alpha == 2.0 and d.kappa == KAPPA_B
+
+
+# -- certification ----------------------------------------------------------------------
+@pytest.mark.parametrize("which, violated", [("A", "u2"), ("B", T.DECREASE)])
+def test_levels_certified_by_sampling(robot, dA, dB, which, violated):
+    d = dA if which == "A" else dB
+    cert = T.certify_level(robot, d, samples=200_000)
+    assert cert["satisfied"], cert["margins"]
+    assert cert["alpha"] == d.alpha and cert["samples"] == 200_000
+    assert set(cert["margins"]) == {"u1 <= 20", "u1 >= -20", "u2 <= 10", "u2 >= -10",
+                                    "h1 <= 2.35619", "h1 >= -2.35619", T.DECREASE}
+    above = T.certify_level(robot, d, alpha=1.01 * d.alpha, samples=200_000)
+    assert not above["satisfied"]
+    assert above["worst_condition"].startswith(violated)
+    x = above["worst_points"][above["worst_condition"]]
+    assert d.level(robot, x) <= 1.01 * d.alpha * (1 + 1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["A", "B"])
+def test_levels_certified_by_a_million_samples(robot, dA, dB, which):
+    """10^6 samples (half on the boundary), seed 1: the worst margins at alpha are 0.00088 N for
+    u2 >= -10 (A; (4) at -1.7e-15, round-off) and 2.6e-4 for the decrease condition (B); at
+    1.01 alpha they are -0.049 N (A, u2 >= -10) and -0.0058 (B, decrease)."""
+    d = dA if which == "A" else dB
+    assert T.certify_level(robot, d, samples=10 ** 6, seed=1)["satisfied"]
+    assert not T.certify_level(robot, d, alpha=1.01 * d.alpha, samples=10 ** 6, seed=1)["satisfied"]
+
+
+def test_certify_uses_the_design_bounds(robot):
+    d = T.design_A(robot, rac.Q, rac.R, 2.0)
+    assert T.certify_level(robot, d, samples=20_000)["satisfied"]
+    tight = T.certify_level(robot, d, samples=20_000, u_min=[-20, -5], u_max=[20, 5])
+    assert not tight["satisfied"] and tight["worst_condition"].startswith("u2")
+
+
+# -- condition (4) ----------------------------------------------------------------------
+def test_condition_4_holds_with_equality_for_A(robot, dA):
+    x = in_region(robot, dA, 20_000, seed=3)
+    res = T.decrease_residual(robot, dA, x)
+    E = dA.level(robot, x)
+    assert np.max(np.abs(res) / np.maximum(E, 1e-3)) < 1e-12
+    wrong = dataclasses.replace(dA, P=1.1 * dA.P)
+    assert np.max(np.abs(T.decrease_residual(robot, wrong, x))) > 1e-2
+
+
+def test_condition_4_for_B_nonpositive_on_omega_B_and_violated_beyond(robot, dB):
+    x = in_region(robot, dB, 50_000, seed=4)
+    assert np.max(T.decrease_residual(robot, dB, x)) <= 0.0
+    beyond = 1.05 * dB.argmin
+    assert T.decrease_residual(robot, dB, beyond) > 0
+
+
+def test_decrease_residual_is_the_derivative_along_the_flow(robot, dA, dB):
+    rng = np.random.default_rng(5)
+    for d in (dA, dB):
+        for x in rng.uniform(-0.5, 0.5, (5, 4)):
+            u = d.law(robot, x)
+            xdot = robot.f(x, u)
+            eps = 1e-6
+            dE = (d.level(robot, x + eps * xdot) - d.level(robot, x - eps * xdot)) / (2 * eps)
+            y, _, _ = robot.stage_output(x, u, d.kind)
+            assert T.decrease_residual(robot, d, x) == pytest.approx(dE + y @ d.W @ y, abs=1e-7)
+
+
+# -- bounds overrides and other models ---------------------------------------------------
+def test_bounds_overrides(robot):
+    d = T.design_A(robot, rac.Q, rac.R, u_min=[-20, -5], u_max=[20, 5])
+    assert d.alpha == pytest.approx(ALPHA_A / 4, rel=1e-9)
+    assert d.binding_constraint == "|u2| <= 5"
+    d = T.design_A(robot, rac.Q, rac.R, h_max=[0.5])
+    assert d.binding_constraint == "h1 <= 0.5"
+    assert d.alpha == pytest.approx(0.25 / np.linalg.inv(d.P)[0, 0], rel=1e-9)
+    d = T.design_B(robot, rac.Q, rac.R, KAPPA_B, u_min=[-np.inf, -np.inf], u_max=[np.inf, np.inf])
+    assert d.alpha == pytest.approx(ALPHA_B, rel=1e-8)
+    assert "alpha_1" in d.extra
+
+
+def test_bounds_must_contain_the_origin(robot):
+    with pytest.raises(ValueError, match="origin strictly inside"):
+        T.design_A(robot, rac.Q, rac.R, h_min=[0.1], h_max=[1.0])
+    with pytest.raises(ValueError, match="u_max"):
+        T.design_A(robot, rac.Q, rac.R, u_max=[20.0])
+    with pytest.raises(ValueError, match="u_min < u_max"):
+        T.design_B(robot, rac.Q, rac.R, KAPPA_B, u_min=[30.0, -10.0])
+
+
+def test_design_B_on_another_model(pendulum):
+    Q, R = np.eye(4), np.eye(1)
+    A, B = pendulum.jacobians(np.zeros(4), np.zeros(1))
+    K, _ = T.lqr_gain(A, B, Q, R)
+    kappa = -0.5 * np.max(np.linalg.eigvals(A + B @ K).real)
+    d = T.design_B(pendulum, Q, R, kappa)
+    assert 0 < d.alpha < np.inf and d.binding_constraint is not None
+    assert T.certify_level(pendulum, d, samples=50_000)["satisfied"]
+    assert not T.certify_level(pendulum, d, alpha=1.01 * d.alpha, samples=50_000)["satisfied"]
+    with pytest.raises(ValueError, match="feedback-linearising"):
+        T.design_A(pendulum, Q, R)
+
+
+# -- bad input --------------------------------------------------------------------------
+def test_bad_weights(robot):
+    Qn = rac.Q.copy()
+    Qn[0, 1] = 0.3
+    with pytest.raises(ValueError, match="Q: expected a symmetric"):
+        T.design_A(robot, Qn, rac.R)
+    with pytest.raises(ValueError, match="R: expected a positive definite"):
+        T.design_B(robot, rac.Q, np.diag([0.1, 0.0]), KAPPA_B)
+    with pytest.raises(ValueError, match="Q: expected a positive definite"):
+        T.design_A(robot, -rac.Q, rac.R)
+
+
+def test_not_stabilisable():
+    A = np.eye(2)
+    B = np.array([[1.0], [0.0]])  # the second unstable mode is uncontrollable
+    with pytest.raises(ValueError, match=r"\(A, B\).*stabilisable"):
+        T.lqr_gain(A, B, np.eye(2), np.eye(1))
+
+
+def test_bad_kappa_and_gain(robot):
+    with pytest.raises(ValueError, match="kappa: expected kappa <"):
+        T.design_B(robot, rac.Q, rac.R, 0.6)
+    with pytest.raises(ValueError, match="kappa"):
+        T.design_B(robot, rac.Q, rac.R, -0.1)
+    with pytest.raises(ValueError, match="K: expected a stabilising gain"):
+        T.design_A(robot, rac.Q, rac.R, K=np.zeros((2, 4)))
+
+
+def test_bad_alpha(robot, dA):
+    for bad in (0.0, -1.0, np.inf):
+        with pytest.raises(ValueError, match="alpha"):
+            T.design_A(robot, rac.Q, rac.R, bad)
+        with pytest.raises(ValueError, match="alpha"):
+            T.design_B(robot, rac.Q, rac.R, KAPPA_B, bad)
+        with pytest.raises(ValueError, match="alpha"):
+            T.certify_level(robot, dA, alpha=bad, samples=10)
+
+
+def test_origin_not_an_equilibrium():
+    fake = types.ModuleType("fake_kernels")
+    fake.__dict__.update(vars(robot_arm_cart_kernels))
+
+    def f_batch(X, U, p, out):
+        robot_arm_cart_kernels.f_batch(X, U, p, out)
+        out[:, 3] += 0.1
+
+    fake.f_batch = f_batch
+    with pytest.raises(ValueError, match="not an equilibrium"):
+        Model(fake)
+
+
+# -- the `terminal` report --------------------------------------------------------------
+@pytest.mark.parametrize("controller", ["A", "B"])
+def test_terminal_report(controller):
+    d = terminal_report(controller, 12)
+    assert set(d) == {"controller", "P", "K", "alpha", "kappa", "polytope", "binding_constraint", "alpha_seconds"}
+    assert set(d["polytope"]) == {"facets", "volume_ratio"}
+    assert d["controller"] == controller and d["polytope"]["facets"] == 12
+    assert 0 < d["polytope"]["volume_ratio"] < 1
+    assert d["alpha"] == pytest.approx(ALPHA_A if controller == "A" else ALPHA_B, rel=1e-8)
+    assert d["kappa"] == (None if controller == "A" else KAPPA_B)
+    assert np.array(d["P"]).shape == (4, 4) and np.array(d["K"]).shape == (2, 4)
+    text = format_terminal_report(d)
+    assert f"controller {controller}" in text and f"{d['alpha']:.6f}" in text and "12 facets" in text
+
+
+def test_terminal_report_rejects_unknown_controller():
+    with pytest.raises(ValueError, match="controller"):
+        terminal_report("C", None)
