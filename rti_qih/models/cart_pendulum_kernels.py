@@ -586,3 +586,37 @@ def terminal_law_batch(kind, X, K, p, out):
     """Terminal feedback k(x) at n points -> out (n, nu)."""
     for n in range(X.shape[0]):
         terminal_law(kind, X[n], K, p, out[n])
+
+
+# --- trajectory kernels of the real-time iteration -------------------------------------------
+
+
+@nb.njit(cache=True)
+def _law_interval(kind, x, K, p, h, M, u_min, u_max, u_out, x_out):
+    """u_out = k(x) clipped to [u_min, u_max]; x_out = RK4 over one interval from x under u_out."""
+    terminal_law(kind, x, K, p, u_out)
+    for i in range(NU):
+        u_out[i] = min(max(u_out[i], u_min[i]), u_max[i])
+    rk4_simulate(x, u_out, p, h, M, x_out)
+
+
+@nb.njit(cache=True)
+def rollout_terminal_law(kind, x0, K, p, h, M, u_min, u_max, xs, us):
+    """Initial guess: xs (N+1, nx), us (N, nu) from x0 under the terminal law clipped to U."""
+    for i in range(NX):
+        xs[0, i] = x0[i]
+    for k in range(us.shape[0]):
+        _law_interval(kind, xs[k], K, p, h, M, u_min, u_max, us[k], xs[k + 1])
+
+
+@nb.njit(cache=True)
+def shift_trajectory(kind, xs, us, K, p, h, M, u_min, u_max):
+    """Drop the first interval and append one under the terminal law clipped to U, as in (10)."""
+    N = us.shape[0]
+    for k in range(N):
+        for i in range(NX):
+            xs[k, i] = xs[k + 1, i]
+    for k in range(N - 1):
+        for i in range(NU):
+            us[k, i] = us[k + 1, i]
+    _law_interval(kind, xs[N - 1], K, p, h, M, u_min, u_max, us[N - 1], xs[N])

@@ -1,0 +1,105 @@
+"""OSQP 1.x wrapper for the per-step update/solve of the RTI QP.
+
+``setup`` runs once with representative data; each step then calls one matrix-and-vector
+update (preparation phase: re-scaling and refactorisation happen here), one vector update
+(feedback phase: the initial-state rows), one warm start and one solve.
+
+The per-step calls go to the solver object of the ``osqp`` extension that ``osqp.OSQP.setup``
+creates (``OSQP._solver``, OSQP 1.x): the documented Python methods wrap the same calls but
+add array clamping, result namespaces and derivative caches on every call (tens of
+microseconds at this problem size, DESIGN §6).  Bounds are passed already clamped to
+``OSQP_INFTY`` by the QP assembly; shapes are fixed at setup.
+
+Real-time settings (each overridable):
+  check_termination=1   test convergence every iteration: a shifted warm start needs about 6,
+                        the default 25 would force 25 iterations.
+  eps_abs=eps_rel=1e-6  tight enough that the RTI tracks the exact NMPC (cost gaps ~1e-6).
+  polishing=False       polishing refactorises a reduced KKT system each solve.
+  adaptive_rho=True     with the default interval; a rho update refactorises, rare when warm.
+  scaling=10            Ruiz equilibration (re-run at every matrix update).
+  max_iter=4000         not capped to buy latency (DESIGN §6); use time_limit for a budget.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+REALTIME_SETTINGS = {
+    "verbose": False,
+    "warm_starting": True,
+    "polishing": False,
+    "check_termination": 1,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "eps_prim_inf": 1e-6,
+    "eps_dual_inf": 1e-6,
+    "adaptive_rho": True,
+    "scaling": 10,
+    "max_iter": 4000,
+}
+
+#: OSQP status value -> short name used in the controller's per-step records.
+STATUS_NAMES = {int(s): s.name.replace("OSQP_", "").lower() for s in osqp.SolverStatus}
+SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+
+
+@dataclass
+class SolveInfo:
+    """What one solve returned: status (name and OSQP value), iterations, OSQP's own timings [s]."""
+
+    status: str
+    status_val: int
+    iterations: int
+    solve_time_s: float
+    update_time_s: float
+    run_time_s: float
+    rho_updates: int
+
+
+class QPSolver:
+    """A warm-started OSQP problem of fixed sparsity.
+
+    P (n, n) upper-triangular CSC and A (m, n) CSC give the pattern (explicit zeros kept);
+    settings override :data:`REALTIME_SETTINGS`.
+    """
+
+    def __init__(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, settings: dict | None = None):
+        self.settings = {**REALTIME_SETTINGS, **(settings or {})}
+        self._problem = osqp.OSQP()
+        self._problem.setup(P, np.asarray(q, float), A, np.asarray(l, float), np.asarray(u, float), **self.settings)
+        self._solver = self._problem._solver
+        self.n, self.m = P.shape[0], A.shape[0]
+        self.nnz_P, self.nnz_A = P.nnz, A.nnz
+
+    def update_settings(self, **settings) -> None:
+        """Change settings (e.g. time_limit [s], max_iter) between solves."""
+        self._problem.update_settings(**settings)
+        self.settings.update(settings)
+
+    def update_matrices(self, Px: np.ndarray, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:
+        """New values of P, A (same pattern) and of q, l, u: OSQP re-scales and refactorises."""
+        self._solver.update_data_vec(q=q, l=l, u=u)
+        self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+
+    def update_bounds(self, l: np.ndarray, u: np.ndarray) -> None:
+        """New bounds only (the feedback phase): no refactorisation."""
+        self._solver.update_data_vec(q=None, l=l, u=u)
+
+    def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Primal (n,) and dual (m,) starting point of the next solve."""
+        self._solver.warm_start(x, y)
+
+    def solve(self) -> SolveInfo:
+        """Run ADMM from the warm start; the solution is read with :meth:`solution`."""
+        self._solver.solve()
+        info = self._solver.info
+        return SolveInfo(STATUS_NAMES.get(info.status_val, "unknown"), info.status_val, info.iter,
+                         info.solve_time, info.update_time, info.run_time, info.rho_updates)
+
+    def solution(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x (n,), y (m,)) of the last solve (copies)."""
+        sol = self._solver.solution
+        return sol.x, sol.y

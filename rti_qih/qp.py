@@ -1,0 +1,239 @@
+"""The sparse multiple-shooting QP of one real-time iteration: fixed CSC layout, in-place values.
+
+Decision variables (deviations from the linearisation trajectory xbar, ubar):
+    [dx_0, du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N, s_0, ..., s_{N-1}, s_T]
+with s_k >= 0 the slack shared by the path rows of interval k and s_T the terminal slack.
+
+Rows of A (l <= A z <= u), in this order:
+    x0       dx_0 = x - xbar_0                                     (initial-state embedding)
+    dyn k    dx_{k+1} - A_k dx_k - B_k du_k = d_k                  (RK4 sensitivities, defects)
+    input k  u_min - ubar_k <= du_k <= u_max - ubar_k              (6b)
+    path     h_min - hbar <= hbar' + J [dx_k; du_k] + sigma s_k <= h_max - hbar, at every
+             integration grid point (6c); sigma = +1 softens the lower bound when hbar is nearer
+             to it, -1 the upper one, so one row per grid point suffices (the far side stays hard)
+    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d))
+    slack    s >= 0
+Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
+      + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + slack_l1 * s + 1/2 slack_l2 * s^2.
+
+The sparsity of P (upper triangle) and A is built once with every structural entry explicit,
+so values that happen to be zero never change the pattern; :func:`write_qp_values` writes all
+values in place through precomputed CSC positions.
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+
+from typing import TYPE_CHECKING
+
+from rti_qih.ocp import OCP
+
+if TYPE_CHECKING:
+    from rti_qih.polytope import Polytope
+
+OSQP_INFTY = 1e30
+
+
+class QPLayout:
+    """Index maps and CSC patterns of the RTI QP for an :class:`OCP` and terminal polytope."""
+
+    def __init__(self, ocp: OCP, polytope: "Polytope"):
+        self.ocp, self.polytope = ocp, polytope
+        nx, nu, nh, N = ocp.model.nx, ocp.model.nu, ocp.model.nh, ocp.N
+        nw = nx + nu
+        self.nx, self.nu, self.nw, self.nh, self.N = nx, nu, nw, nh, N
+        self.grid = np.arange(1, ocp.M + 1) if ocp.path_on_grid else np.array([ocp.M])
+        self.G = len(self.grid)
+        nf = polytope.H.shape[0]
+        self.nf = nf
+        # variables
+        self.n_traj = N * nw + nx
+        self.col_s0 = self.n_traj
+        self.col_sT = self.n_traj + N
+        self.n = self.n_traj + N + 1
+        # rows
+        self.row_x0 = 0
+        self.row_dyn = nx
+        self.row_in = self.row_dyn + N * nx
+        self.row_path = self.row_in + N * nu
+        self.row_term = self.row_path + N * self.G * nh
+        self.row_slack = self.row_term + nf
+        self.m = self.row_slack + N + 1
+        self._build_A()
+        self._build_P()
+        self.dual_shift = self._dual_shift_map()
+
+    # column of the first entry of dx_k / du_k
+    def col_x(self, k: int) -> int:
+        return k * self.nw
+
+    def col_u(self, k: int) -> int:
+        return k * self.nw + self.nx
+
+    def _build_A(self):
+        nx, nu, nw, nh, N, G = self.nx, self.nu, self.nw, self.nh, self.N, self.G
+        rows, cols, vals, slots = [], [], [], []  # slot: (group, index tuple) for variable entries
+
+        def add(r, c, v):
+            rows.append(r)
+            cols.append(c)
+            vals.append(v)
+            return len(rows) - 1
+
+        for i in range(nx):
+            add(self.row_x0 + i, self.col_x(0) + i, 1.0)
+        dynA = np.empty((N, nx, nx), dtype=np.int64)
+        dynB = np.empty((N, nx, nu), dtype=np.int64)
+        for k in range(N):
+            for i in range(nx):
+                r = self.row_dyn + k * nx + i
+                for j in range(nx):
+                    dynA[k, i, j] = add(r, self.col_x(k) + j, 0.0)
+                for j in range(nu):
+                    dynB[k, i, j] = add(r, self.col_u(k) + j, 0.0)
+                add(r, self.col_x(k + 1) + i, 1.0)
+        for k in range(N):
+            for j in range(nu):
+                add(self.row_in + k * nu + j, self.col_u(k) + j, 1.0)
+        path = np.empty((N, G, nh, nw), dtype=np.int64)
+        path_s = np.empty((N, G, nh), dtype=np.int64)
+        for k in range(N):
+            for gi in range(G):
+                for i in range(nh):
+                    r = self.row_path + (k * G + gi) * nh + i
+                    for a in range(nw):
+                        path[k, gi, i, a] = add(r, self.col_x(k) + a, 0.0)
+                    path_s[k, gi, i] = add(r, self.col_s0 + k, 1.0)
+        Hp = self.polytope.H
+        for f in range(self.nf):
+            for j in range(nx):
+                add(self.row_term + f, self.col_x(N) + j, float(Hp[f, j]))
+            add(self.row_term + f, self.col_sT, -1.0)
+        for k in range(N + 1):
+            add(self.row_slack + k, self.col_s0 + k, 1.0)
+        order = np.lexsort((np.array(rows), np.array(cols)))  # CSC: by column, then row
+        position = np.empty(len(rows), dtype=np.int64)
+        position[order] = np.arange(len(rows))
+        r_sorted, c_sorted = np.array(rows)[order], np.array(cols)[order]
+        indptr = np.searchsorted(c_sorted, np.arange(self.n + 1)).astype(np.int64)
+        self.A_indices, self.A_indptr = r_sorted.astype(np.int64), indptr
+        self.A_data = np.array(vals)[order]
+        self.pos_dynA, self.pos_dynB = position[dynA], position[dynB]
+        self.pos_path, self.pos_path_s = position[path], position[path_s]
+
+    def _build_P(self):
+        nw, nx, N = self.nw, self.nx, self.N
+        rows, cols = [], []
+        blk = -np.ones((N, nw, nw), dtype=np.int64)
+        for k in range(N):
+            for a in range(nw):
+                for b in range(a, nw):
+                    blk[k, a, b] = len(rows)
+                    rows.append(self.col_x(k) + a)
+                    cols.append(self.col_x(k) + b)
+        term = -np.ones((nx, nx), dtype=np.int64)
+        for a in range(nx):
+            for b in range(a, nx):
+                term[a, b] = len(rows)
+                rows.append(self.col_x(N) + a)
+                cols.append(self.col_x(N) + b)
+        sl = np.empty(N + 1, dtype=np.int64)
+        for k in range(N + 1):
+            sl[k] = len(rows)
+            rows.append(self.col_s0 + k)
+            cols.append(self.col_s0 + k)
+        order = np.lexsort((np.array(rows), np.array(cols)))
+        position = np.empty(len(rows), dtype=np.int64)
+        position[order] = np.arange(len(rows))
+        c_sorted = np.array(cols)[order]
+        self.P_indices = np.array(rows)[order].astype(np.int64)
+        self.P_indptr = np.searchsorted(c_sorted, np.arange(self.n + 1)).astype(np.int64)
+        self.pos_Pblk = np.where(blk >= 0, position[np.maximum(blk, 0)], -1)
+        self.pos_Pterm = np.where(term >= 0, position[np.maximum(term, 0)], -1)
+        self.pos_Pslack = position[sl]
+        self.P_data = np.zeros(len(rows))
+        self.P_data[self.pos_Pslack] = self.ocp.slack_l2
+
+    def _dual_shift_map(self) -> np.ndarray:
+        """src[r]: the row of the previous QP whose dual warm-starts row r after a shift (-1: none)."""
+        nx, nu, nh, N, G = self.nx, self.nu, self.nh, self.N, self.G
+        src = -np.ones(self.m, dtype=np.int64)
+        src[self.row_x0:self.row_x0 + nx] = np.arange(self.row_dyn, self.row_dyn + nx)
+        for k in range(N):
+            old = min(k + 1, N - 1)
+            src[self.row_dyn + k * nx:self.row_dyn + (k + 1) * nx] = self.row_dyn + old * nx + np.arange(nx)
+            src[self.row_in + k * nu:self.row_in + (k + 1) * nu] = self.row_in + old * nu + np.arange(nu)
+            blk = G * nh
+            src[self.row_path + k * blk:self.row_path + (k + 1) * blk] = self.row_path + old * blk + np.arange(blk)
+            src[self.row_slack + k] = self.row_slack + old
+        src[self.row_term:self.row_term + self.nf] = np.arange(self.row_term, self.row_term + self.nf)
+        src[self.row_slack + N] = self.row_slack + N
+        return src
+
+    def matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """(P, A) as SciPy CSC matrices sharing the current values (P upper triangular)."""
+        P = sp.csc_matrix((self.P_data.copy(), self.P_indices, self.P_indptr), shape=(self.n, self.n))
+        A = sp.csc_matrix((self.A_data.copy(), self.A_indices, self.A_indptr), shape=(self.m, self.n))
+        return P, A
+
+
+@nb.njit(cache=True)
+def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u_min, u_max, h_min, h_max,
+                    H_poly, h_poly, slack_l1, pos_dynA, pos_dynB, pos_path, pos_path_s, pos_Pblk, pos_Pterm,
+                    row_dyn, row_in, row_path, row_term, col_s0, Px, Ax, q, l, u):
+    """Write every value of the RTI QP in place (CSC data Px, Ax and vectors q, l, u).
+
+    Inputs are the outputs of ``linearize_all`` (Ssub, g, H, hsub, Jhsub, defects) at the
+    linearisation trajectory (inputs us (N, nu), last node xbarN (nx,)), the terminal cost
+    gradient dE (nx,) and Gauss-Newton Hessian HE (nx, nx); the initial-state rows are left to
+    the feedback phase.
+    """
+    N, M1, nx, nw = Ssub.shape
+    M = M1 - 1
+    nu = nw - nx
+    nh = hsub.shape[2]
+    G = grid.shape[0]
+    for k in range(N):
+        for i in range(nx):
+            for j in range(nx):
+                Ax[pos_dynA[k, i, j]] = -Ssub[k, M, i, j]
+            for j in range(nu):
+                Ax[pos_dynB[k, i, j]] = -Ssub[k, M, i, nx + j]
+            r = row_dyn + k * nx + i
+            l[r] = defects[k, i]
+            u[r] = defects[k, i]
+        for j in range(nu):
+            r = row_in + k * nu + j
+            l[r] = u_min[j] - us[k, j]
+            u[r] = u_max[j] - us[k, j]
+        for gi in range(G):
+            jj = grid[gi] - 1
+            for i in range(nh):
+                hv = hsub[k, jj, i]
+                for a in range(nw):
+                    Ax[pos_path[k, gi, i, a]] = Jhsub[k, jj, i, a]
+                # soften the nearer side (sigma = +1 lower, -1 upper); the far side stays hard
+                Ax[pos_path_s[k, gi, i]] = 1.0 if hv - h_min[i] <= h_max[i] - hv else -1.0
+                r = row_path + (k * G + gi) * nh + i
+                l[r] = h_min[i] - hv
+                u[r] = h_max[i] - hv
+        for a in range(nw):
+            q[k * nw + a] = g[k, a]
+            for b in range(a, nw):
+                Px[pos_Pblk[k, a, b]] = H[k, a, b]
+    c0 = N * nw
+    for a in range(nx):
+        q[c0 + a] = dE[a]
+        for b in range(a, nx):
+            Px[pos_Pterm[a, b]] = HE[a, b]
+    for f in range(H_poly.shape[0]):
+        acc = 0.0
+        for j in range(nx):
+            acc += H_poly[f, j] * xbarN[j]
+        l[row_term + f] = -1e30
+        u[row_term + f] = h_poly[f] - acc
+    ns = q.shape[0] - col_s0
+    for s in range(ns):
+        q[col_s0 + s] = slack_l1

@@ -1,0 +1,290 @@
+"""The real-time-iteration controller: one linearised sparse QP per sampling period.
+
+Per sample:
+  prepare()     before the new state is known: shift the trajectory (the appended interval
+                uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
+                write the QP values in place (one kernel), update OSQP (re-scaling and
+                refactorisation happen here).
+  feedback(x)   embed the measured state in the initial-state rows, warm-start from the shifted
+                primal/dual solution, solve, apply the full step; returns the first input.
+  step(x)       both.
+
+Fallback (DESIGN §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
+infeasible, non-convex), the applied input is the first input of the shifted previous plan,
+clipped to U, or the terminal law clipped to U when there is no previous plan; the trajectory
+is not updated by the unusable step.  The applied input is always finite and inside U.
+
+Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
+with full Gauss-Newton steps) from the terminal law rolled out and clipped to U, so the RTI
+starts on the optimal trajectory; its time is reported separately (``startup``).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from rti_qih.integrator import IntervalLinearisation
+from rti_qih.ocp import OCP
+from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
+from rti_qih.qp import OSQP_INFTY, QPLayout, write_qp_values
+
+if TYPE_CHECKING:
+    from rti_qih.polytope import Polytope
+
+#: Per-step status codes beyond OSQP's: the step used the fallback input.
+FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
+FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
+
+
+class StepRecords:
+    """Preallocated per-step statistics (a ring buffer of ``capacity`` steps; no per-step allocation).
+
+    Arrays (length capacity): prepare_ns, feedback_ns [ns]; status (OSQP status value, or
+    -1 fallback to the shifted plan, -2 fallback to the terminal law), osqp_status (OSQP's value),
+    iterations, osqp_solve_ns (OSQP's own solve time), slack (largest slack of the solution),
+    terminal_level (E at the plan's last node), projection (amount the applied input had to be
+    moved into U; ADMM satisfies bounds to its tolerance).
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.count = 0
+        self.prepare_ns = np.zeros(capacity, dtype=np.int64)
+        self.feedback_ns = np.zeros(capacity, dtype=np.int64)
+        self.status = np.zeros(capacity, dtype=np.int64)
+        self.osqp_status = np.zeros(capacity, dtype=np.int64)
+        self.iterations = np.zeros(capacity, dtype=np.int64)
+        self.osqp_solve_ns = np.zeros(capacity, dtype=np.int64)
+        self.slack = np.zeros(capacity)
+        self.terminal_level = np.zeros(capacity)
+        self.projection = np.zeros(capacity)
+
+    def clear(self) -> None:
+        self.count = 0
+
+    def view(self, name: str) -> np.ndarray:
+        """The recorded values of ``name`` in step order (the last ``capacity`` steps)."""
+        arr = getattr(self, name)
+        if self.count <= self.capacity:
+            return arr[: self.count]
+        start = self.count % self.capacity
+        return np.concatenate([arr[start:], arr[:start]])
+
+    def status_names(self) -> list[str]:
+        """Status of every recorded step as names ('solved', 'fallback_shifted_plan', ...)."""
+        names = {-1: FALLBACK_SHIFTED_PLAN, -2: FALLBACK_TERMINAL_LAW, **STATUS_NAMES}
+        return [names.get(int(s), "unknown") for s in self.view("status")]
+
+
+@dataclass
+class StartupReport:
+    """The start-up SQP at the initial state: iterations, final step size, wall time [s], status."""
+
+    iterations: int
+    step_norm: float
+    time_s: float
+    converged: bool
+    qp_iterations: int
+
+
+class RTIController:
+    """Real-time-iteration NMPC of an :class:`OCP` with a polytopic terminal set.
+
+    settings: OSQP settings overriding ``osqp_solver.REALTIME_SETTINGS``.
+    record_capacity: steps kept in :attr:`records`.
+    """
+
+    def __init__(self, ocp: OCP, polytope: "Polytope", settings: dict | None = None, record_capacity: int = 20000):
+        self.ocp, self.polytope = ocp, polytope
+        model, term = ocp.model, ocp.terminal
+        self.model = model
+        self.layout = lay = QPLayout(ocp, polytope)
+        self.lin = IntervalLinearisation(model, ocp.N, ocp.M, term.kind, ocp.W)
+        nx, nu, N = model.nx, model.nu, ocp.N
+        self.xs = np.zeros((N + 1, nx))
+        self.us = np.zeros((N, nu))
+        self.K = np.ascontiguousarray(term.K)
+        self.P = np.ascontiguousarray(term.P)
+        self.kind = int(term.kind)
+        self.dE, self.HE = np.zeros(nx), np.zeros((nx, nx))
+        self.Px, self.Ax = lay.P_data.copy(), lay.A_data.copy()
+        self.q, self.l, self.u = np.zeros(lay.n), np.zeros(lay.m), np.zeros(lay.m)
+        self.l[lay.row_term:lay.row_term + lay.nf] = -OSQP_INFTY
+        self.l[lay.row_slack:] = 0.0
+        self.u[lay.row_slack:] = OSQP_INFTY
+        self.H_poly = np.ascontiguousarray(polytope.H, dtype=float)
+        self.h_poly = np.ascontiguousarray(polytope.h, dtype=float)
+        self.z_ws = np.zeros(lay.n)
+        self.y = np.zeros(lay.m)
+        self.y_ws = np.zeros(lay.m)
+        self.u_apply = np.zeros(nu)
+        self.records = StepRecords(record_capacity)
+        self.startup: StartupReport | None = None
+        self._has_plan = False
+        self._shift_pending = False
+        self._prepare_ns = 0
+        self._last_level = 0.0
+        self._linearise()
+        P, A = lay.matrices()
+        P.data[:] = self.Px
+        A.data[:] = self.Ax
+        self.solver = QPSolver(P, self.q, A, self.l, self.u, settings)
+
+    # -- phases --------------------------------------------------------------------------
+    def _linearise(self) -> None:
+        """Linearise at (xs, us) and write all QP values except the initial-state rows."""
+        o, lay, lin = self.ocp, self.layout, self.lin
+        lin.evaluate(self.xs, self.us, o.h)
+        self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
+                                                            self.dE, self.HE)
+        write_qp_values(lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N], self.dE,
+                        self.HE, lay.grid, o.u_min, o.u_max, o.h_min, o.h_max, self.H_poly, self.h_poly,
+                        o.slack_l1, lay.pos_dynA, lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk,
+                        lay.pos_Pterm, lay.row_dyn, lay.row_in, lay.row_path, lay.row_term, lay.col_s0,
+                        self.Px, self.Ax, self.q, self.l, self.u)
+
+    def prepare(self) -> None:
+        """Preparation phase: shift (after an applied step), linearise, update OSQP."""
+        t0 = time.perf_counter_ns()
+        o = self.ocp
+        if self._shift_pending:
+            self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
+                                                o.u_min, o.u_max)
+            np.take(self.y, self.layout.dual_shift, out=self.y_ws)
+            self._shift_pending = False
+        else:
+            self.y_ws[:] = self.y
+        self._linearise()
+        self.solver.update_matrices(self.Px, self.Ax, self.q, self.l, self.u)
+        self._prepare_ns = time.perf_counter_ns() - t0
+
+    def feedback(self, x) -> np.ndarray:
+        """Feedback phase at the measured state x (nx,): solve the prepared QP, return u (nu,).
+
+        Raises ValueError for a wrong shape or a non-finite state (no input can be computed
+        from it; the caller decides what to apply).
+        """
+        t0 = time.perf_counter_ns()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.model.nx,) or not math.isfinite(x.sum()):
+            raise ValueError(f"x: expected a finite state of shape ({self.model.nx},), got {x!r}")
+        info = self._solve_at(x)
+        self._shift_pending = True
+        elapsed = time.perf_counter_ns() - t0
+        self._record(info, elapsed)
+        return self.u_apply.copy()
+
+    def step(self, x) -> np.ndarray:
+        """prepare() then feedback(x)."""
+        self.prepare()
+        return self.feedback(x)
+
+    def _solve_at(self, x):
+        """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo."""
+        lay = self.layout
+        nx = self.model.nx
+        d0 = x - self.xs[0]
+        self.l[:nx] = d0
+        self.u[:nx] = d0
+        self.solver.update_bounds(self.l, self.u)
+        self.z_ws[:nx] = d0
+        self.solver.warm_start(self.z_ws, self.y_ws)
+        info = self.solver.solve()
+        if info.status_val == SOLVED:
+            dz, self.y = self.solver.solution()
+            n_traj = lay.n_traj
+            traj = dz[:n_traj - nx].reshape(self.ocp.N, lay.nw)
+            self.xs[:-1] += traj[:, :nx]
+            self.xs[-1] += dz[n_traj - nx:n_traj]
+            self.us += traj[:, nx:]
+            self._slack = float(dz[n_traj:].max())
+            np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
+            self._projection = float(np.abs(self.u_apply - self.us[0]).max())
+            self._has_plan = True
+            self._status = info.status_val
+        else:
+            self._slack = float("nan")
+            self._projection = 0.0
+            if self._has_plan:
+                np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
+                self._status = -1
+            else:
+                self.u_apply[:] = self.ocp.terminal.law(self.model, x)
+                np.clip(self.u_apply, self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
+                self._status = -2
+        return info
+
+    def _record(self, info, feedback_ns: int) -> None:
+        r = self.records
+        i = r.count % r.capacity
+        r.prepare_ns[i] = self._prepare_ns
+        r.feedback_ns[i] = feedback_ns
+        r.status[i] = self._status
+        r.osqp_status[i] = info.status_val
+        r.iterations[i] = info.iterations
+        r.osqp_solve_ns[i] = int(info.solve_time_s * 1e9)
+        r.slack[i] = self._slack
+        r.terminal_level[i] = self._last_level
+        r.projection[i] = self._projection
+        r.count += 1
+
+    # -- start-up ------------------------------------------------------------------------
+    def reset(self, x0, max_iterations: int = 100, tol: float = 1e-9) -> StartupReport:
+        """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
+        path at x0 until the largest step entry is below tol.  Clears the records."""
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.model.nx,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0: expected a finite state of shape ({self.model.nx},), got {x0!r}")
+        t0 = time.perf_counter()
+        o = self.ocp
+        self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
+                                                self.xs, self.us)
+        self.y[:] = 0.0
+        self.z_ws[:] = 0.0
+        self._has_plan = False
+        self._shift_pending = False
+        step_norm, qp_iters, it, converged = math.inf, 0, 0, False
+        for it in range(1, max_iterations + 1):
+            xs_old, us_old = self.xs.copy(), self.us.copy()
+            merit_old = self._merit(xs_old, us_old)
+            self.prepare()
+            info = self._solve_at(x0)
+            qp_iters += info.iterations
+            if info.status_val != SOLVED:
+                self.xs[:], self.us[:] = xs_old, us_old
+                break
+            dxs, dus = self.xs - xs_old, self.us - us_old
+            t = 1.0
+            while t > 1e-3 and self._merit(xs_old + t * dxs, us_old + t * dus) > merit_old:
+                t *= 0.5
+            self.xs[:] = xs_old + t * dxs
+            self.us[:] = us_old + t * dus
+            step_norm = t * float(max(np.abs(dxs).max(), np.abs(dus).max()))
+            if step_norm < tol:
+                converged = True
+                break
+        self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
+        self.records.clear()
+        return self.startup
+
+    def _merit(self, xs: np.ndarray, us: np.ndarray) -> float:
+        """L1 merit of a trajectory for the start-up line search: objective (3) plus exact
+        penalties on the defects (weight 10 max|dual of the dynamics rows| + 1), the path
+        violations per interval and the terminal-polytope violation (weight slack_l1)."""
+        o, lay, lin = self.ocp, self.layout, self.lin
+        lin.evaluate(np.ascontiguousarray(xs), np.ascontiguousarray(us), o.h)
+        level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, self.dE, self.HE)
+        mu = 10.0 * float(np.abs(self.y[lay.row_dyn:lay.row_in]).max(initial=0.0)) + 1.0
+        hs = lin.hsub[:, lay.grid - 1, :]
+        path = np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum()
+        term = max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
+        return float(lin.q.sum() + level + mu * np.abs(lin.defects).sum() + o.slack_l1 * (path + term))
+
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current trajectory (nodes (N+1, nx), inputs (N, nu)), copies."""
+        return self.xs.copy(), self.us.copy()
