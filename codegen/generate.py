@@ -34,6 +34,9 @@ from codegen.spec import ModelSpec
 TEMPLATE = Path(__file__).with_name("templates") / "rk4_kernels.py.in"
 KIND_QUADRATIC = 0
 KIND_FEEDBACK_LINEARISED = 1
+# Model kernels are small and called per RK4 stage: inlining them into the integrator removes
+# the call and array-view reference counting that otherwise doubles the linearisation time.
+_INLINE = "@nb.njit(cache=True, inline='always')"
 
 
 class _KernelPrinter(PythonCodePrinter):
@@ -73,7 +76,7 @@ def _emit(assignments, indent="    "):
 
 def _kernel(name, args, doc, assignments):
     body = _emit(assignments) if assignments else ["    pass"]
-    return ["", "", "@nb.njit(cache=True, fastmath=False)", f"def {name}({', '.join(args)}):",
+    return ["", "", _INLINE, f"def {name}({', '.join(args)}):",
             f'    """{doc}"""'] + body
 
 
@@ -128,7 +131,7 @@ def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix
 
 def _dispatch(name, args, doc, branches):
     """A kernel selecting one of several generated kernels by an integer ``kind``."""
-    lines = ["", "", "@nb.njit(cache=True)", f"def {name}(kind, {', '.join(args)}):", f'    """{doc}"""']
+    lines = ["", "", _INLINE, f"def {name}(kind, {', '.join(args)}):", f'    """{doc}"""']
     for i, (kind, call) in enumerate(branches):
         lines.append(f"    {'if' if i == 0 else 'elif'} kind == {kind}:")
         lines.append(f"        {call}")
@@ -224,7 +227,7 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
 
 def _terminal_law(has_fl: bool):
     """Kernel of the terminal feedback k(x): Kx (kind 0) or u(x, K Phi(x)) (kind 1, (19))."""
-    lines = ["", "", "@nb.njit(cache=True)", "def terminal_law(kind, x, K, p, u):",
+    lines = ["", "", _INLINE, "def terminal_law(kind, x, K, p, u):",
              '    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""',
              "    if kind == 0:",
              "        for i in range(NU):",

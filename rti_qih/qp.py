@@ -3,12 +3,16 @@
 Decision variables (deviations from the linearisation trajectory xbar, ubar):
     [dx_0, du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N, s_0, ..., s_{N-1}, s_T]
 with s_k >= 0 the slack shared by the path rows of interval k and s_T the terminal slack.
+The QP variable of each slack is scaled to cost units, shat = slack_l1 * s: its cost is then
+``shat + slack_l2 / (2 slack_l1^2) shat^2`` (the same exact L1 + small L2 penalty) while every
+linear cost coefficient stays O(1), so OSQP's cost scaling is not dominated by the large L1
+weight and the multiplier of ``shat >= 0`` is 1 instead of slack_l1 when the slack is unused.
 
 Rows of A (l <= A z <= u), in this order:
     x0       dx_0 = x - xbar_0                                     (initial-state embedding)
     dyn k    dx_{k+1} - A_k dx_k - B_k du_k = d_k                  (RK4 sensitivities, defects)
     input k  u_min - ubar_k <= du_k <= u_max - ubar_k              (6b)
-    path     h_min - hbar <= hbar' + J [dx_k; du_k] + sigma s_k <= h_max - hbar, at every
+    path     h_min - hbar <= J [dx_k; du_k] + sigma s_k <= h_max - hbar, at every
              integration grid point (6c); sigma = +1 softens the lower bound when hbar is nearer
              to it, -1 the upper one, so one row per grid point suffices (the far side stays hard)
     term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d))
@@ -105,12 +109,12 @@ class QPLayout:
                     r = self.row_path + (k * G + gi) * nh + i
                     for a in range(nw):
                         path[k, gi, i, a] = add(r, self.col_x(k) + a, 0.0)
-                    path_s[k, gi, i] = add(r, self.col_s0 + k, 1.0)
+                    path_s[k, gi, i] = add(r, self.col_s0 + k, 1.0 / self.ocp.slack_l1)
         Hp = self.polytope.H
         for f in range(self.nf):
             for j in range(nx):
                 add(self.row_term + f, self.col_x(N) + j, float(Hp[f, j]))
-            add(self.row_term + f, self.col_sT, -1.0)
+            add(self.row_term + f, self.col_sT, -1.0 / self.ocp.slack_l1)
         for k in range(N + 1):
             add(self.row_slack + k, self.col_s0 + k, 1.0)
         order = np.lexsort((np.array(rows), np.array(cols)))  # CSC: by column, then row
@@ -154,7 +158,7 @@ class QPLayout:
         self.pos_Pterm = np.where(term >= 0, position[np.maximum(term, 0)], -1)
         self.pos_Pslack = position[sl]
         self.P_data = np.zeros(len(rows))
-        self.P_data[self.pos_Pslack] = self.ocp.slack_l2
+        self.P_data[self.pos_Pslack] = self.ocp.slack_l2 / self.ocp.slack_l1**2
 
     def _dual_shift_map(self) -> np.ndarray:
         """src[r]: the row of the previous QP whose dual warm-starts row r after a shift (-1: none)."""
@@ -195,6 +199,7 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u
     nu = nw - nx
     nh = hsub.shape[2]
     G = grid.shape[0]
+    inv_l1 = 1.0 / slack_l1
     for k in range(N):
         for i in range(nx):
             for j in range(nx):
@@ -215,7 +220,7 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u
                 for a in range(nw):
                     Ax[pos_path[k, gi, i, a]] = Jhsub[k, jj, i, a]
                 # soften the nearer side (sigma = +1 lower, -1 upper); the far side stays hard
-                Ax[pos_path_s[k, gi, i]] = 1.0 if hv - h_min[i] <= h_max[i] - hv else -1.0
+                Ax[pos_path_s[k, gi, i]] = inv_l1 if hv - h_min[i] <= h_max[i] - hv else -inv_l1
                 r = row_path + (k * G + gi) * nh + i
                 l[r] = h_min[i] - hv
                 u[r] = h_max[i] - hv
@@ -234,6 +239,5 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u
             acc += H_poly[f, j] * xbarN[j]
         l[row_term + f] = -1e30
         u[row_term + f] = h_poly[f] - acc
-    ns = q.shape[0] - col_s0
-    for s in range(ns):
-        q[col_s0 + s] = slack_l1
+    for s in range(col_s0, q.shape[0]):
+        q[s] = 1.0

@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
+#: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
+STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True}
+
 
 class StepRecords:
     """Preallocated per-step statistics (a ring buffer of ``capacity`` steps; no per-step allocation).
@@ -201,7 +204,7 @@ class RTIController:
             self.xs[:-1] += traj[:, :nx]
             self.xs[-1] += dz[n_traj - nx:n_traj]
             self.us += traj[:, nx:]
-            self._slack = float(dz[n_traj:].max())
+            self._slack = float(dz[n_traj:].max()) / self.ocp.slack_l1
             np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
             self._projection = float(np.abs(self.u_apply - self.us[0]).max())
             self._has_plan = True
@@ -233,9 +236,12 @@ class RTIController:
         r.count += 1
 
     # -- start-up ------------------------------------------------------------------------
-    def reset(self, x0, max_iterations: int = 100, tol: float = 1e-9) -> StartupReport:
+    def reset(self, x0, max_iterations: int = 100, tol: float = 1e-6, qp_settings: dict | None = None) -> StartupReport:
         """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
-        path at x0 until the largest step entry is below tol.  Clears the records."""
+        path at x0 until the largest step entry is below tol.  Clears the records.
+
+        qp_settings: OSQP settings for the start-up solves only (default: tight tolerances and
+        a high iteration cap: the first QPs are cold and far from the solution)."""
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (self.model.nx,) or not np.all(np.isfinite(x0)):
             raise ValueError(f"x0: expected a finite state of shape ({self.model.nx},), got {x0!r}")
@@ -243,11 +249,15 @@ class RTIController:
         o = self.ocp
         self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                 self.xs, self.us)
+        # dual start consistent with unused slacks (OSQP's convention P z + q + A'y = 0, q = 1)
         self.y[:] = 0.0
+        self.y[self.layout.row_slack:] = -1.0
         self.z_ws[:] = 0.0
         self._has_plan = False
         self._shift_pending = False
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
+        run_settings = {k: self.solver.settings.get(k) for k in STARTUP_SETTINGS}
+        self.solver.update_settings(**{**STARTUP_SETTINGS, **(qp_settings or {})})
         for it in range(1, max_iterations + 1):
             xs_old, us_old = self.xs.copy(), self.us.copy()
             merit_old = self._merit(xs_old, us_old)
@@ -267,6 +277,7 @@ class RTIController:
             if step_norm < tol:
                 converged = True
                 break
+        self.solver.update_settings(**run_settings)
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
         return self.startup

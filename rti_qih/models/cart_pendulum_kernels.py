@@ -27,7 +27,7 @@ UNITS = {'x1': 'm', 'x2': 'rad', 'x3': 'm/s', 'x4': 'rad/s', 'u1': 'N', 'm_c': '
 HAS_FEEDBACK_LINEARISATION = False
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f(x, u, p, out):
     """ODE right-hand side f(x, u) -> out (4,)."""
     t0 = math.sin(x[1])
@@ -41,7 +41,7 @@ def f(x, u, p, out):
     out[3] = -t1*(-p[3]*t0*(p[0] + p[1]) + t2*t3*t4 + t3*u[0])/p[2]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f_jac(x, u, p, out, dx, du):
     """ODE right-hand side f(x, u) and its exact Jacobians dx (4, nx), du (4, nu)."""
     t0 = math.sin(x[1])
@@ -86,7 +86,7 @@ def f_jac(x, u, p, out, dx, du):
     du[3, 0] = -t13*t5
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f_fwd(x, u, p, D, out, dout):
     """ODE right-hand side f(x, u) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     t0 = math.sin(x[1])
@@ -135,13 +135,13 @@ def f_fwd(x, u, p, D, out, dout):
     dout[3, 4] = -t3*(D[1, 4]*t19 + t11*t6 + t13*t17*x[3])
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path(x, p, out):
     """Path constraints h(x) -> out (1,)."""
     out[0] = x[0]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path_jac(x, p, out, dx):
     """Path constraints h(x) and its exact Jacobians dx (1, nx)."""
     out[0] = x[0]
@@ -151,7 +151,7 @@ def path_jac(x, p, out, dx):
     dx[0, 3] = 0.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path_fwd(x, p, D, out, dout):
     """Path constraints h(x) and its forward sensitivity dout (1, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -162,7 +162,7 @@ def path_fwd(x, p, D, out, dout):
     dout[0, 4] = D[0, 4]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic(x, u, p, out):
     """Least-squares stage output y = (x, u) -> out (5,)."""
     out[0] = x[0]
@@ -172,7 +172,7 @@ def _stage_output_quadratic(x, u, p, out):
     out[4] = u[0]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic_jac(x, u, p, out, dx, du):
     """Least-squares stage output y = (x, u) and its exact Jacobians dx (5, nx), du (5, nu)."""
     out[0] = x[0]
@@ -207,7 +207,7 @@ def _stage_output_quadratic_jac(x, u, p, out, dx, du):
     du[4, 0] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
     """Least-squares stage output y = (x, u) and its forward sensitivity dout (5, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -242,7 +242,7 @@ def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
     dout[4, 4] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic(x, p, out):
     """Terminal output y = x -> out (4,)."""
     out[0] = x[0]
@@ -251,7 +251,7 @@ def _terminal_output_quadratic(x, p, out):
     out[3] = x[3]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic_jac(x, p, out, dx):
     """Terminal output y = x and its exact Jacobians dx (4, nx)."""
     out[0] = x[0]
@@ -276,7 +276,7 @@ def _terminal_output_quadratic_jac(x, p, out, dx):
     dx[3, 3] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic_fwd(x, p, D, out, dout):
     """Terminal output y = x and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -305,7 +305,7 @@ def _terminal_output_quadratic_fwd(x, p, D, out, dout):
     dout[3, 4] = D[3, 4]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output(kind, x, u, p, y):
     """Stage output by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -314,7 +314,7 @@ def stage_output(kind, x, u, p, y):
         raise ValueError('stage_output: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output_jac(kind, x, u, p, y, dx, du):
     """Stage output_jac by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -323,7 +323,7 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
         raise ValueError('stage_output_jac: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output_fwd(kind, x, u, p, D, y, dy):
     """Stage output_fwd by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -332,7 +332,7 @@ def stage_output_fwd(kind, x, u, p, D, y, dy):
         raise ValueError('stage_output_fwd: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def terminal_output_jac(kind, x, p, y, dx):
     """Terminal output and its Jacobian by kind (0: x, 1: Phi(x))."""
     if kind == 0:
@@ -341,7 +341,7 @@ def terminal_output_jac(kind, x, p, y, dx):
         raise ValueError('terminal_output_jac: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def terminal_law(kind, x, K, p, u):
     """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""
     if kind == 0:
@@ -366,60 +366,63 @@ def terminal_law(kind, x, K, p, u):
 # ---------------------------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _accumulate_cost(c, y, dy, W, w_diag, g, H):
-    """q += c y'Wy; g += 2c dy'W y; H += 2c dy'W dy (upper triangle).  Returns c y'Wy."""
+@nb.njit(cache=True, inline='always')
+def _accumulate_gradient(c, y, dy, W, w_diag, g):
+    """g += 2c dy' W y (nw,); returns c y' W y."""
     val = 0.0
-    if w_diag:
-        for r in range(NY):
-            wr = W[r, r]
-            wy = wr * y[r]
-            val += wy * y[r]
-            s = 2.0 * c * wy
-            t = 2.0 * c * wr
-            for a in range(NW):
-                g[a] += s * dy[r, a]
-                ta = t * dy[r, a]
-                if ta != 0.0:
-                    for b in range(a, NW):
-                        H[a, b] += ta * dy[r, b]
-    else:
-        for r in range(NY):
-            wy = 0.0
+    for r in range(NY):
+        wy = 0.0
+        if w_diag:
+            wy = W[r, r] * y[r]
+        else:
             for s_ in range(NY):
                 wy += W[r, s_] * y[s_]
-            val += wy * y[r]
+        val += wy * y[r]
+        t = 2.0 * c * wy
+        for a in range(NW):
+            g[a] += t * dy[r, a]
+    return c * val
+
+
+@nb.njit(cache=True, inline='always')
+def _accumulate_hessian(c, dy, W, w_diag, H):
+    """H += 2c dy' W dy, upper triangle (nw, nw)."""
+    if w_diag:
+        for r in range(NY):
+            t = 2.0 * c * W[r, r]
             for a in range(NW):
-                g[a] += 2.0 * c * wy * dy[r, a]
+                ta = t * dy[r, a]
+                for b in range(a, NW):
+                    H[a, b] += ta * dy[r, b]
+    else:
         for a in range(NW):
             for r in range(NY):
                 wd = 0.0
                 for s_ in range(NY):
                     wd += W[r, s_] * dy[s_, a]
                 ta = 2.0 * c * wd
-                if ta != 0.0:
-                    for b in range(a, NW):
-                        H[a, b] += ta * dy[r, b]
-    return c * val
+                for b in range(a, NW):
+                    H[a, b] += ta * dy[r, b]
 
 
-@nb.njit(cache=True)
-def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh):
+@nb.njit(cache=True, inline='always')
+def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, work_dk, work_X, work_D,
+                 work_y, work_dy):
     """One sampling interval: M RK4 steps of size h [s] from x0 (nx,) with constant u (nu,).
 
     Writes xs (M+1, nx) states at the integration grid points (xs[0] = x0) and S (M+1, nx, nw)
-    their exact sensitivities d xs[j] / d(x0, u); g (nw,) and H (nw, nw) the gradient and
-    Gauss-Newton Hessian of the RK4 stage-cost quadrature (H full, symmetric); hs (M, nh) the
-    path functions at grid points 1..M and Jh (M, nh, nw) their sensitivities.
+    their exact sensitivities d xs[j] / d(x0, u); g (nw,) the exact gradient of the RK4
+    stage-cost quadrature and H (nw, nw) its Gauss-Newton Hessian (full, symmetric); hs (M, nh)
+    the path functions at grid points 1..M and Jh (M, nh, nw) their sensitivities.
     Returns the stage-cost integral q.  kind selects the stage output (0 quadratic, 1 FL);
     W (ny, ny) is the weight, w_diag True when W is diagonal.
+
+    The Hessian is the Gauss-Newton matrix of the rectangle rule at the grid points,
+    sum_j 2h dy_j' W dy_j, not of the RK4 quadrature itself: the gradient (which fixes the
+    SQP solution) is exact, the Hessian (which only steers convergence) costs 4x less.
+    work_*: scratch arrays (4, nx), (4, nx, nw), (nx,), (nx, nw), (ny,), (ny, nw).
     """
-    k = np.empty((4, NX))
-    dk = np.empty((4, NX, NW))
-    X = np.empty(NX)
-    D = np.empty((NX, NW))
-    y = np.empty(NY)
-    dy = np.empty((NY, NW))
+    k, dk, X, D, y, dy = work_k, work_dk, work_X, work_D, work_y, work_dy
     for i in range(NX):
         xs[0, i] = x0[i]
         for a in range(NW):
@@ -445,7 +448,9 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh):
             f_fwd(X, u, p, D, k[st], dk[st])
             stage_output_fwd(kind, X, u, p, D, y, dy)
             c = h / 6.0 if (st == 0 or st == 3) else h / 3.0
-            q += _accumulate_cost(c, y, dy, W, w_diag, g, H)
+            q += _accumulate_gradient(c, y, dy, W, w_diag, g)
+            if st == 0:
+                _accumulate_hessian(h, dy, W, w_diag, H)
         h6 = h / 6.0
         for i in range(NX):
             xs[j + 1, i] = xs[j, i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
@@ -471,10 +476,16 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
     defects (N, nx) = x_end(k) - xs[k+1].  Returns the total stage cost.
     """
     N = us.shape[0]
+    work_k = np.empty((4, NX))
+    work_dk = np.empty((4, NX, NW))
+    work_X = np.empty(NX)
+    work_D = np.empty((NX, NW))
+    work_y = np.empty(NY)
+    work_dy = np.empty((NY, NW))
     total = 0.0
     for kk in range(N):
-        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk],
-                             g[kk], H[kk], hsub[kk], Jhsub[kk])
+        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk], g[kk], H[kk],
+                             hsub[kk], Jhsub[kk], work_k, work_dk, work_X, work_D, work_y, work_dy)
         total += q[kk]
         for i in range(NX):
             defects[kk, i] = xsub[kk, M, i] - xs[kk + 1, i]
@@ -591,7 +602,7 @@ def terminal_law_batch(kind, X, K, p, out):
 # --- trajectory kernels of the real-time iteration -------------------------------------------
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def _law_interval(kind, x, K, p, h, M, u_min, u_max, u_out, x_out):
     """u_out = k(x) clipped to [u_min, u_max]; x_out = RK4 over one interval from x under u_out."""
     terminal_law(kind, x, K, p, u_out)

@@ -27,7 +27,7 @@ UNITS = {'x1': 'rad', 'x2': 'rad/s', 'x3': 'm', 'x4': 'm/s', 'u1': 'N m', 'u2': 
 HAS_FEEDBACK_LINEARISATION = True
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f(x, u, p, out):
     """ODE right-hand side f(x, u) -> out (4,)."""
     t0 = p[3] + x[2]
@@ -38,7 +38,7 @@ def f(x, u, p, out):
     out[3] = (p[1]*t1*(x[1]*x[1]) + u[1])/(p[0]*p[1])
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f_jac(x, u, p, out, dx, du):
     """ODE right-hand side f(x, u) and its exact Jacobians dx (4, nx), du (4, nu)."""
     t0 = p[3] + x[2]
@@ -80,7 +80,7 @@ def f_jac(x, u, p, out, dx, du):
     du[3, 1] = t6
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def f_fwd(x, u, p, D, out, dout):
     """ODE right-hand side f(x, u) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     t0 = p[3] + x[2]
@@ -125,13 +125,13 @@ def f_fwd(x, u, p, D, out, dout):
     dout[3, 5] = 2.0*D[1, 5]*t8 + D[2, 5]*t5 + t6
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path(x, p, out):
     """Path constraints h(x) -> out (1,)."""
     out[0] = x[0]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path_jac(x, p, out, dx):
     """Path constraints h(x) and its exact Jacobians dx (1, nx)."""
     out[0] = x[0]
@@ -141,7 +141,7 @@ def path_jac(x, p, out, dx):
     dx[0, 3] = 0.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def path_fwd(x, p, D, out, dout):
     """Path constraints h(x) and its forward sensitivity dout (1, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -153,7 +153,7 @@ def path_fwd(x, p, D, out, dout):
     dout[0, 5] = D[0, 5]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic(x, u, p, out):
     """Least-squares stage output y = (x, u) -> out (6,)."""
     out[0] = x[0]
@@ -164,7 +164,7 @@ def _stage_output_quadratic(x, u, p, out):
     out[5] = u[1]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic_jac(x, u, p, out, dx, du):
     """Least-squares stage output y = (x, u) and its exact Jacobians dx (6, nx), du (6, nu)."""
     out[0] = x[0]
@@ -211,7 +211,7 @@ def _stage_output_quadratic_jac(x, u, p, out, dx, du):
     du[5, 1] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
     """Least-squares stage output y = (x, u) and its forward sensitivity dout (6, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -258,7 +258,7 @@ def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
     dout[5, 5] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic(x, p, out):
     """Terminal output y = x -> out (4,)."""
     out[0] = x[0]
@@ -267,7 +267,7 @@ def _terminal_output_quadratic(x, p, out):
     out[3] = x[3]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic_jac(x, p, out, dx):
     """Terminal output y = x and its exact Jacobians dx (4, nx)."""
     out[0] = x[0]
@@ -292,7 +292,7 @@ def _terminal_output_quadratic_jac(x, p, out, dx):
     dx[3, 3] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic_fwd(x, p, D, out, dout):
     """Terminal output y = x and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -325,7 +325,7 @@ def _terminal_output_quadratic_fwd(x, p, D, out, dout):
     dout[3, 5] = D[3, 5]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_fl(x, u, p, out):
     """Stage output y = (Phi(x), v(x, u)) of (22a) -> out (6,)."""
     t0 = p[3] + x[2]
@@ -338,7 +338,7 @@ def _stage_output_fl(x, u, p, out):
     out[5] = p[1]*t1*(x[1]*x[1]) + u[1]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_fl_jac(x, u, p, out, dx, du):
     """Stage output y = (Phi(x), v(x, u)) of (22a) and its exact Jacobians dx (6, nx), du (6, nu)."""
     t0 = x[1]*x[3]
@@ -395,7 +395,7 @@ def _stage_output_fl_jac(x, u, p, out, dx, du):
     du[5, 1] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _stage_output_fl_fwd(x, u, p, D, out, dout):
     """Stage output y = (Phi(x), v(x, u)) of (22a) and its forward sensitivity dout (6, nw) = e_x D + e_u [0 I]."""
     t0 = x[1]*x[3]
@@ -456,7 +456,7 @@ def _stage_output_fl_fwd(x, u, p, D, out, dout):
     dout[5, 5] = 2.0*D[1, 5]*t6*t9 + D[2, 5]*t7 + 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_fl(x, p, out):
     """Terminal output y = Phi(x) of (22b) -> out (4,)."""
     out[0] = x[0]
@@ -465,7 +465,7 @@ def _terminal_output_fl(x, p, out):
     out[3] = x[3]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_fl_jac(x, p, out, dx):
     """Terminal output y = Phi(x) of (22b) and its exact Jacobians dx (4, nx)."""
     out[0] = x[0]
@@ -490,7 +490,7 @@ def _terminal_output_fl_jac(x, p, out, dx):
     dx[3, 3] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def _terminal_output_fl_fwd(x, p, D, out, dout):
     """Terminal output y = Phi(x) of (22b) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     out[0] = x[0]
@@ -523,7 +523,7 @@ def _terminal_output_fl_fwd(x, p, D, out, dout):
     dout[3, 5] = D[3, 5]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def fl_control(x, v, p, out):
     """Linearising feedback u = u(x, v), (18)/(27) -> out (nu,)."""
     t0 = p[3] + x[2]
@@ -532,7 +532,7 @@ def fl_control(x, v, p, out):
     out[1] = -p[1]*t1*(x[1]*x[1]) + v[1]
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def fl_control_jac(x, v, p, out, dx, dv):
     """u(x, v) and its Jacobians dx (nu, nx), dv (nu, nu)."""
     t0 = x[1]*x[3]
@@ -559,7 +559,7 @@ def fl_control_jac(x, v, p, out, dx, dv):
     dv[1, 1] = 1.0
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, inline='always')
 def fl_linear(p, A, B):
     """Constant (A, B) of the linearised system zdot = A z + B v, (26)."""
     A[0, 0] = 0.0
@@ -588,7 +588,7 @@ def fl_linear(p, A, B):
     B[3, 1] = 1.0/(p[0]*p[1])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output(kind, x, u, p, y):
     """Stage output by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -599,7 +599,7 @@ def stage_output(kind, x, u, p, y):
         raise ValueError('stage_output: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output_jac(kind, x, u, p, y, dx, du):
     """Stage output_jac by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -610,7 +610,7 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
         raise ValueError('stage_output_jac: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def stage_output_fwd(kind, x, u, p, D, y, dy):
     """Stage output_fwd by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -621,7 +621,7 @@ def stage_output_fwd(kind, x, u, p, D, y, dy):
         raise ValueError('stage_output_fwd: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def terminal_output_jac(kind, x, p, y, dx):
     """Terminal output and its Jacobian by kind (0: x, 1: Phi(x))."""
     if kind == 0:
@@ -632,7 +632,7 @@ def terminal_output_jac(kind, x, p, y, dx):
         raise ValueError('terminal_output_jac: unsupported kind')
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def terminal_law(kind, x, K, p, u):
     """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""
     if kind == 0:
@@ -667,60 +667,63 @@ def terminal_law(kind, x, K, p, u):
 # ---------------------------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _accumulate_cost(c, y, dy, W, w_diag, g, H):
-    """q += c y'Wy; g += 2c dy'W y; H += 2c dy'W dy (upper triangle).  Returns c y'Wy."""
+@nb.njit(cache=True, inline='always')
+def _accumulate_gradient(c, y, dy, W, w_diag, g):
+    """g += 2c dy' W y (nw,); returns c y' W y."""
     val = 0.0
-    if w_diag:
-        for r in range(NY):
-            wr = W[r, r]
-            wy = wr * y[r]
-            val += wy * y[r]
-            s = 2.0 * c * wy
-            t = 2.0 * c * wr
-            for a in range(NW):
-                g[a] += s * dy[r, a]
-                ta = t * dy[r, a]
-                if ta != 0.0:
-                    for b in range(a, NW):
-                        H[a, b] += ta * dy[r, b]
-    else:
-        for r in range(NY):
-            wy = 0.0
+    for r in range(NY):
+        wy = 0.0
+        if w_diag:
+            wy = W[r, r] * y[r]
+        else:
             for s_ in range(NY):
                 wy += W[r, s_] * y[s_]
-            val += wy * y[r]
+        val += wy * y[r]
+        t = 2.0 * c * wy
+        for a in range(NW):
+            g[a] += t * dy[r, a]
+    return c * val
+
+
+@nb.njit(cache=True, inline='always')
+def _accumulate_hessian(c, dy, W, w_diag, H):
+    """H += 2c dy' W dy, upper triangle (nw, nw)."""
+    if w_diag:
+        for r in range(NY):
+            t = 2.0 * c * W[r, r]
             for a in range(NW):
-                g[a] += 2.0 * c * wy * dy[r, a]
+                ta = t * dy[r, a]
+                for b in range(a, NW):
+                    H[a, b] += ta * dy[r, b]
+    else:
         for a in range(NW):
             for r in range(NY):
                 wd = 0.0
                 for s_ in range(NY):
                     wd += W[r, s_] * dy[s_, a]
                 ta = 2.0 * c * wd
-                if ta != 0.0:
-                    for b in range(a, NW):
-                        H[a, b] += ta * dy[r, b]
-    return c * val
+                for b in range(a, NW):
+                    H[a, b] += ta * dy[r, b]
 
 
-@nb.njit(cache=True)
-def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh):
+@nb.njit(cache=True, inline='always')
+def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, work_dk, work_X, work_D,
+                 work_y, work_dy):
     """One sampling interval: M RK4 steps of size h [s] from x0 (nx,) with constant u (nu,).
 
     Writes xs (M+1, nx) states at the integration grid points (xs[0] = x0) and S (M+1, nx, nw)
-    their exact sensitivities d xs[j] / d(x0, u); g (nw,) and H (nw, nw) the gradient and
-    Gauss-Newton Hessian of the RK4 stage-cost quadrature (H full, symmetric); hs (M, nh) the
-    path functions at grid points 1..M and Jh (M, nh, nw) their sensitivities.
+    their exact sensitivities d xs[j] / d(x0, u); g (nw,) the exact gradient of the RK4
+    stage-cost quadrature and H (nw, nw) its Gauss-Newton Hessian (full, symmetric); hs (M, nh)
+    the path functions at grid points 1..M and Jh (M, nh, nw) their sensitivities.
     Returns the stage-cost integral q.  kind selects the stage output (0 quadratic, 1 FL);
     W (ny, ny) is the weight, w_diag True when W is diagonal.
+
+    The Hessian is the Gauss-Newton matrix of the rectangle rule at the grid points,
+    sum_j 2h dy_j' W dy_j, not of the RK4 quadrature itself: the gradient (which fixes the
+    SQP solution) is exact, the Hessian (which only steers convergence) costs 4x less.
+    work_*: scratch arrays (4, nx), (4, nx, nw), (nx,), (nx, nw), (ny,), (ny, nw).
     """
-    k = np.empty((4, NX))
-    dk = np.empty((4, NX, NW))
-    X = np.empty(NX)
-    D = np.empty((NX, NW))
-    y = np.empty(NY)
-    dy = np.empty((NY, NW))
+    k, dk, X, D, y, dy = work_k, work_dk, work_X, work_D, work_y, work_dy
     for i in range(NX):
         xs[0, i] = x0[i]
         for a in range(NW):
@@ -746,7 +749,9 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh):
             f_fwd(X, u, p, D, k[st], dk[st])
             stage_output_fwd(kind, X, u, p, D, y, dy)
             c = h / 6.0 if (st == 0 or st == 3) else h / 3.0
-            q += _accumulate_cost(c, y, dy, W, w_diag, g, H)
+            q += _accumulate_gradient(c, y, dy, W, w_diag, g)
+            if st == 0:
+                _accumulate_hessian(h, dy, W, w_diag, H)
         h6 = h / 6.0
         for i in range(NX):
             xs[j + 1, i] = xs[j, i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
@@ -772,10 +777,16 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
     defects (N, nx) = x_end(k) - xs[k+1].  Returns the total stage cost.
     """
     N = us.shape[0]
+    work_k = np.empty((4, NX))
+    work_dk = np.empty((4, NX, NW))
+    work_X = np.empty(NX)
+    work_D = np.empty((NX, NW))
+    work_y = np.empty(NY)
+    work_dy = np.empty((NY, NW))
     total = 0.0
     for kk in range(N):
-        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk],
-                             g[kk], H[kk], hsub[kk], Jhsub[kk])
+        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk], g[kk], H[kk],
+                             hsub[kk], Jhsub[kk], work_k, work_dk, work_X, work_D, work_y, work_dy)
         total += q[kk]
         for i in range(NX):
             defects[kk, i] = xsub[kk, M, i] - xs[kk + 1, i]
@@ -892,7 +903,7 @@ def terminal_law_batch(kind, X, K, p, out):
 # --- trajectory kernels of the real-time iteration -------------------------------------------
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def _law_interval(kind, x, K, p, h, M, u_min, u_max, u_out, x_out):
     """u_out = k(x) clipped to [u_min, u_max]; x_out = RK4 over one interval from x under u_out."""
     terminal_law(kind, x, K, p, u_out)

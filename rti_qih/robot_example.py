@@ -1,0 +1,52 @@
+"""The paper's example assembled: robot model, controller A or B, configuration, terminal polytope.
+
+``robot_problem("A", "realtime")`` gives the OCP of DESIGN §1 (weights (25), kappa = 0.48 for B,
+horizons 1 s for A and 2 s for B) and the default inner polytope of its terminal ellipsoid.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+from rti_qih.ocp import OCP, configuration, make_ocp
+from rti_qih.polytope import Polytope, inner_polytope
+from rti_qih.models import robot_arm_cart
+from rti_qih.terminal import TerminalDesign, design_A, design_B
+
+KAPPA_B = 0.48
+CONTROLLERS = ("A", "B")
+
+
+def _check_controller(controller: str) -> str:
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller: expected one of {list(CONTROLLERS)}, got {controller!r}")
+    return controller
+
+
+@lru_cache(maxsize=None)
+def terminal_design(controller: str) -> TerminalDesign:
+    """Terminal ingredients of controller A (Section 4) or B (reference [6]) for the default robot."""
+    model = robot_arm_cart.model()
+    if _check_controller(controller) == "A":
+        return design_A(model, robot_arm_cart.Q, robot_arm_cart.R)
+    return design_B(model, robot_arm_cart.Q, robot_arm_cart.R, KAPPA_B)
+
+
+@lru_cache(maxsize=None)
+def terminal_polytope(controller: str, facets: int | None = None) -> Polytope:
+    """The default inner polytope of the terminal ellipsoid {x'Px <= alpha}."""
+    d = terminal_design(controller)
+    return inner_polytope(d.P, d.alpha, facets=facets)
+
+
+def robot_problem(controller: str = "A", config: str = "realtime", *, facets: int | None = None,
+                  horizon: float | None = None, **ocp_options) -> tuple[OCP, Polytope]:
+    """(OCP, terminal polytope) of the robot example; horizon [s] defaults to the paper's
+    (1 s for A, 2 s for B); ocp_options go to :func:`rti_qih.ocp.make_ocp`."""
+    cfg = configuration(config)
+    design = terminal_design(_check_controller(controller))
+    T = cfg["horizon"][controller] if horizon is None else float(horizon)
+    N = int(round(T / cfg["delta"]))
+    if N < 1 or abs(N * cfg["delta"] - T) > 1e-9:
+        raise ValueError(f"horizon: expected a positive multiple of delta={cfg['delta']} s, got {horizon}")
+    ocp = make_ocp(robot_arm_cart.model(), design, cfg["delta"], cfg["h"], N, **ocp_options)
+    return ocp, terminal_polytope(controller, facets)
