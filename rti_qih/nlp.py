@@ -28,18 +28,22 @@ Path constraint at t = 0.  The constraints are imposed at the grid points after 
 (t = h, 2h, ..., N delta): x(0) is data, no input can change it, so a constraint there is either
 trivially met or makes every problem from that state infeasible regardless of the controller.
 Two Table 1 states lie exactly on |x1| = 135 deg with zero velocity; they are feasible (the first
-input moves x1 inwards).  A state outside the bound (e.g. phi = 280 deg) is reported infeasible
-only if the violation cannot be removed by the first grid point after t = 0 (it never can for the
-robot: x1 moves by at most a few 1e-4 rad in one RK4 step of 5 ms).
+input moves x1 inwards).  A state outside the bound (e.g. phi = 280 deg at rest) is reported
+infeasible unless the motion brings it back inside by the first grid point t = h: from rest the
+input moves x1 by less than 1e-4 rad in 5 ms, so the report is "path: h[0] at t = 0.005 s".
 
-Infeasibility.  When SLSQP does not converge to a feasible point, a phase-1 problem minimises the
-violation: ``min s_path + s_term`` over (u, s) subject to ``c_path / scale + s_path >= 0`` and
-``(alpha - E) / alpha + s_term >= 0``, s >= 0 (one slack per constraint family, so the L1 objective
-drives the family that *can* be met to zero and leaves the violation where it belongs).  A phase-1
-optimum with a positive violation is reported as ``"infeasible"`` with the most violated
-constraint (name, time and amount) — infeasible for this local solver; a zero violation means
-the problem is feasible: phase 2 is restarted from the feasible phase-1 point, and only if that
-fails too is the status ``"failed"``.
+Infeasibility.  When the initial plan is infeasible, or SLSQP stalls at an infeasible point, a
+phase-1 problem minimises the violation: ``min s_path + s_term`` over (u, s) subject to
+``c_path / scale + s_path >= 0`` and ``(alpha - E) / alpha + s_term >= 0``, s >= 0 (one slack per
+constraint family, so the L1 objective drives the family that *can* be met to zero and leaves the
+violation where it belongs); it halts as soon as the plan is feasible.  A phase-1 stationary
+point with a positive violation is reported as ``"infeasible"`` with the most violated constraint
+(name, time and amount) -- infeasible for this local solver; otherwise phase 2 (SLSQP on (3))
+starts from the feasible plan, and only if it stalls twice is the status ``"failed"`` (with the
+last feasible plan).
+
+Tolerance.  ``tol`` is relative on the objective (SLSQP's absolute ``acc`` is rescaled by the
+objective at the start) and absolute on the constraints; see :func:`solve_nlp`.
 """
 from __future__ import annotations
 
@@ -180,7 +184,6 @@ class ShootingProblem:
         self.ocp = ocp
         self.x0 = as_finite_array(x0, "x0", (model.nx,)).copy()
         N, M, nx, nu, nh = ocp.N, ocp.M, model.nx, model.nu, model.nh
-        nw = nx + nu
         self.n = N * nu
         self._kern = model.kernels
         self._p = np.ascontiguousarray(model.p)

@@ -200,15 +200,19 @@ def _multiple_shooting_slsqp(ocp, x0):
     return res, unpack(res.x)
 
 
+@pytest.mark.parametrize("controller, N", [("A", 5), ("B", 10)])
 @pytest.mark.parametrize("i", [1, 3])
-def test_multiple_shooting_reaches_the_same_optimum(a_realtime, i):
+def test_multiple_shooting_reaches_the_same_optimum(robot, designs, controller, N, i):
     """A different formulation (multiple shooting, defect equalities, the all-intervals kernel)
-    solved from a coarse start reaches the single-shooting optimum to 1e-6 relative cost."""
-    ref = solve_nlp(a_realtime, STATES[i], tol=1e-10)
-    res, (X, U) = _multiple_shooting_slsqp(a_realtime, STATES[i])
-    assert res.status == 0, res.message
+    solved from a coarse start reaches the single-shooting optimum (tol 1e-10) to 1e-6 relative
+    cost (measured 1e-11) and 1e-4 in the inputs (measured 5e-5); realtime configuration."""
+    ocp = make_ocp(robot, designs[controller], delta=0.2, h=0.02, N=N)
+    ref = solve_nlp(ocp, STATES[i], tol=1e-10)
+    res, (X, U) = _multiple_shooting_slsqp(ocp, STATES[i])
+    assert ref.status == "optimal" and res.status == 0, res.message
     assert res.fun == pytest.approx(ref.cost, rel=1e-6)
-    np.testing.assert_allclose(U, ref.u, atol=1e-3 * 40)
+    np.testing.assert_allclose(U, ref.u, atol=1e-4)
+    np.testing.assert_allclose(X, ref.x, atol=1e-4)
 
 
 def test_tolerance_controls_accuracy(a_paper, optima_a_paper):
