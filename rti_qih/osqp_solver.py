@@ -13,10 +13,12 @@ microseconds at this problem size, DESIGN §6).  Bounds are passed already clamp
 Real-time settings (each overridable):
   check_termination=1   test convergence every iteration: a shifted warm start needs about 6,
                         the default 25 would force 25 iterations.
-  eps_abs=eps_rel=1e-6  tight enough that the RTI tracks the exact NMPC (cost gaps ~1e-6).
+  eps_abs=eps_rel=1e-4  a real-time iteration is itself one SQP step: closed-loop costs agree
+                        with 1e-6 solves to about 1e-4 relative (scripts/bench_rti.py).
   polishing=False       polishing refactorises a reduced KKT system each solve.
   adaptive_rho=True     with the default interval; a rho update refactorises, rare when warm.
-  scaling=10            Ruiz equilibration (re-run at every matrix update).
+  scaling=0             the QP arrives equilibrated (qp.QPScaling, frozen); OSQP's own Ruiz
+                        pass would re-run at every matrix update (about 25 us).
   max_iter=4000         not capped to buy latency (DESIGN §6); use time_limit for a budget.
 """
 from __future__ import annotations
@@ -32,12 +34,12 @@ REALTIME_SETTINGS = {
     "warm_starting": True,
     "polishing": False,
     "check_termination": 1,
-    "eps_abs": 1e-6,
-    "eps_rel": 1e-6,
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
     "eps_prim_inf": 1e-6,
     "eps_dual_inf": 1e-6,
     "adaptive_rho": True,
-    "scaling": 10,
+    "scaling": 0,
     "max_iter": 4000,
 }
 
@@ -73,6 +75,10 @@ class QPSolver:
         self._solver = self._problem._solver
         self.n, self.m = P.shape[0], A.shape[0]
         self.nnz_P, self.nnz_A = P.nnz, A.nnz
+
+    def current_settings(self, keys) -> dict:
+        """The values OSQP currently uses for the named settings."""
+        return {k: getattr(self._problem.settings, k) for k in keys}
 
     def update_settings(self, **settings) -> None:
         """Change settings (e.g. time_limit [s], max_iter) between solves."""

@@ -15,7 +15,8 @@ Rows of A (l <= A z <= u), in this order:
     path     h_min - hbar <= J [dx_k; du_k] + sigma s_k <= h_max - hbar, at every
              integration grid point (6c); sigma = +1 softens the lower bound when hbar is nearer
              to it, -1 the upper one, so one row per grid point suffices (the far side stays hard)
-    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d))
+    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d)), or
+             (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
     slack    s >= 0
 Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
       + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + slack_l1 * s + 1/2 slack_l2 * s^2.
@@ -23,14 +24,21 @@ Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quad
 The sparsity of P (upper triangle) and A is built once with every structural entry explicit,
 so values that happen to be zero never change the pattern; :func:`write_qp_values` writes all
 values in place through precomputed CSC positions.
+
+Scaling.  OSQP's own Ruiz equilibration re-runs at every matrix update (about 25 us here);
+instead :class:`QPScaling` equilibrates once, on a representative linearisation, and the QP
+handed to OSQP (with ``scaling=0``) is  Phat = c D P D, qhat = c D q, Ahat = E A D,
+lhat = E l, uhat = E u, solution z = D zhat, y = E yhat / c.  The matrices change little
+between linearisations, so the frozen scaling is as good as a fresh one.
 """
 from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 import scipy.sparse as sp
-
-from typing import TYPE_CHECKING
 
 from rti_qih.ocp import OCP
 
@@ -41,16 +49,21 @@ OSQP_INFTY = 1e30
 
 
 class QPLayout:
-    """Index maps and CSC patterns of the RTI QP for an :class:`OCP` and terminal polytope."""
+    """Index maps and CSC patterns of the RTI QP for an :class:`OCP` and its terminal set.
 
-    def __init__(self, ocp: OCP, polytope: "Polytope"):
+    polytope: the inner polytope of the terminal ellipsoid, or None for the one-row linearised
+    ellipsoid (the terminal constraint then holds exactly only at convergence of the SQP).
+    """
+
+    def __init__(self, ocp: OCP, polytope: "Polytope | None"):
         self.ocp, self.polytope = ocp, polytope
+        self.linearised_ellipsoid = polytope is None
         nx, nu, nh, N = ocp.model.nx, ocp.model.nu, ocp.model.nh, ocp.N
         nw = nx + nu
         self.nx, self.nu, self.nw, self.nh, self.N = nx, nu, nw, nh, N
         self.grid = np.arange(1, ocp.M + 1) if ocp.path_on_grid else np.array([ocp.M])
         self.G = len(self.grid)
-        nf = polytope.H.shape[0]
+        nf = 1 if polytope is None else polytope.H.shape[0]
         self.nf = nf
         # variables
         self.n_traj = N * nw + nx
@@ -110,11 +123,13 @@ class QPLayout:
                     for a in range(nw):
                         path[k, gi, i, a] = add(r, self.col_x(k) + a, 0.0)
                     path_s[k, gi, i] = add(r, self.col_s0 + k, 1.0 / self.ocp.slack_l1)
-        Hp = self.polytope.H
+        Hp = np.ones((1, nx)) if self.polytope is None else self.polytope.H
+        term = np.empty((self.nf, nx), dtype=np.int64)
+        term_s = np.empty(self.nf, dtype=np.int64)
         for f in range(self.nf):
             for j in range(nx):
-                add(self.row_term + f, self.col_x(N) + j, float(Hp[f, j]))
-            add(self.row_term + f, self.col_sT, -1.0 / self.ocp.slack_l1)
+                term[f, j] = add(self.row_term + f, self.col_x(N) + j, float(Hp[f, j]))
+            term_s[f] = add(self.row_term + f, self.col_sT, -1.0 / self.ocp.slack_l1)
         for k in range(N + 1):
             add(self.row_slack + k, self.col_s0 + k, 1.0)
         order = np.lexsort((np.array(rows), np.array(cols)))  # CSC: by column, then row
@@ -126,6 +141,7 @@ class QPLayout:
         self.A_data = np.array(vals)[order]
         self.pos_dynA, self.pos_dynB = position[dynA], position[dynB]
         self.pos_path, self.pos_path_s = position[path], position[path_s]
+        self.pos_term, self.pos_term_s = position[term], position[term_s]
 
     def _build_P(self):
         nw, nx, N = self.nw, self.nx, self.N
@@ -184,15 +200,20 @@ class QPLayout:
 
 
 @nb.njit(cache=True)
-def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u_min, u_max, h_min, h_max,
-                    H_poly, h_poly, slack_l1, pos_dynA, pos_dynB, pos_path, pos_path_s, pos_Pblk, pos_Pterm,
-                    row_dyn, row_in, row_path, row_term, col_s0, Px, Ax, q, l, u):
+def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alpha, mu, grid, u_min, u_max, h_min,
+                    h_max, H_poly, h_poly, linearised_ellipsoid, slack_l1, slack_l2, pos_dynA, pos_dynB, pos_path,
+                    pos_path_s, pos_Pblk, pos_Pterm, pos_Pslack, pos_term, pos_term_s, row_dyn, row_in, row_path,
+                    row_term, col_s0, Px, Ax, q, l, u):
     """Write every value of the RTI QP in place (CSC data Px, Ax and vectors q, l, u).
 
     Inputs are the outputs of ``linearize_all`` (Ssub, g, H, hsub, Jhsub, defects) at the
     linearisation trajectory (inputs us (N, nu), last node xbarN (nx,)), the terminal cost
-    gradient dE (nx,) and Gauss-Newton Hessian HE (nx, nx); the initial-state rows are left to
-    the feedback phase.
+    value E, gradient dE (nx,) and Gauss-Newton Hessian HE (nx, nx); the initial-state rows are
+    left to the feedback phase.  With linearised_ellipsoid the terminal row is dE' dx_N <= alpha - E
+    (H_poly, h_poly unused) and the terminal Hessian block is (1 + mu) HE, the Gauss-Newton
+    Hessian of the Lagrangian with mu >= 0 the multiplier estimate of E <= alpha (its curvature is
+    what keeps the SQP from oscillating around the ellipsoid); else the polytope rows
+    H dx_N <= h - H xbar_N (linear: no curvature term) and mu is ignored.
     """
     N, M1, nx, nw = Ssub.shape
     M = M1 - 1
@@ -229,15 +250,84 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, grid, u
             for b in range(a, nw):
                 Px[pos_Pblk[k, a, b]] = H[k, a, b]
     c0 = N * nw
+    curvature = 1.0 + mu if linearised_ellipsoid else 1.0
     for a in range(nx):
         q[c0 + a] = dE[a]
         for b in range(a, nx):
-            Px[pos_Pterm[a, b]] = HE[a, b]
-    for f in range(H_poly.shape[0]):
-        acc = 0.0
+            Px[pos_Pterm[a, b]] = curvature * HE[a, b]
+    if linearised_ellipsoid:
+        # normalised like a polytope facet (unit normal), so the frozen row scaling stays valid
+        nrm = 0.0
         for j in range(nx):
-            acc += H_poly[f, j] * xbarN[j]
-        l[row_term + f] = -1e30
-        u[row_term + f] = h_poly[f] - acc
+            nrm += dE[j] * dE[j]
+        nrm = max(math.sqrt(nrm), 1e-12)
+        for j in range(nx):
+            Ax[pos_term[0, j]] = dE[j] / nrm
+        l[row_term] = -1e30
+        u[row_term] = (alpha - E) / nrm
+    else:
+        for f in range(H_poly.shape[0]):
+            acc = 0.0
+            for j in range(nx):
+                acc += H_poly[f, j] * xbarN[j]
+            l[row_term + f] = -1e30
+            u[row_term + f] = h_poly[f] - acc
+    for f in range(pos_term_s.shape[0]):
+        Ax[pos_term_s[f]] = -inv_l1
+    for s in range(pos_Pslack.shape[0]):
+        Px[pos_Pslack[s]] = slack_l2 * inv_l1 * inv_l1
     for s in range(col_s0, q.shape[0]):
         q[s] = 1.0
+
+
+class QPScaling:
+    """Frozen Ruiz equilibration of the KKT matrix (as OSQP's, computed once).
+
+    D (n,) variable scaling, E (m,) row scaling, c cost scaling; P_factor (nnz_P,) and
+    A_factor (nnz_A,) multiply the CSC values entrywise; q_factor = c D.
+    """
+
+    MIN_SCALING, MAX_SCALING = 1e-4, 1e4
+
+    def __init__(self, layout: QPLayout, Px: np.ndarray, Ax: np.ndarray, q: np.ndarray, iterations: int = 10):
+        n, m = layout.n, layout.m
+        P = sp.csc_matrix((Px.copy(), layout.P_indices, layout.P_indptr), shape=(n, n))
+        P_full = (P + sp.triu(P, 1).T).tocsc()
+        A = sp.csc_matrix((Ax.copy(), layout.A_indices, layout.A_indptr), shape=(m, n))
+        q = q.copy()
+        D, E, c = np.ones(n), np.ones(m), 1.0
+        for _ in range(iterations):
+            col = np.maximum(abs(P_full).max(axis=0).toarray().ravel(), abs(A).max(axis=0).toarray().ravel())
+            row = abs(A).max(axis=1).toarray().ravel()
+            dt = 1.0 / np.sqrt(np.clip(col, self.MIN_SCALING, self.MAX_SCALING))
+            et = 1.0 / np.sqrt(np.clip(row, self.MIN_SCALING, self.MAX_SCALING))
+            P_full = sp.diags(dt) @ P_full @ sp.diags(dt)
+            A = sp.diags(et) @ A @ sp.diags(dt)
+            q = dt * q
+            D *= dt
+            E *= et
+            mean_col = float(np.mean(abs(P_full).max(axis=0).toarray()))
+            gamma = 1.0 / np.clip(max(mean_col, float(np.abs(q).max())), self.MIN_SCALING, self.MAX_SCALING)
+            P_full = P_full * gamma
+            q = q * gamma
+            c *= gamma
+        self.D, self.E, self.c = D, E, c
+        P_rows = layout.P_indices
+        P_cols = np.repeat(np.arange(n), np.diff(layout.P_indptr))
+        self.P_factor = c * D[P_rows] * D[P_cols]
+        self.A_factor = E[layout.A_indices] * D[np.repeat(np.arange(n), np.diff(layout.A_indptr))]
+        self.q_factor = c * D
+
+
+@nb.njit(cache=True)
+def scale_qp_values(Px, Ax, q, l, u, P_factor, A_factor, q_factor, E, Px_s, Ax_s, q_s, l_s, u_s):
+    """Scaled copies (``*_s``) of the QP values for OSQP; infinite bounds (|v| >= 1e30) stay infinite."""
+    for i in range(Px.shape[0]):
+        Px_s[i] = Px[i] * P_factor[i]
+    for i in range(Ax.shape[0]):
+        Ax_s[i] = Ax[i] * A_factor[i]
+    for i in range(q.shape[0]):
+        q_s[i] = q[i] * q_factor[i]
+    for i in range(l.shape[0]):
+        l_s[i] = l[i] * E[i] if l[i] > -1e30 else -1e30
+        u_s[i] = u[i] * E[i] if u[i] < 1e30 else 1e30

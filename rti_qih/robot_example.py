@@ -1,7 +1,8 @@
-"""The paper's example assembled: robot model, controller A or B, configuration, terminal polytope.
+"""The paper's example assembled: robot model, controller A or B, configuration, terminal set.
 
 ``robot_problem("A", "realtime")`` gives the OCP of DESIGN §1 (weights (25), kappa = 0.48 for B,
-horizons 1 s for A and 2 s for B) and the default inner polytope of its terminal ellipsoid.
+horizons 1 s for A and 2 s for B); ``terminal_polytope("A")`` the default inner polytope of its
+terminal ellipsoid (for an RTI controller with a polytopic terminal set).
 """
 from __future__ import annotations
 
@@ -38,15 +39,14 @@ def terminal_polytope(controller: str, facets: int | None = None) -> Polytope:
     return inner_polytope(d.P, d.alpha, facets=facets)
 
 
-def robot_problem(controller: str = "A", config: str = "realtime", *, facets: int | None = None,
-                  horizon: float | None = None, **ocp_options) -> tuple[OCP, Polytope]:
-    """(OCP, terminal polytope) of the robot example; horizon [s] defaults to the paper's
-    (1 s for A, 2 s for B); ocp_options go to :func:`rti_qih.ocp.make_ocp`."""
+def robot_problem(controller: str = "A", config: str = "realtime", *, horizon: float | None = None,
+                  **ocp_options) -> OCP:
+    """The OCP of the robot example; horizon [s] defaults to the paper's (1 s for A, 2 s for B);
+    ocp_options go to :func:`rti_qih.ocp.make_ocp`."""
     cfg = configuration(config)
     design = terminal_design(_check_controller(controller))
     T = cfg["horizon"][controller] if horizon is None else float(horizon)
     N = int(round(T / cfg["delta"]))
     if N < 1 or abs(N * cfg["delta"] - T) > 1e-9:
         raise ValueError(f"horizon: expected a positive multiple of delta={cfg['delta']} s, got {horizon}")
-    ocp = make_ocp(robot_arm_cart.model(), design, cfg["delta"], cfg["h"], N, **ocp_options)
-    return ocp, terminal_polytope(controller, facets)
+    return make_ocp(robot_arm_cart.model(), design, cfg["delta"], cfg["h"], N, **ocp_options)

@@ -30,7 +30,7 @@ import numpy as np
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
-from rti_qih.qp import OSQP_INFTY, QPLayout, write_qp_values
+from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, scale_qp_values, write_qp_values
 
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
@@ -40,7 +40,7 @@ FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
 #: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
-STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True}
+STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": True, "polish_refine_iter": 10}
 
 
 class StepRecords:
@@ -101,7 +101,8 @@ class RTIController:
     record_capacity: steps kept in :attr:`records`.
     """
 
-    def __init__(self, ocp: OCP, polytope: "Polytope", settings: dict | None = None, record_capacity: int = 20000):
+    def __init__(self, ocp: OCP, polytope: "Polytope | None", settings: dict | None = None,
+                 record_capacity: int = 20000):
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
         self.model = model
@@ -119,11 +120,8 @@ class RTIController:
         self.l[lay.row_term:lay.row_term + lay.nf] = -OSQP_INFTY
         self.l[lay.row_slack:] = 0.0
         self.u[lay.row_slack:] = OSQP_INFTY
-        self.H_poly = np.ascontiguousarray(polytope.H, dtype=float)
-        self.h_poly = np.ascontiguousarray(polytope.h, dtype=float)
-        self.z_ws = np.zeros(lay.n)
-        self.y = np.zeros(lay.m)
-        self.y_ws = np.zeros(lay.m)
+        self.H_poly = np.zeros((1, nx)) if polytope is None else np.ascontiguousarray(polytope.H, dtype=float)
+        self.h_poly = np.zeros(1) if polytope is None else np.ascontiguousarray(polytope.h, dtype=float)
         self.u_apply = np.zeros(nu)
         self.records = StepRecords(record_capacity)
         self.startup: StartupReport | None = None
@@ -131,24 +129,53 @@ class RTIController:
         self._shift_pending = False
         self._prepare_ns = 0
         self._last_level = 0.0
-        self._linearise()
+        self._status = 0
+        self._slack = self._projection = 0.0
+        self._slack_l1 = ocp.slack_l1
+        self._term_norm = 1.0
+        self._mu = 0.0
+        self._write_values()
+        if lay.linearised_ellipsoid:  # a unit normal represents the (normalised) terminal row
+            self.Ax[lay.pos_term[0]] = 1.0 / math.sqrt(nx)
+        self.scaling = sc = QPScaling(lay, self.Px, self.Ax, self.q)
+        self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
+        self.q_s, self.l_s, self.u_s = np.zeros(lay.n), np.zeros(lay.m), np.zeros(lay.m)
+        self._scale_values()
+        # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
+        self.z_ws = np.zeros(lay.n)
+        self.y = np.zeros(lay.m)
+        self.y_ws = np.zeros(lay.m)
+        self.dual_shift_ratio = sc.E[lay.dual_shift] / sc.E
+        self.E_x0 = sc.E[:nx].copy()
+        self.D_x0 = sc.D[:nx].copy()
         P, A = lay.matrices()
-        P.data[:] = self.Px
-        A.data[:] = self.Ax
-        self.solver = QPSolver(P, self.q, A, self.l, self.u, settings)
+        P.data[:] = self.Px_s
+        A.data[:] = self.Ax_s
+        self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
 
     # -- phases --------------------------------------------------------------------------
     def _linearise(self) -> None:
-        """Linearise at (xs, us) and write all QP values except the initial-state rows."""
+        """Linearise at (xs, us) and write all (scaled) QP values except the initial-state rows."""
+        self._write_values()
+        self._scale_values()
+
+    def _scale_values(self) -> None:
+        sc = self.scaling
+        scale_qp_values(self.Px, self.Ax, self.q, self.l, self.u, sc.P_factor, sc.A_factor, sc.q_factor, sc.E,
+                        self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+
+    def _write_values(self) -> None:
         o, lay, lin = self.ocp, self.layout, self.lin
         lin.evaluate(self.xs, self.us, o.h)
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
-        write_qp_values(lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N], self.dE,
-                        self.HE, lay.grid, o.u_min, o.u_max, o.h_min, o.h_max, self.H_poly, self.h_poly,
-                        o.slack_l1, lay.pos_dynA, lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk,
-                        lay.pos_Pterm, lay.row_dyn, lay.row_in, lay.row_path, lay.row_term, lay.col_s0,
-                        self.Px, self.Ax, self.q, self.l, self.u)
+        self._term_norm = max(math.sqrt(float(self.dE @ self.dE)), 1e-12)
+        write_qp_values(lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N],
+                        self._last_level, self.dE, self.HE, o.terminal.alpha, self._mu, lay.grid, o.u_min, o.u_max, o.h_min,
+                        o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, self._slack_l1, o.slack_l2,
+                        lay.pos_dynA, lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm,
+                        lay.pos_Pslack, lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path,
+                        lay.row_term, lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP."""
@@ -158,11 +185,12 @@ class RTIController:
             self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
                                                 o.u_min, o.u_max)
             np.take(self.y, self.layout.dual_shift, out=self.y_ws)
+            self.y_ws *= self.dual_shift_ratio
             self._shift_pending = False
         else:
             self.y_ws[:] = self.y
         self._linearise()
-        self.solver.update_matrices(self.Px, self.Ax, self.q, self.l, self.u)
+        self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
         self._prepare_ns = time.perf_counter_ns() - t0
 
     def feedback(self, x) -> np.ndarray:
@@ -188,23 +216,26 @@ class RTIController:
 
     def _solve_at(self, x):
         """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo."""
-        lay = self.layout
+        lay, sc = self.layout, self.scaling
         nx = self.model.nx
         d0 = x - self.xs[0]
-        self.l[:nx] = d0
-        self.u[:nx] = d0
-        self.solver.update_bounds(self.l, self.u)
-        self.z_ws[:nx] = d0
+        self.l_s[:nx] = d0 * self.E_x0
+        self.u_s[:nx] = self.l_s[:nx]
+        self.solver.update_bounds(self.l_s, self.u_s)
+        self.z_ws[:nx] = d0 / self.D_x0
         self.solver.warm_start(self.z_ws, self.y_ws)
         info = self.solver.solve()
         if info.status_val == SOLVED:
-            dz, self.y = self.solver.solution()
+            zhat, self.y = self.solver.solution()
+            dz = zhat * sc.D
+            if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
+                self._mu = max(float(self.y[lay.row_term]) * sc.E[lay.row_term] / sc.c, 0.0) / self._term_norm
             n_traj = lay.n_traj
             traj = dz[:n_traj - nx].reshape(self.ocp.N, lay.nw)
             self.xs[:-1] += traj[:, :nx]
             self.xs[-1] += dz[n_traj - nx:n_traj]
             self.us += traj[:, nx:]
-            self._slack = float(dz[n_traj:].max()) / self.ocp.slack_l1
+            self._slack = float(dz[n_traj:].max()) / self._slack_l1
             np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
             self._projection = float(np.abs(self.u_apply - self.us[0]).max())
             self._has_plan = True
@@ -249,51 +280,38 @@ class RTIController:
         o = self.ocp
         self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                 self.xs, self.us)
+        self.xs[0] = x0
         # dual start consistent with unused slacks (OSQP's convention P z + q + A'y = 0, q = 1)
         self.y[:] = 0.0
-        self.y[self.layout.row_slack:] = -1.0
+        self.y[self.layout.row_slack:] = -self.scaling.c / self.scaling.E[self.layout.row_slack:]
         self.z_ws[:] = 0.0
+        self._mu = 0.0
         self._has_plan = False
         self._shift_pending = False
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
-        run_settings = {k: self.solver.settings.get(k) for k in STARTUP_SETTINGS}
-        self.solver.update_settings(**{**STARTUP_SETTINGS, **(qp_settings or {})})
+        startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
+        run_settings = self.solver.current_settings(startup_settings)
+        self.solver.update_settings(**startup_settings)
         for it in range(1, max_iterations + 1):
-            xs_old, us_old = self.xs.copy(), self.us.copy()
-            merit_old = self._merit(xs_old, us_old)
+            # homotopy on the exact-penalty weight: a far initial guess violates the path and
+            # terminal rows, and slacks active at the full weight give multipliers of that size,
+            # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration
+            self._slack_l1 = min(o.slack_l1, 10.0 ** (it - 1))
+            before = np.concatenate([self.xs.ravel(), self.us.ravel()])
             self.prepare()
             info = self._solve_at(x0)
             qp_iters += info.iterations
             if info.status_val != SOLVED:
-                self.xs[:], self.us[:] = xs_old, us_old
                 break
-            dxs, dus = self.xs - xs_old, self.us - us_old
-            t = 1.0
-            while t > 1e-3 and self._merit(xs_old + t * dxs, us_old + t * dus) > merit_old:
-                t *= 0.5
-            self.xs[:] = xs_old + t * dxs
-            self.us[:] = us_old + t * dus
-            step_norm = t * float(max(np.abs(dxs).max(), np.abs(dus).max()))
-            if step_norm < tol:
+            step_norm = float(np.max(np.abs(np.concatenate([self.xs.ravel(), self.us.ravel()]) - before)))
+            if step_norm < tol and self._slack_l1 == o.slack_l1:
                 converged = True
                 break
+        self._slack_l1 = o.slack_l1
         self.solver.update_settings(**run_settings)
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
         return self.startup
-
-    def _merit(self, xs: np.ndarray, us: np.ndarray) -> float:
-        """L1 merit of a trajectory for the start-up line search: objective (3) plus exact
-        penalties on the defects (weight 10 max|dual of the dynamics rows| + 1), the path
-        violations per interval and the terminal-polytope violation (weight slack_l1)."""
-        o, lay, lin = self.ocp, self.layout, self.lin
-        lin.evaluate(np.ascontiguousarray(xs), np.ascontiguousarray(us), o.h)
-        level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, self.dE, self.HE)
-        mu = 10.0 * float(np.abs(self.y[lay.row_dyn:lay.row_in]).max(initial=0.0)) + 1.0
-        hs = lin.hsub[:, lay.grid - 1, :]
-        path = np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum()
-        term = max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
-        return float(lin.q.sum() + level + mu * np.abs(lin.defects).sum() + o.slack_l1 * (path + term))
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
