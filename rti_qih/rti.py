@@ -49,11 +49,13 @@ class StepRecords:
     Arrays (length capacity): prepare_ns, feedback_ns [ns]; status (OSQP status value, or
     -1 fallback to the shifted plan, -2 fallback to the terminal law), osqp_status (OSQP's value),
     iterations, osqp_solve_ns (OSQP's own solve time), slack (largest slack of the solution),
-    terminal_level (E at the plan's last node), projection (amount the applied input had to be
-    moved into U; ADMM satisfies bounds to its tolerance).
+    plan_xN (capacity, nx) the last node of the plan after the step
+    (:meth:`RTIController.terminal_levels`),
+    projection (amount the applied input had to be moved into U; ADMM satisfies bounds to its
+    tolerance).
     """
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, nx: int):
         self.capacity = capacity
         self.count = 0
         self.prepare_ns = np.zeros(capacity, dtype=np.int64)
@@ -63,7 +65,7 @@ class StepRecords:
         self.iterations = np.zeros(capacity, dtype=np.int64)
         self.osqp_solve_ns = np.zeros(capacity, dtype=np.int64)
         self.slack = np.zeros(capacity)
-        self.terminal_level = np.zeros(capacity)
+        self.plan_xN = np.zeros((capacity, nx))
         self.projection = np.zeros(capacity)
 
     def clear(self) -> None:
@@ -123,7 +125,7 @@ class RTIController:
         self.H_poly = np.zeros((1, nx)) if polytope is None else np.ascontiguousarray(polytope.H, dtype=float)
         self.h_poly = np.zeros(1) if polytope is None else np.ascontiguousarray(polytope.h, dtype=float)
         self.u_apply = np.zeros(nu)
-        self.records = StepRecords(record_capacity)
+        self.records = StepRecords(record_capacity, nx)
         self.startup: StartupReport | None = None
         self._has_plan = False
         self._shift_pending = False
@@ -262,12 +264,12 @@ class RTIController:
         r.iterations[i] = info.iterations
         r.osqp_solve_ns[i] = int(info.solve_time_s * 1e9)
         r.slack[i] = self._slack
-        r.terminal_level[i] = self._last_level
+        r.plan_xN[i] = self.xs[-1]
         r.projection[i] = self._projection
         r.count += 1
 
     # -- start-up ------------------------------------------------------------------------
-    def reset(self, x0, max_iterations: int = 100, tol: float = 1e-6, qp_settings: dict | None = None) -> StartupReport:
+    def reset(self, x0, max_iterations: int = 300, tol: float = 1e-6, qp_settings: dict | None = None) -> StartupReport:
         """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
         path at x0 until the largest step entry is below tol.  Clears the records.
 
@@ -312,6 +314,11 @@ class RTIController:
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
         return self.startup
+
+    def terminal_levels(self) -> np.ndarray:
+        """E at the last node of each recorded step's plan: the predicted terminal level, which can
+        exceed alpha while the linearised terminal row and the defects have not converged."""
+        return self.ocp.terminal.level(self.model, self.records.view("plan_xN"))
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
