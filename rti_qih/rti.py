@@ -299,13 +299,16 @@ class RTIController:
             # terminal rows, and slacks active at the full weight give multipliers of that size,
             # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration
             self._slack_l1 = min(o.slack_l1, 10.0 ** (it - 1))
-            before = np.concatenate([self.xs.ravel(), self.us.ravel()])
+            xs_old, us_old = self.xs.copy(), self.us.copy()
             self.prepare()
+            grad = self.q[:self.layout.n_traj].copy()
+            defect_norm = float(np.abs(self.lin.defects).sum())
             info = self._solve_at(x0)
             qp_iters += info.iterations
             if info.status_val != SOLVED:
+                self.xs[:], self.us[:] = xs_old, us_old
                 break
-            step_norm = float(np.max(np.abs(np.concatenate([self.xs.ravel(), self.us.ravel()]) - before)))
+            t, step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
             if step_norm < tol and self._slack_l1 == o.slack_l1:
                 converged = True
                 break
@@ -314,6 +317,44 @@ class RTIController:
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
         return self.startup
+
+    def _line_search(self, xs_old, us_old, grad, defect_norm) -> tuple[float, float]:
+        """Armijo backtracking on the L1 merit along the QP step (start-up only).
+
+        The step is (xs - xs_old, us - us_old) as the QP solve left it; the merit is objective (3)
+        plus nu |defects|_1 (nu = 2 max|multiplier of the dynamics rows| + 1, an exact penalty)
+        plus the slack weight times the path and terminal violations; its directional derivative
+        along the QP step is grad'step - nu |defects|_1 - weight * violations.  Full Gauss-Newton
+        steps can cycle (the neglected curvature of the dynamics); the search makes the SQP
+        converge from the terminal-law guess.  Returns (step length t, t * max|du|).
+        """
+        lay, sc = self.layout, self.scaling
+        dxs, dus = self.xs - xs_old, self.us - us_old
+        y_dyn = self.y[:lay.row_in] * sc.E[:lay.row_in] / sc.c
+        nu = 2.0 * float(np.abs(y_dyn).max(initial=0.0)) + 1.0
+        step = np.concatenate([np.concatenate([dxs[:-1], dus], axis=1).ravel(), dxs[-1]])
+        merit0, violation0 = self._merit(xs_old, us_old, nu)
+        slope = float(grad @ step) - nu * defect_norm - self._slack_l1 * violation0
+        t = 1.0
+        while t > 1.0 / 64 and self._merit(xs_old + t * dxs, us_old + t * dus, nu)[0] > merit0 + 1e-4 * t * slope:
+            t *= 0.5
+        self.xs[:] = xs_old + t * dxs
+        self.us[:] = us_old + t * dus
+        return t, t * float(np.abs(dus).max())
+
+    def _merit(self, xs: np.ndarray, us: np.ndarray, nu: float) -> tuple[float, float]:
+        """(L1 merit, path + terminal violation) of a trajectory; see :meth:`_line_search`."""
+        o, lay, lin = self.ocp, self.layout, self.lin
+        cost = lin.evaluate(np.ascontiguousarray(xs), np.ascontiguousarray(us), o.h)
+        dE, HE = np.empty(self.model.nx), np.empty((self.model.nx, self.model.nx))
+        level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, dE, HE)
+        hs = lin.hsub[:, lay.grid - 1, :]
+        violation = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
+        if lay.linearised_ellipsoid:
+            violation += max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
+        else:
+            violation += max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
+        return cost + level + nu * float(np.abs(lin.defects).sum()) + self._slack_l1 * violation, violation
 
     def terminal_levels(self) -> np.ndarray:
         """E at the last node of each recorded step's plan: the predicted terminal level, which can
