@@ -31,6 +31,7 @@ from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
 from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, scale_qp_values, write_qp_values
+from rti_qih.validation import as_finite_array
 
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
@@ -202,9 +203,9 @@ class RTIController:
         from it; the caller decides what to apply).
         """
         t0 = time.perf_counter_ns()
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.model.nx,) or not math.isfinite(x.sum()):
-            raise ValueError(f"x: expected a finite state of shape ({self.model.nx},), got {x!r}")
+        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (self.model.nx,)
+                and math.isfinite(x.sum())):
+            x = as_finite_array(x, "x", (self.model.nx,))  # the slow path names what is wrong
         info = self._solve_at(x)
         self._shift_pending = True
         elapsed = time.perf_counter_ns() - t0
@@ -275,9 +276,7 @@ class RTIController:
 
         qp_settings: OSQP settings for the start-up solves only (default: tight tolerances and
         a high iteration cap: the first QPs are cold and far from the solution)."""
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (self.model.nx,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"x0: expected a finite state of shape ({self.model.nx},), got {x0!r}")
+        x0 = as_finite_array(x0, "x0", (self.model.nx,))
         t0 = time.perf_counter()
         o = self.ocp
         self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,

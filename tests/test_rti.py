@@ -1,0 +1,135 @@
+"""The RTI controller in closed loop, its start-up SQP, fallbacks and argument checks."""
+import math
+
+import numpy as np
+import pytest
+
+from rti_qih.closed_loop import simulate
+from rti_qih.models import robot_arm_cart
+from rti_qih.osqp_solver import SOLVED
+from rti_qih.robot_example import robot_problem, terminal_polytope
+from rti_qih.rti import RTIController
+
+STATES = robot_arm_cart.table1_states()
+
+#: The slowest closed-loop mode of controller A's terminal law: v = K z on the double integrator
+#: of the arm, zdd = (K1 z + K2 zd) / (J + m r_s^2) has roots -0.508 +- 0.45j, so |x| decays like
+#: exp(-0.508 t) and is ~1.5e-2 at 10 s from ~1 at 1.5 s.  The exact NMPC (reference NLP) ends at
+#: the same size; |x(10 s)| < 1e-2 is not reachable with the paper's weights (25).  B's closed
+#: loop is faster (its P_B penalises the arm 20x more).
+FINAL_STATE_BOUND = {"A": 2.5e-2, "B": 1e-2}
+
+
+@pytest.fixture(scope="module", params=[("A", "realtime"), ("A", "paper"), ("B", "paper")],
+                ids=lambda p: "-".join(p))
+def closed_loops(request):
+    controller, config = request.param
+    ocp = robot_problem(controller, config)
+    ctrl = RTIController(ocp, None)
+    runs = []
+    for x0 in STATES:
+        result = simulate(ctrl, ocp, x0, 10.0)
+        runs.append((result, ctrl.startup, ctrl.records.view("status").copy(),
+                     ctrl.records.view("projection").copy()))
+    return controller, ocp, runs
+
+
+def test_closed_loop_respects_constraints_and_converges(closed_loops):
+    """Every Table 1 state, 10 s: inputs inside U by construction (no fallback, the projection
+    into U moves the QP's input by at most 1e-6 of the bound range: ADMM meets the bound rows to
+    its tolerance), the plant's x1 inside its bound on the fine grid up to 1e-3 rad, Omega entered
+    before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every step, start-up converged."""
+    controller, ocp, runs = closed_loops
+    for result, startup, status, projection in runs:
+        assert startup.converged
+        assert np.all(status == SOLVED)
+        assert result.max_input_violation == 0.0
+        assert projection.max() <= 1e-6 * 40.0
+        assert np.all(np.isfinite(result.u))
+        assert result.max_state_violation <= 1e-3
+        assert result.terminal_reached and result.terminal_time < 10.0
+        assert np.abs(result.x[-1]).max() < FINAL_STATE_BOUND[controller]
+
+
+def test_final_state_decays_as_the_terminal_law_predicts():
+    """A-realtime from Table 1 state 1: inside Omega the exact NMPC of controller A is the
+    continuous-time law v = K z of (19) up to the piecewise-constant inputs, so x(10 s) is close to
+    expm((A + B K) 4 s) x(6 s) of the linear system (26); within 25 % in norm (the hold over
+    delta = 0.2 s).  A first-principles check of FINAL_STATE_BOUND rather than a tuned number."""
+    from scipy.linalg import expm
+
+    ocp = robot_problem("A", "realtime")
+    result = simulate(RTIController(ocp, None), ocp, STATES[0], 10.0)
+    A, B = ocp.model.linear_z_system()
+    i6, i10 = int(round(6.0 / ocp.delta)), int(round(10.0 / ocp.delta))
+    predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
+    assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.25)
+    assert np.linalg.norm(predicted) > 1e-2  # the bound 1e-2 of a faster controller is out of reach
+
+
+def test_sqp_at_a_fixed_state_converges_and_is_a_fixed_point():
+    """reset() iterates prepare/feedback at x0 (SQP on the QP path); a further iteration at the
+    same state moves the plan by less than 1e-7 (the QP path's fixed point)."""
+    ocp = robot_problem("A", "paper")
+    ctrl = RTIController(ocp, None)
+    report = ctrl.reset(STATES[2])
+    assert report.converged and report.iterations < 100
+    xs0, us0 = ctrl.plan
+    ctrl.prepare()
+    ctrl._solve_at(STATES[2])
+    xs1, us1 = ctrl.plan
+    assert np.abs(us1 - us0).max() < 1e-7 and np.abs(xs1 - xs0).max() < 1e-7
+
+
+def test_polytopic_terminal_set_keeps_the_prediction_inside_the_polytope():
+    """With the polytope (A-realtime, horizon 1.2 s, where it is feasible from every Table 1
+    state), each converged start-up plan ends inside the polytope, hence inside Omega."""
+    ocp = robot_problem("A", "realtime", horizon=1.2)
+    poly = terminal_polytope("A")
+    ctrl = RTIController(ocp, poly)
+    for x0 in STATES:
+        assert ctrl.reset(x0).converged
+        xN = ctrl.plan[0][-1]
+        assert np.all(poly.H @ xN <= poly.h + 1e-6)
+        assert ocp.terminal.level(ocp.model, xN) <= ocp.terminal.alpha
+
+
+def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers():
+    """max_iter=1 makes OSQP stop unconverged: the step applies the shifted previous plan (finite,
+    inside U), records the fallback, and the next step with normal settings is solved."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, None)
+    x = STATES[1]
+    ctrl.reset(x)
+    ctrl.step(x)
+    expected = np.clip(ctrl.plan[1][1], ocp.u_min, ocp.u_max)
+    ctrl.solver.update_settings(max_iter=1)
+    u = ctrl.step(x)
+    assert ctrl.records.status_names()[-1] == "fallback_shifted_plan"
+    np.testing.assert_allclose(u, expected, rtol=0, atol=1e-12)
+    assert np.all(np.isfinite(u)) and np.all(u >= ocp.u_min) and np.all(u <= ocp.u_max)
+    ctrl.solver.update_settings(max_iter=4000)
+    ctrl.step(x)
+    assert ctrl.records.status_names()[-1] == "solved"
+
+
+def test_failure_without_a_plan_falls_back_to_the_clipped_terminal_law():
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, None, settings={"max_iter": 1})
+    x = STATES[2]
+    ctrl.prepare()
+    u = ctrl.feedback(x)
+    assert ctrl.records.status_names()[-1] == "fallback_terminal_law"
+    np.testing.assert_allclose(u, np.clip(ocp.terminal.law(ocp.model, x), ocp.u_min, ocp.u_max))
+
+
+@pytest.mark.parametrize("x", [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, 0], "abcd"])
+def test_bad_measured_state_is_rejected(x):
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, None)
+    ctrl.reset(STATES[0])
+    ctrl.prepare()
+    with pytest.raises((ValueError, TypeError), match="x"):
+        ctrl.feedback(x)
+    with pytest.raises((ValueError, TypeError), match="x0"):
+        ctrl.reset(x)
