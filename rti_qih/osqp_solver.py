@@ -23,7 +23,7 @@ Real-time settings (each overridable):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import osqp
@@ -48,17 +48,16 @@ STATUS_NAMES = {int(s): s.name.replace("OSQP_", "").lower() for s in osqp.Solver
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 
 
-@dataclass
-class SolveInfo:
-    """What one solve returned: status (name and OSQP value), iterations, OSQP's own timings [s]."""
+class SolveInfo(NamedTuple):
+    """What one solve returned: OSQP's status value, iterations and its own solve time [s]."""
 
-    status: str
     status_val: int
     iterations: int
     solve_time_s: float
-    update_time_s: float
-    run_time_s: float
-    rho_updates: int
+
+    @property
+    def status(self) -> str:
+        return STATUS_NAMES.get(self.status_val, "unknown")
 
 
 class QPSolver:
@@ -102,8 +101,7 @@ class QPSolver:
         """Run ADMM from the warm start; the solution is read with :meth:`solution`."""
         self._solver.solve()
         info = self._solver.info
-        return SolveInfo(STATUS_NAMES.get(info.status_val, "unknown"), info.status_val, info.iter,
-                         info.solve_time, info.update_time, info.run_time, info.rho_updates)
+        return SolveInfo(info.status_val, info.iter, info.solve_time)
 
     def solution(self) -> tuple[np.ndarray, np.ndarray]:
         """(x (n,), y (m,)) of the last solve (copies)."""

@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numba as nb
 import numpy as np
 
 from rti_qih.integrator import IntervalLinearisation
@@ -42,6 +43,42 @@ FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
 #: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
 STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": True, "polish_refine_iter": 10}
+
+
+@nb.njit(cache=True)
+def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws):
+    """Initial-state rows dx_0 = x - xbar_0 (scaled bounds l_s = u_s) and the primal warm start."""
+    for i in range(x.shape[0]):
+        d = x[i] - x0bar[i]
+        l_s[i] = d * E_x0[i]
+        u_s[i] = l_s[i]
+        z_ws[i] = d / D_x0[i]
+
+
+@nb.njit(cache=True)
+def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_l1):
+    """Full step: xs, us += D zhat (unscaled); u_apply = us[0] clipped to U.
+
+    Returns (largest slack in constraint units, largest move of the input into U)."""
+    N, nx, nu = us.shape[0], xs.shape[1], us.shape[1]
+    nw = nx + nu
+    for k in range(N):
+        for i in range(nx):
+            xs[k, i] += zhat[k * nw + i] * D[k * nw + i]
+        for j in range(nu):
+            us[k, j] += zhat[k * nw + nx + j] * D[k * nw + nx + j]
+    c0 = N * nw
+    for i in range(nx):
+        xs[N, i] += zhat[c0 + i] * D[c0 + i]
+    slack = 0.0
+    for s in range(c0 + nx, zhat.shape[0]):
+        slack = max(slack, zhat[s] * D[s])
+    projection = 0.0
+    for j in range(nu):
+        v = min(max(us[0, j], u_min[j]), u_max[j])
+        projection = max(projection, abs(v - us[0, j]))
+        u_apply[j] = v
+    return slack * inv_l1, projection
 
 
 class StepRecords:
@@ -220,27 +257,16 @@ class RTIController:
     def _solve_at(self, x):
         """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo."""
         lay, sc = self.layout, self.scaling
-        nx = self.model.nx
-        d0 = x - self.xs[0]
-        self.l_s[:nx] = d0 * self.E_x0
-        self.u_s[:nx] = self.l_s[:nx]
+        _embed_state(x, self.xs[0], self.E_x0, self.D_x0, self.l_s, self.u_s, self.z_ws)
         self.solver.update_bounds(self.l_s, self.u_s)
-        self.z_ws[:nx] = d0 / self.D_x0
         self.solver.warm_start(self.z_ws, self.y_ws)
         info = self.solver.solve()
         if info.status_val == SOLVED:
             zhat, self.y = self.solver.solution()
-            dz = zhat * sc.D
             if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
                 self._mu = max(float(self.y[lay.row_term]) * sc.E[lay.row_term] / sc.c, 0.0) / self._term_norm
-            n_traj = lay.n_traj
-            traj = dz[:n_traj - nx].reshape(self.ocp.N, lay.nw)
-            self.xs[:-1] += traj[:, :nx]
-            self.xs[-1] += dz[n_traj - nx:n_traj]
-            self.us += traj[:, nx:]
-            self._slack = float(dz[n_traj:].max()) / self._slack_l1
-            np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
-            self._projection = float(np.abs(self.u_apply - self.us[0]).max())
+            self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
+                                                        self.ocp.u_max, self.u_apply, 1.0 / self._slack_l1)
             self._has_plan = True
             self._status = info.status_val
         else:
