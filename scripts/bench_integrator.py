@@ -1,0 +1,101 @@
+"""Integrator benchmark: the all-intervals linearisation kernel (RK4 + forward sensitivities +
+stage-cost quadrature with gradient and Gauss-Newton Hessian + path constraints at every grid point).
+
+Reports per-call latency (p50/p99, us) for the realtime configuration (N = 5, 10 substeps) and the
+paper configuration (N = 10 and N = 20, 20 substeps) for controller A's feedback-linearised cost,
+after a warm-up that excludes compilation; the flop count of one call (counted from the kernel's
+loops) and the achieved rate; the ratio to a plain RK4 rollout of the same trajectory (no
+sensitivities) measured in the same run; and, in fresh subprocesses, the import + first-call time
+with an empty Numba cache (compilation) and with a warm cache.  Prints one JSON object.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from rti_qih.integrator import IntervalLinearisation
+from rti_qih.latency import percentiles_us
+from rti_qih.model import OutputKind
+from rti_qih.models import robot_arm_cart
+
+CASES = [("realtime", 5, 10, 0.02), ("paper", 10, 20, 0.005), ("paper", 20, 20, 0.005)]
+W = np.diag([1.0, 0.5, 1.0, 0.5, 0.1, 0.1])
+
+
+def flops_per_call(N: int, M: int, nx: int = 4, nu: int = 2, nh: int = 1) -> int:
+    """Multiply-adds of one linearize_all call, counted from the kernel's loops (dense, no
+    structural zeros skipped): per RK4 stage the stage point and its sensitivity (nx + nx nw), the
+    model's forward sensitivity (generated: ~6 nw for this model), the output sensitivity and the
+    gradient (ny nw + ny nw), the Hessian once per step (ny nw (nw+1)/2), the step update
+    (4 nx nw) and the path sensitivity (nh nw)."""
+    nw = ny = nx + nu
+    stage = nx + nx * nw + 6 * nw + 2 * ny * nw
+    step = 4 * stage + ny * nw * (nw + 1) // 2 + 4 * (nx + nx * nw) + nh * nw
+    return 2 * N * M * step
+
+
+def time_calls(fn, samples: int = 3000) -> np.ndarray:
+    for _ in range(100):
+        fn()
+    t = np.empty(samples, dtype=np.int64)
+    for i in range(samples):
+        a = time.perf_counter_ns()
+        fn()
+        t[i] = time.perf_counter_ns() - a
+    return t
+
+
+def fresh_process_times() -> dict:
+    """Import + first linearize_all call in a fresh interpreter: empty Numba cache, then warm cache."""
+    code = ("import time; t0 = time.perf_counter(); import numpy as np; "
+            "from rti_qih.integrator import IntervalLinearisation; from rti_qih.models import robot_arm_cart; "
+            "m = robot_arm_cart.model(); lin = IntervalLinearisation(m, 5, 10, 1, np.eye(6)); "
+            "lin.evaluate(np.zeros((6, 4)), np.zeros((5, 2)), 0.02); print(time.perf_counter() - t0)")
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("cold_cache_s", "warm_cache_s"):
+            res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            out[label] = float(res.stdout.strip().splitlines()[-1])
+        shutil.rmtree(cache, ignore_errors=True)
+    return out
+
+
+def main() -> None:
+    model = robot_arm_cart.model()
+    rng = np.random.default_rng(0)
+    results = []
+    for config, N, M, h in CASES:
+        lin = IntervalLinearisation(model, N, M, OutputKind.FEEDBACK_LINEARISED, W)
+        xs = rng.uniform(-0.5, 0.5, (N + 1, 4))
+        us = rng.uniform(-5, 5, (N, 2))
+        t_lin = time_calls(lambda: lin.evaluate(xs, us, h))
+        out = np.empty(4)
+
+        def rollout():
+            for k in range(N):
+                model.kernels.rk4_simulate(xs[k], us[k], model.p, h, M, out)
+
+        t_roll = time_calls(rollout)
+        lat = percentiles_us(t_lin)
+        flops = flops_per_call(N, M)
+        results.append({
+            "config": config, "N": N, "substeps": M,
+            "latency_us": lat,
+            "plain_rk4_rollout_us": percentiles_us(t_roll),
+            "ratio_p50_to_plain_rollout": lat["p50"] / percentiles_us(t_roll)["p50"],
+            "flops_per_call": flops,
+            "gflops_at_p50": flops / (lat["p50"] * 1e3),
+        })
+    print(json.dumps({"linearize_all": results, "fresh_process": fresh_process_times()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
