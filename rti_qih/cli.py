@@ -1,55 +1,443 @@
-"""Command-line interface ``rti-qih``: every verb prints a human summary, or one JSON object with --json.
+"""rti-qih: real-time-iteration quasi-infinite-horizon NMPC of the paper's robot arm-cart (Section 5).
 
-Bad arguments print one line to stderr and exit with status 2 (no traceback).
+Every verb prints a human summary, or one JSON object on stdout with --json.  States in JSON are
+deviation coordinates [x1, x2, x3, x4] (rad, rad/s, m, m/s); --x0 is given as Table 1 gives it,
+PHI_DEG,DPHI,R,DR (phi in degrees, the physical angle 0..270; r in metres).  Errors print one
+line "rti-qih: error: ..." on stderr and exit with status 2.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import time
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
-from rti_qih.integrator import rollout
-from rti_qih.models import robot_arm_cart
+from rti_qih.latency import format_latency, phase_latency_us
+
+PROG = "rti-qih"
+#: Length of the warm-up closed loop [sampling periods] run before every timed closed loop.
+WARMUP_SAMPLES = 5
+LATENCY_NOTE = (f"latency: time.perf_counter_ns around prepare() and feedback() of every step, measured after a "
+                f"{WARMUP_SAMPLES}-sample warm-up closed loop of a throw-away controller in the same process; it "
+                f"excludes Numba compilation and first-call costs (the start-up SQP at t = 0 is reported separately)")
+
+NLP_LATENCY_NOTE = (f"latency: the NLP solve wall time of every step (prepare 0, feedback = total = solve), measured "
+                    f"after a {WARMUP_SAMPLES}-sample warm-up closed loop in the same process")
+
+X0_HELP = ("initial state as Table 1 gives it: PHI_DEG,DPHI,R,DR (phi [deg], phi' [rad/s], r [m], r' [m/s]), "
+           "e.g. 0,0,0.3,0; a leading minus needs the = form: --x0=-10,0,0.5,0.  Any finite phi is accepted "
+           "(outside 0..270 deg violates the state bound: the RTI's soft constraints absorb it, the NLP reports "
+           "it infeasible); r must be > 0 (the arm radius)")
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors raised as :class:`CliError` (one line, no usage block)."""
+
+    def error(self, message):
+        verb = self.prog[len(PROG):].strip()
+        hint = f" (see {self.prog} --help)"
+        if message.endswith("expected one argument"):
+            hint = " (a value starting with '-' needs the = form, e.g. --x0=-10,0,0.5,0)" + hint
+        raise CliError(f"{verb}: {message}{hint}" if verb else f"{message}{hint}")
+
+
+# -- argument types --------------------------------------------------------------------------
+def parse_x0(text: str) -> tuple[float, float, float, float]:
+    """PHI_DEG,DPHI,R,DR -> four finite floats with R > 0 (argparse type of --x0)."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError(
+            f"expected 4 comma-separated numbers PHI_DEG,DPHI,R,DR, got {len(parts)} in {text!r}")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 4 numbers PHI_DEG,DPHI,R,DR, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected finite numbers PHI_DEG,DPHI,R,DR, got {text!r}")
+    if vals[2] <= 0.0:
+        raise argparse.ArgumentTypeError(f"R (the arm radius) must be > 0 m, got {vals[2]:g} in {text!r}")
+    return vals
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+# -- output ----------------------------------------------------------------------------------
+def _jsonable(obj):
+    """Plain JSON types: numpy scalars/arrays converted, NaN/inf -> None."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
 def _emit(args, payload: dict, summary: str) -> None:
-    print(json.dumps(payload) if getattr(args, "json", False) else summary)
+    if args.json:
+        print(json.dumps(_jsonable(payload), allow_nan=False))
+    else:
+        print(summary)
+
+
+def _fmt_counts(counts: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items())
+
+
+# -- building blocks -------------------------------------------------------------------------
+def _terminal_choice(args) -> tuple[str, int | None]:
+    """(terminal set name, facets) of the RTI; CliError for contradictory options."""
+    solver = getattr(args, "solver", "rti")
+    terminal = args.terminal or "ellipsoid"
+    if solver == "nlp" and terminal == "polytope":
+        raise CliError("--terminal polytope: the NLP uses the exact terminal ellipsoid; the polytope is an RTI option")
+    if args.facets is not None and terminal != "polytope":
+        raise CliError("--facets: only with --terminal polytope")
+    return terminal, args.facets
+
+
+def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
+             duration: float):
+    """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
+    every step of ``duration`` [s].  Every timed closed loop gets a fresh controller, so its result
+    equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process."""
+    from rti_qih.robot_example import robot_problem, terminal_polytope
+
+    ocp = robot_problem(controller, config)
+    if solver == "nlp":
+        from rti_qih.nlp import NLPController
+
+        return ocp, lambda: NLPController(ocp, tol)
+    from rti_qih.rti import RTIController
+
+    poly = terminal_polytope(controller, facets) if terminal == "polytope" else None
+    capacity = max(20000, int(duration / ocp.delta) + 2)
+    return ocp, lambda: RTIController(ocp, poly, record_capacity=capacity)
+
+
+def _warm_up(make, ocp, x0) -> float:
+    """A short closed loop of a throw-away controller before the timed ones (Numba first calls,
+    caches, the plant kernels); returns its wall time [s]."""
+    from rti_qih.closed_loop import simulate
+
+    t0 = time.perf_counter()
+    simulate(make(), ocp, x0, WARMUP_SAMPLES * ocp.delta)
+    return time.perf_counter() - t0
+
+
+def _step_stats(ctrl) -> tuple[np.ndarray, np.ndarray, dict, dict | None]:
+    """(prepare_ns, feedback_ns, status counts, start-up dict or None) of the last closed loop.
+
+    NLP controller: the whole solve is the feedback phase (prepare 0, feedback = total = the
+    NLP's solve wall time per step); the counts are the NLP's statuses.
+    """
+    from rti_qih.rti import RTIController
+
+    if isinstance(ctrl, RTIController):
+        rec = ctrl.records
+        s = ctrl.startup
+        startup = {"iterations": s.iterations, "qp_iterations": s.qp_iterations, "time_s": s.time_s,
+                   "converged": s.converged}
+        return (rec.view("prepare_ns").copy(), rec.view("feedback_ns").copy(),
+                dict(Counter(rec.status_names())), startup)
+    feedback = np.array([r["solve_time_s"] * 1e9 for r in ctrl.records])
+    return np.zeros_like(feedback), feedback, dict(Counter(r["status"] for r in ctrl.records)), None
+
+
+def _timed_loop(make, ocp, x0, duration: float) -> tuple:
+    """The timed closed loop of a fresh controller: (ClosedLoopResult, prepare_ns, feedback_ns, counts, startup)."""
+    from rti_qih.closed_loop import simulate
+
+    ctrl = make()
+    res = simulate(ctrl, ocp, x0, duration)
+    return (res, *_step_stats(ctrl))
+
+
+# -- verbs -----------------------------------------------------------------------------------
+def _cmd_closed_loop(args) -> None:
+    from rti_qih.models import robot_arm_cart
+
+    terminal, facets = _terminal_choice(args)
+    x0 = robot_arm_cart.to_deviation(np.array(args.x0))
+    ocp, make = _factory(args.controller, args.config, args.solver, terminal, facets, args.tol, args.duration)
+    _warm_up(make, ocp, x0)
+    res, prep, feed, counts, startup = _timed_loop(make, ocp, x0, args.duration)
+    lat = phase_latency_us(prep, feed)
+    payload = {
+        "t": res.t, "x": res.x, "u": res.u, "cost": res.cost,
+        "max_input_violation": res.max_input_violation, "max_state_violation": res.max_state_violation,
+        "terminal_reached": res.terminal_reached, "qp_status_counts": counts, "latency_us": lat,
+        "cpu_time_s": res.cpu_time_s,
+        "controller": args.controller, "config": args.config, "solver": args.solver, "terminal": terminal,
+        "facets": facets, "terminal_time": res.terminal_time, "startup": startup,
+    }
+    phys = robot_arm_cart.to_physical(res.x[-1])
+    term = "never" if res.terminal_time is None else f"at t = {res.terminal_time:g} s"
+    lines = [
+        f"closed loop: controller {args.controller}, {args.config} configuration, solver {args.solver}, "
+        f"terminal set {terminal}{'' if facets is None else f' ({facets} facets)'}, {args.duration:g} s "
+        f"({res.u.shape[0]} steps of {ocp.delta:g} s)",
+        f"  cost (stage-cost integral along the plant) {res.cost:.6f}",
+        f"  max input violation {res.max_input_violation:.3g}, max state violation {res.max_state_violation:.3g} rad",
+        f"  entered the terminal region {term}; final state (phi deg, phi', r, r') = "
+        + ", ".join(f"{v:.4g}" for v in phys),
+        f"  step status: {_fmt_counts(counts)}",
+        f"  cpu time {res.cpu_time_s:.3f} s" + ("" if startup is None else
+                                                 f" (start-up SQP {startup['iterations']} iterations, "
+                                                 f"{startup['time_s'] * 1e3:.1f} ms)"),
+        "  " + (LATENCY_NOTE if args.solver == "rti" else NLP_LATENCY_NOTE),
+        format_latency(lat),
+    ]
+    _emit(args, payload, "\n".join(lines))
+
+
+def _cmd_nlp(args) -> None:
+    from rti_qih.models import robot_arm_cart
+    from rti_qih.nlp import solve_nlp
+    from rti_qih.robot_example import robot_problem
+
+    ocp = robot_problem(args.controller, args.config)
+    res = solve_nlp(ocp, robot_arm_cart.to_deviation(np.array(args.x0)), tol=args.tol)
+    payload = {
+        "feasible": res.feasible, "cost": res.cost, "u": res.u, "x": res.x, "solve_time_s": res.solve_time_s,
+        "status": res.status, "iterations": res.iterations, "terminal_level": res.terminal_level,
+        "alpha": float(ocp.terminal.alpha), "max_violation": res.max_violation,
+        "violated_constraint": res.violated_constraint, "controller": args.controller, "config": args.config,
+    }
+    lines = [
+        f"NLP (single-shooting SLSQP, exact terminal ellipsoid): controller {args.controller}, {args.config} "
+        f"configuration, N = {ocp.N}, tol {args.tol:g}",
+        f"  status {res.status} (feasible: {res.feasible}), {res.iterations} iterations, {res.solve_time_s:.3f} s",
+        f"  cost (3) {res.cost:.8f}; terminal level E(x_N) = {res.terminal_level:.6f} (alpha {ocp.terminal.alpha:.6f})",
+        f"  u0 = [{res.u[0, 0]:.6f}, {res.u[0, 1]:.6f}]",
+    ]
+    if res.violated_constraint:
+        lines.append(f"  violated: {res.violated_constraint}")
+    _emit(args, payload, "\n".join(lines))
+
+
+def _cmd_terminal(args) -> None:
+    from rti_qih.cli_terminal import format_terminal_report, terminal_report
+
+    report = terminal_report(args.controller, args.facets)
+    _emit(args, report, format_terminal_report(report))
 
 
 def _cmd_demo(args) -> None:
-    """Open-loop simulation of the four Table 1 states with zero input (controller not built yet)."""
-    model = robot_arm_cart.model()
-    lines, rows = ["open-loop simulation (u = 0), 1 s, RK4 h = 0.02 s; the controller is not built yet"], []
-    for x0 in robot_arm_cart.table1_states():
-        xs = rollout(model, x0, np.zeros((5, 2)), 0.02, 10)
-        rows.append(robot_arm_cart.to_physical(xs[-1]).tolist())
-        lines.append("x(1 s) = " + ", ".join(f"{v:8.3f}" for v in rows[-1]))
-    _emit(args, {"x_final_physical": rows}, "\n".join(lines))
+    from rti_qih.models import robot_arm_cart
+
+    t_wall = time.perf_counter()
+    terminal, facets = _terminal_choice(args)
+    plot = None if args.no_plot else Path(args.plot)
+    if plot is not None and not plot.parent.is_dir():
+        raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
+    states_phys = np.array(robot_arm_cart.TABLE1_STATES)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    warm = _warm_up(make, ocp, robot_arm_cart.to_deviation(states_phys[0]))
+
+    u_max = np.asarray(ocp.u_max)
+    x1_max_deg = math.degrees(float(ocp.h_max[0]))
+    entries, runs, all_prep, all_feed, total_counts = [], [], [], [], Counter()
+    for phys0 in states_phys:
+        x0 = robot_arm_cart.to_deviation(phys0)
+        res, prep, feed, counts, startup = _timed_loop(make, ocp, x0, args.duration)
+        all_prep.append(prep)
+        all_feed.append(feed)
+        total_counts.update(counts)
+        max_x1 = math.degrees(float(np.abs(res.x_fine[:, 0]).max()))
+        max_u = np.abs(res.u).max(axis=0)
+        entries.append({
+            "x0_physical": phys0, "x0": x0, "cost": res.cost,
+            "max_abs_x1_deg": max_x1, "x1_margin_deg": x1_max_deg - max_x1,
+            "max_abs_T1": max_u[0], "max_abs_T2": max_u[1],
+            "T1_margin": u_max[0] - max_u[0], "T2_margin": u_max[1] - max_u[1],
+            "max_input_violation": res.max_input_violation, "max_state_violation": res.max_state_violation,
+            "terminal_reached": res.terminal_reached, "terminal_time": res.terminal_time,
+            "final_state_norm": float(np.linalg.norm(res.x[-1])),
+            "qp_status_counts": counts, "latency_us": phase_latency_us(prep, feed), "startup": startup,
+            "cpu_time_s": res.cpu_time_s,
+        })
+        label = "(" + ", ".join(f"{v:g}" for v in phys0) + ")"
+        runs.append((label, res, "-"))
+    lat = phase_latency_us(np.concatenate(all_prep), np.concatenate(all_feed))
+    if plot is not None:
+        from rti_qih.plots import save_profiles
+
+        try:
+            save_profiles(runs, plot, title=f"rti-qih demo: controller {args.controller}, {args.config} "
+                                            f"configuration, RTI, terminal set {terminal}")
+        except OSError as exc:
+            raise CliError(f"--plot: cannot write {str(plot)!r}: {exc.strerror or exc}") from None
+    wall = time.perf_counter() - t_wall
+    payload = {
+        "controller": args.controller, "config": args.config, "solver": "rti", "terminal": terminal,
+        "facets": facets, "duration_s": args.duration, "delta": ocp.delta, "N": ocp.N, "states": entries,
+        "latency_us": lat, "qp_status_counts": dict(total_counts), "steps": int(sum(p.size for p in all_prep)),
+        "warmup_s": warm, "wall_time_s": wall, "plot": None if plot is None else str(plot),
+        "latency_note": LATENCY_NOTE,
+    }
+    _emit(args, payload, _demo_summary(args, ocp, terminal, facets, entries, lat, total_counts, plot, wall))
+
+
+def _demo_summary(args, ocp, terminal, facets, entries, lat, counts, plot, wall) -> str:
+    state_col = "initial state (phi deg, phi', r, r')"
+    head = (f"{state_col:<36}{'cost':>9}{'max|x1| deg (margin)':>22}{'max|T1|':>9}"
+            f"{'max|T2|':>9}{'t in Omega':>12}{'p50 us':>9}{'p99 us':>9}  {'step status':<14}start-up SQP")
+    lines = [
+        f"rti-qih demo: controller {args.controller}, {args.config} configuration (delta = {ocp.delta:g} s, "
+        f"h = {ocp.h:g} s, N = {ocp.N}), RTI with terminal set {terminal}"
+        f"{'' if facets is None else f' ({facets} facets)'}, {args.duration:g} s per Table 1 state",
+        "", head, "-" * len(head),
+    ]
+    for e in entries:
+        label = "(" + ", ".join(f"{v:g}" for v in e["x0_physical"]) + ")"
+        t_in = "never" if e["terminal_time"] is None else f"{e['terminal_time']:.2f} s"
+        su = e["startup"]
+        lines.append(
+            f"{label:<36}{e['cost']:>9.4f}{e['max_abs_x1_deg']:>13.2f} ({e['x1_margin_deg']:5.2f}){e['max_abs_T1']:>9.3f}"
+            f"{e['max_abs_T2']:>9.3f}{t_in:>12}{e['latency_us']['total']['p50']:>9.1f}"
+            f"{e['latency_us']['total']['p99']:>9.1f}  {_fmt_counts(e['qp_status_counts']):<14}"
+            f"{su['iterations']} it, {su['time_s'] * 1e3:.1f} ms")
+    lines += [
+        "",
+        f"bounds: |x1| <= {math.degrees(float(ocp.h_max[0])):g} deg (0 <= phi <= 270 deg), |T1| <= {ocp.u_max[0]:g} Nm, "
+        f"|T2| <= {ocp.u_max[1]:g} N; margins are bound minus the largest value (0: on the bound)",
+        f"step status over all {sum(counts.values())} steps: {_fmt_counts(dict(counts))}",
+        LATENCY_NOTE,
+        "latency over all four closed loops:",
+        format_latency(lat),
+        f"plot: {plot}" if plot is not None else "plot: not written (--no-plot)",
+        f"wall time {wall:.2f} s",
+    ]
+    return "\n".join(lines)
+
+
+# -- parser ----------------------------------------------------------------------------------
+def _add_problem(p, controller_help="controller: A (feedback-linearisation terminal ingredients) or B "
+                                    "(Jacobian linearisation, kappa = 0.48)") -> None:
+    p.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help=controller_help + " (default A)")
+    p.add_argument("--config", choices=("paper", "realtime"), default="realtime",
+                   help="paper: delta 0.1 s, h 0.005 s; realtime: delta 0.2 s, h 0.02 s (default realtime); "
+                        "horizon 1 s for A, 2 s for B")
+
+
+def _add_terminal(p) -> None:
+    p.add_argument("--terminal", choices=("ellipsoid", "polytope"), default=None,
+                   help="RTI terminal set: ellipsoid (one linearised row of x'Px <= alpha, default) or polytope "
+                        "(inner polytope H x <= h of the ellipsoid)")
+    p.add_argument("--facets", type=_positive_int, default=None,
+                   help="facets of the terminal polytope (with --terminal polytope; default: the library's)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rti-qih", description=__doc__)
-    sub = parser.add_subparsers(dest="verb", required=True)
-    demo = sub.add_parser("demo", help="the main job: the four Table 1 states")
-    demo.add_argument("--json", action="store_true")
+    parser = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    demo = sub.add_parser("demo", help="closed loops of the four Table 1 states: cost, margins, latency, PNG",
+                          description="Controller A, realtime configuration, RTI, all four Table 1 states, 10 s "
+                                      "each: prints cost, constraint margins, time to enter the terminal region, "
+                                      "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
+    _add_problem(demo)
+    _add_terminal(demo)
+    demo.add_argument("--duration", type=_positive_float, default=10.0,
+                      help="simulated time per state [s], a multiple of delta (default 10)")
+    demo.add_argument("--plot", default="rti_qih_demo.png", metavar="PATH",
+                      help="PNG of the time profiles (default rti_qih_demo.png in the current directory)")
+    demo.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    demo.add_argument("--json", action="store_true", help="print one JSON object")
     demo.set_defaults(run=_cmd_demo)
+
+    cl = sub.add_parser("closed-loop", help="one closed loop from --x0 with the RTI or the NLP",
+                        description="One closed loop against an independently integrated plant (RK4, 200 steps "
+                                    "per sample). JSON keys: t, x, u, cost, max_input_violation, "
+                                    "max_state_violation, terminal_reached, qp_status_counts, latency_us "
+                                    "{prepare, feedback, total} x {p50, p90, p99, max}, cpu_time_s, and controller, "
+                                    "config, solver, terminal, facets, terminal_time, startup. " + LATENCY_NOTE +
+                                    ". With --solver nlp: prepare 0, feedback = total = the NLP solve time, "
+                                    "qp_status_counts holds the NLP statuses, startup is null.")
+    _add_problem(cl)
+    cl.add_argument("--solver", choices=("rti", "nlp"), default="rti",
+                    help="rti: one QP per sample (default); nlp: the converged reference NLP per sample")
+    cl.add_argument("--x0", type=parse_x0, required=True, metavar="PHI_DEG,DPHI,R,DR", help=X0_HELP)
+    cl.add_argument("--duration", type=_positive_float, default=10.0,
+                    help="simulated time [s], a multiple of delta (default 10)")
+    _add_terminal(cl)
+    cl.add_argument("--tol", type=_positive_float, default=1e-4,
+                    help="NLP optimality tolerance with --solver nlp (default 1e-4, like the paper)")
+    cl.add_argument("--json", action="store_true", help="print one JSON object")
+    cl.set_defaults(run=_cmd_closed_loop)
+
+    nlp = sub.add_parser("nlp", help="the reference full NLP of Problem 1 at --x0",
+                         description="Solve the discretised Problem 1 at x0 to convergence (SLSQP, exact terminal "
+                                     "ellipsoid). JSON keys: feasible, cost (objective (3)), u [[u1,u2],...] (N), "
+                                     "x [[x1..x4],...] (nodes 0..N, deviation coordinates), solve_time_s, and "
+                                     "status, iterations, terminal_level, alpha, max_violation, "
+                                     "violated_constraint, controller, config. An infeasible problem is a result "
+                                     "(feasible false, exit status 0).")
+    _add_problem(nlp)
+    nlp.add_argument("--x0", type=parse_x0, required=True, metavar="PHI_DEG,DPHI,R,DR", help=X0_HELP)
+    nlp.add_argument("--tol", type=_positive_float, default=1e-8,
+                     help="relative optimality tolerance (default 1e-8, the validation tolerance)")
+    nlp.add_argument("--json", action="store_true", help="print one JSON object")
+    nlp.set_defaults(run=_cmd_nlp)
+
+    term = sub.add_parser("terminal", help="terminal ingredients P, K, alpha and the terminal polytope",
+                          description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio}, "
+                                      "binding_constraint, alpha_seconds.")
+    term.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help="A or B (default A)")
+    term.add_argument("--facets", type=_positive_int, default=None, help="facets of the terminal polytope")
+    term.add_argument("--json", action="store_true", help="print one JSON object")
+    term.set_defaults(run=_cmd_terminal)
     return parser
 
 
 def main(argv=None) -> int:
+    """Run the CLI on argv (default sys.argv[1:]); returns the exit status (0, or 2 on an error)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
         args.run(args)
     except (CliError, ValueError, TypeError) as exc:
-        print(f"rti-qih: error: {exc}", file=sys.stderr)
+        msg = " ".join(str(exc).split())
+        print(f"{PROG}: error: {msg}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # stdout closed early (e.g. piped into head): not an error of the run
+        sys.stdout = open(os.devnull, "w")
+        return 0
     return 0
 
 
