@@ -46,6 +46,13 @@ STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polish
 
 
 @nb.njit(cache=True)
+def _shift_duals(y, src, ratio, y_ws):
+    """Dual warm start after a shift: y_ws[r] = y[src[r]] * ratio[r] (scaled space, qp.QPScaling)."""
+    for r in range(y_ws.shape[0]):
+        y_ws[r] = y[src[r]] * ratio[r]
+
+
+@nb.njit(cache=True)
 def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws):
     """Initial-state rows dx_0 = x - xbar_0 (scaled bounds l_s = u_s) and the primal warm start."""
     for i in range(x.shape[0]):
@@ -224,8 +231,7 @@ class RTIController:
         if self._shift_pending:
             self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
                                                 o.u_min, o.u_max)
-            np.take(self.y, self.layout.dual_shift, out=self.y_ws)
-            self.y_ws *= self.dual_shift_ratio
+            _shift_duals(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws)
             self._shift_pending = False
         else:
             self.y_ws[:] = self.y
