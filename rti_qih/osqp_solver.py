@@ -89,6 +89,10 @@ class QPSolver:
         self._solver.update_data_vec(q=q, l=l, u=u)
         self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
 
+    def reset_rho(self) -> None:
+        """Back to the configured rho (adaptive rho changes it during solves)."""
+        self._solver.update_rho(self.settings.get("rho", 0.1))
+
     def update_bounds(self, l: np.ndarray, u: np.ndarray) -> None:
         """New bounds only (the feedback phase): no refactorisation."""
         self._solver.update_data_vec(q=None, l=l, u=u)

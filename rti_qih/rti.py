@@ -148,7 +148,7 @@ class RTIController:
     record_capacity: steps kept in :attr:`records`.
     """
 
-    def __init__(self, ocp: OCP, polytope: "Polytope | None", settings: dict | None = None,
+    def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
                  record_capacity: int = 20000):
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
@@ -325,6 +325,7 @@ class RTIController:
         startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
         run_settings = self.solver.current_settings(startup_settings)
         self.solver.update_settings(**startup_settings)
+        self.solver.reset_rho()
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
             # terminal rows, and slacks active at the full weight give multipliers of that size,
