@@ -89,6 +89,14 @@ class QPSolver:
         self._solver.update_data_vec(q=q, l=l, u=u)
         self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
 
+    def set_time_limit(self, seconds: float) -> None:
+        """OSQP's time limit for the next solves [s] (the hot-path form of update_settings: 0.7 us
+        instead of 7 us through the wrapper's keyword handling)."""
+        settings = self._problem.settings
+        settings.time_limit = seconds
+        self._solver.update_settings(settings)
+        self.settings["time_limit"] = seconds
+
     def reset_rho(self) -> None:
         """Back to the configured rho (adaptive rho changes it during solves)."""
         self._solver.update_rho(self.settings.get("rho", 0.1))
