@@ -12,9 +12,15 @@ Rows of A (l <= A z <= u), in this order:
     x0       dx_0 = x - xbar_0                                     (initial-state embedding)
     dyn k    dx_{k+1} - A_k dx_k - B_k du_k = d_k                  (RK4 sensitivities, defects)
     input k  u_min - ubar_k <= du_k <= u_max - ubar_k              (6b)
-    path     h_min - hbar <= J [dx_k; du_k] + sigma s_k <= h_max - hbar, at every
-             integration grid point (6c); sigma = +1 softens the lower bound when hbar is nearer
-             to it, -1 the upper one, so one row per grid point suffices (the far side stays hard)
+    path     h_min - hbar <= J [dx_k; du_k] + sigma s_k <= h_max - hbar (6c); sigma = +1
+             softens the lower bound when hbar is nearer to it, -1 the upper one, so one row per
+             point suffices (the far side stays hard).  path_rows="all": a row for every
+             integration grid point of the interval; path_rows="critical" (default): one row per
+             interval and path function, at the grid point with the smallest margin at the
+             linearisation point.  At a fixed point of the SQP the critical point satisfies the
+             bound, hence every grid point does (it is the worst one): the same constraint (6c) at
+             every grid point, with N instead of N M rows (OSQP's cost per iteration and per
+             factorisation grows with the rows).
     term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d)), or
              (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
     slack    s >= 0
@@ -55,14 +61,17 @@ class QPLayout:
     ellipsoid (the terminal constraint then holds exactly only at convergence of the SQP).
     """
 
-    def __init__(self, ocp: OCP, polytope: "Polytope | None"):
+    def __init__(self, ocp: OCP, polytope: "Polytope | None", path_rows: str = "critical"):
+        if path_rows not in ("critical", "all"):
+            raise ValueError(f"path_rows: expected 'critical' or 'all', got {path_rows!r}")
         self.ocp, self.polytope = ocp, polytope
         self.linearised_ellipsoid = polytope is None
+        self.critical_path_rows = path_rows == "critical"
         nx, nu, nh, N = ocp.model.nx, ocp.model.nu, ocp.model.nh, ocp.N
         nw = nx + nu
         self.nx, self.nu, self.nw, self.nh, self.N = nx, nu, nw, nh, N
         self.grid = np.arange(1, ocp.M + 1) if ocp.path_on_grid else np.array([ocp.M])
-        self.G = len(self.grid)
+        self.G = 1 if self.critical_path_rows else len(self.grid)  # path rows per interval and function
         nf = 1 if polytope is None else polytope.H.shape[0]
         self.nf = nf
         # variables
@@ -200,8 +209,8 @@ class QPLayout:
 
 
 @nb.njit(cache=True)
-def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alpha, mu, grid, u_min, u_max, h_min,
-                    h_max, H_poly, h_poly, linearised_ellipsoid, slack_l1, slack_l2, pos_dynA, pos_dynB, pos_path,
+def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alpha, mu, grid, critical, u_min,
+                    u_max, h_min, h_max, H_poly, h_poly, linearised_ellipsoid, slack_l1, slack_l2, pos_dynA, pos_dynB, pos_path,
                     pos_path_s, pos_Pblk, pos_Pterm, pos_Pslack, pos_term, pos_term_s, row_dyn, row_in, row_path,
                     row_term, col_s0, Px, Ax, q, l, u):
     """Write every value of the RTI QP in place (CSC data Px, Ax and vectors q, l, u).
@@ -219,7 +228,7 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alph
     M = M1 - 1
     nu = nw - nx
     nh = hsub.shape[2]
-    G = grid.shape[0]
+    G = 1 if critical else grid.shape[0]
     inv_l1 = 1.0 / slack_l1
     for k in range(N):
         for i in range(nx):
@@ -235,8 +244,15 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alph
             l[r] = u_min[j] - us[k, j]
             u[r] = u_max[j] - us[k, j]
         for gi in range(G):
-            jj = grid[gi] - 1
             for i in range(nh):
+                jj = grid[gi] - 1
+                if critical:  # the grid point with the smallest margin to either bound
+                    best = np.inf
+                    for c in range(grid.shape[0]):
+                        hc = hsub[k, grid[c] - 1, i]
+                        margin = min(hc - h_min[i], h_max[i] - hc)
+                        if margin < best:
+                            best, jj = margin, grid[c] - 1
                 hv = hsub[k, jj, i]
                 for a in range(nw):
                     Ax[pos_path[k, gi, i, a]] = Jhsub[k, jj, i, a]

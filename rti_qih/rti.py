@@ -142,18 +142,22 @@ class StartupReport:
 
 
 class RTIController:
-    """Real-time-iteration NMPC of an :class:`OCP` with a polytopic terminal set.
+    """Real-time-iteration NMPC of an :class:`OCP`.
 
+    polytope: None for the one-row linearised terminal ellipsoid (exact at convergence), or a
+    Polytope inside the terminal ellipsoid (respected by every prediction, smaller region).
     settings: OSQP settings overriding ``osqp_solver.REALTIME_SETTINGS``.
     record_capacity: steps kept in :attr:`records`.
+    path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
+    grid point); see rti_qih.qp.
     """
 
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
-                 record_capacity: int = 20000):
+                 record_capacity: int = 20000, path_rows: str = "critical"):
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
         self.model = model
-        self.layout = lay = QPLayout(ocp, polytope)
+        self.layout = lay = QPLayout(ocp, polytope, path_rows)
         self.lin = IntervalLinearisation(model, ocp.N, ocp.M, term.kind, ocp.W)
         nx, nu, N = model.nx, model.nu, ocp.N
         self.xs = np.zeros((N + 1, nx))
@@ -218,7 +222,8 @@ class RTIController:
                                                             self.dE, self.HE)
         self._term_norm = max(math.sqrt(float(self.dE @ self.dE)), 1e-12)
         write_qp_values(lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N],
-                        self._last_level, self.dE, self.HE, o.terminal.alpha, self._mu, lay.grid, o.u_min, o.u_max, o.h_min,
+                        self._last_level, self.dE, self.HE, o.terminal.alpha, self._mu, lay.grid,
+                        lay.critical_path_rows, o.u_min, o.u_max, o.h_min,
                         o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, self._slack_l1, o.slack_l2,
                         lay.pos_dynA, lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm,
                         lay.pos_Pslack, lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path,
@@ -302,7 +307,7 @@ class RTIController:
         r.count += 1
 
     # -- start-up ------------------------------------------------------------------------
-    def reset(self, x0, max_iterations: int = 300, tol: float = 1e-6, qp_settings: dict | None = None) -> StartupReport:
+    def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
         """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
         path at x0 until the largest step entry is below tol.  Clears the records.
 

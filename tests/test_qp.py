@@ -35,17 +35,18 @@ def _rk4_node_map(model, h, M):
     return phi
 
 
-@pytest.mark.parametrize("controller, config, polytope", [("A", "realtime", False), ("A", "realtime", True),
-                                                          ("B", "paper", False)])
-def test_qp_rows_reproduce_the_linearisation_computed_independently(controller, config, polytope):
+@pytest.mark.parametrize("controller, config, polytope, path_rows", [
+    ("A", "realtime", False, "critical"), ("A", "realtime", True, "all"), ("B", "paper", False, "critical")])
+def test_qp_rows_reproduce_the_linearisation_computed_independently(controller, config, polytope, path_rows):
     """Every block of A, l, u, q at a random trajectory against independent evaluations:
     dynamics rows against `integrate` (to 1e-12) and against central differences of the plain RK4
     map (1e-7, the accuracy of differences with step 1e-6); defects against the RK4 map (1e-12);
     input bounds exactly; path rows against differences of the path at every grid point; terminal
-    rows against the polytope / the gradient of E; q against differences of the objective (3)."""
+    rows against the polytope / the gradient of E; q against differences of the objective (3).
+    With path_rows="critical" each interval's path row is the grid point of smallest margin."""
     ocp = robot_problem(controller, config)
     poly = terminal_polytope(controller) if polytope else None
-    ctrl = RTIController(ocp, poly)
+    ctrl = RTIController(ocp, poly, path_rows=path_rows)
     _random_trajectory(ctrl, 3)
     ctrl._linearise()
     P, q, A, l, u = _unscaled(ctrl)
@@ -68,9 +69,13 @@ def test_qp_rows_reproduce_the_linearisation_computed_independently(controller, 
     # path rows: h at grid point j of interval k and its derivative w.r.t. (x_k, u_k)
     for k in (0, ocp.N - 1):
         w = np.concatenate([ctrl.xs[k], ctrl.us[k]])
-        for gi, j in enumerate(lay.grid):
+        values = np.array([model.path(_rk4_node_map(model, ocp.h, int(j))(w))[0] for j in lay.grid])
+        margins = np.minimum(values - ocp.h_min[0], ocp.h_max[0] - values)
+        points = [int(lay.grid[np.argmin(margins)])] if path_rows == "critical" else [int(j) for j in lay.grid]
+        assert lay.G == len(points)
+        for gi, j in enumerate(points):
             row = lay.row_path + k * lay.G + gi
-            hj = _rk4_node_map(model, ocp.h, int(j))
+            hj = _rk4_node_map(model, ocp.h, j)
             value = model.path(hj(w))[0]
             assert l[row] == pytest.approx(ocp.h_min[0] - value, abs=1e-12)
             grad = np.array([(model.path(hj(w + e))[0] - model.path(hj(w - e))[0]) / 2e-6

@@ -133,3 +133,25 @@ def test_bad_measured_state_is_rejected(x):
         ctrl.feedback(x)
     with pytest.raises((ValueError, TypeError), match="x0"):
         ctrl.reset(x)
+
+
+@pytest.mark.parametrize("config", ["realtime", "paper"])
+def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
+    """From (phi, phi', r, r') = (255 deg, 1.2, 0.635, 0) the arm runs into phi = 270 deg; with
+    T_p = 2 s the optimal plan rides the bound at interior grid points.  The converged start-up with
+    one path row per interval at its critical grid point reaches the reference NLP optimum (which
+    constrains every grid point): cost to 1e-8 relative, inputs to 1e-5 of the bound range, and the
+    largest |x1| on the grid equals 135 deg to 1e-6 rad (the bound is active, not merely respected)."""
+    from rti_qih.nlp import solve_nlp
+
+    ocp = robot_problem("A", config, horizon=2.0)
+    x0 = robot_arm_cart.to_deviation([255.0, 1.2, 0.635, 0.0])
+    ref = solve_nlp(ocp, x0, tol=1e-12)
+    assert ref.status == "optimal"
+    ctrl = RTIController(ocp, None)
+    assert ctrl.reset(x0).converged
+    xs, us = ctrl.plan
+    cost = ctrl.lin.evaluate(xs, us, ocp.h) + ocp.terminal.level(ocp.model, xs[-1])
+    assert abs(cost - ref.cost) <= 1e-8 * ref.cost
+    assert np.abs(us - ref.u).max() <= 1e-5 * 40.0
+    assert abs(np.abs(ctrl.lin.hsub).max() - robot_arm_cart.X1_MAX) < 1e-6
