@@ -11,10 +11,13 @@ microseconds at this problem size, DESIGN §6).  Bounds are passed already clamp
 ``OSQP_INFTY`` by the QP assembly; shapes are fixed at setup.
 
 Real-time settings (each overridable):
-  check_termination=1   test convergence every iteration: a shifted warm start needs about 6,
-                        the default 25 would force 25 iterations.
-  eps_abs=eps_rel=1e-4  a real-time iteration is itself one SQP step: closed-loop costs agree
-                        with 1e-6 solves to about 1e-4 relative (scripts/bench_rti.py).
+  check_termination=3   test convergence every 3rd iteration: a shifted warm start needs about
+                        8-13 iterations; the default 25 would force 25, while a test at every
+                        iteration costs as much as the iteration itself (about 1.7 us here).
+  eps_abs=eps_rel=1e-3  a real-time iteration is itself one SQP step: the closed-loop costs of
+                        the Table 1 loops move by at most 6e-4 relative against 1e-4 (against
+                        RTI-vs-exact-NMPC gaps of 0.2-1 %), and the applied inputs by at most
+                        4e-7 of the bound range; feedback p50 22 us instead of 41 us (A-realtime).
   polishing=False       polishing refactorises a reduced KKT system each solve.
   adaptive_rho=True     with the default interval; a rho update refactorises, rare when warm.
   scaling=0             the QP arrives equilibrated (qp.QPScaling, frozen); OSQP's own Ruiz
@@ -33,9 +36,9 @@ REALTIME_SETTINGS = {
     "verbose": False,
     "warm_starting": True,
     "polishing": False,
-    "check_termination": 1,
-    "eps_abs": 1e-4,
-    "eps_rel": 1e-4,
+    "check_termination": 3,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
     "eps_prim_inf": 1e-6,
     "eps_dual_inf": 1e-6,
     "adaptive_rho": True,
