@@ -199,9 +199,6 @@ def test_polytope_infeasible_at_1s(index):
     assert t_star > 1e-3
 
 
-@pytest.mark.xfail(reason="RTI start-up SQP with the polytope stops after 5 iterations (QP not solved) although "
-                          "the polytope problem is feasible (polytope NLP: 21.5439, t* = -0.167); reported",
-                   strict=False)
 def test_polytope_startup_converges_state_2_at_1s():
     """Controller A, T_p = 1 s, Table 1 state 2 (270 deg, 0, 1.0, 0), polytope: the problem is
     feasible (phase-1 t* = -0.167), so the start-up SQP should converge to the polytope NLP optimum
