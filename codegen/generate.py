@@ -186,8 +186,12 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
         _check_feedback_linearisation(spec)
         lines += _function_kernels("_stage_output_fl", "Stage output y = (Phi(x), v(x, u)) of (22a)",
                                    list(fl.z) + list(fl.v_of_u), sym, True)
-        lines += _function_kernels("_terminal_output_fl", "Terminal output y = Phi(x) of (22b)",
-                                   list(fl.z), sym, False)
+        if list(fl.z) == list(spec.states):  # Phi = identity: the same kernels as y = x
+            lines += ["", "", "# Phi(x) = x: the feedback-linearised terminal output is the quadratic one"]
+            lines += [f"_terminal_output_fl{s} = _terminal_output_quadratic{s}" for s in ("", "_jac", "_fwd")]
+        else:
+            lines += _function_kernels("_terminal_output_fl", "Terminal output y = Phi(x) of (22b)",
+                                       list(fl.z), sym, False)
         vsyms = [sp.Symbol(f"v[{i}]", real=True) for i in range(nu)]
         u_of_v = sp.Matrix([sp.sympify(e).xreplace(sym.subs).xreplace(dict(zip(fl.v, vsyms)))
                             for e in fl.u_of_v])

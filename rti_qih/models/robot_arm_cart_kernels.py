@@ -456,71 +456,10 @@ def _stage_output_fl_fwd(x, u, p, D, out, dout):
     dout[5, 5] = 2.0*D[1, 5]*t6*t9 + D[2, 5]*t7 + 1.0
 
 
-@nb.njit(cache=True, inline='always')
-def _terminal_output_fl(x, p, out):
-    """Terminal output y = Phi(x) of (22b) -> out (4,)."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-
-
-@nb.njit(cache=True, inline='always')
-def _terminal_output_fl_jac(x, p, out, dx):
-    """Terminal output y = Phi(x) of (22b) and its exact Jacobians dx (4, nx)."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    dx[0, 0] = 1.0
-    dx[0, 1] = 0.0
-    dx[0, 2] = 0.0
-    dx[0, 3] = 0.0
-    dx[1, 0] = 0.0
-    dx[1, 1] = 1.0
-    dx[1, 2] = 0.0
-    dx[1, 3] = 0.0
-    dx[2, 0] = 0.0
-    dx[2, 1] = 0.0
-    dx[2, 2] = 1.0
-    dx[2, 3] = 0.0
-    dx[3, 0] = 0.0
-    dx[3, 1] = 0.0
-    dx[3, 2] = 0.0
-    dx[3, 3] = 1.0
-
-
-@nb.njit(cache=True, inline='always')
-def _terminal_output_fl_fwd(x, p, D, out, dout):
-    """Terminal output y = Phi(x) of (22b) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[0, 5] = D[0, 5]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[1, 5] = D[1, 5]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[2, 5] = D[2, 5]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-    dout[3, 5] = D[3, 5]
+# Phi(x) = x: the feedback-linearised terminal output is the quadratic one
+_terminal_output_fl = _terminal_output_quadratic
+_terminal_output_fl_jac = _terminal_output_quadratic_jac
+_terminal_output_fl_fwd = _terminal_output_quadratic_fwd
 
 
 @nb.njit(cache=True, inline='always')
