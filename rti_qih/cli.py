@@ -346,6 +346,113 @@ def _demo_summary(args, ocp, terminal, facets, entries, lat, counts, plot, wall)
     return "\n".join(lines)
 
 
+def _duration_s(text: str):
+    """A time with a unit (s, ms, us; e.g. 1ms, 100us, 0.2s; a bare number is seconds) -> seconds;
+    'delta' -> None (the sampling time).  argparse type of --budget and --period."""
+    t = str(text).strip().lower()
+    if t == "delta":
+        return None
+    for suffix, scale in (("us", 1e-6), ("µs", 1e-6), ("ms", 1e-3), ("s", 1.0)):
+        if t.endswith(suffix):
+            t, factor = t[: -len(suffix)], scale
+            break
+    else:
+        factor = 1.0
+    try:
+        v = float(t) * factor
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a time such as 0.2s, 1ms, 100us or 'delta', got {text!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a positive finite time, got {text!r}")
+    return v
+
+
+def _loop_states(args) -> tuple[list[str], np.ndarray]:
+    from rti_qih.models import robot_arm_cart
+
+    phys = np.array([args.x0]) if getattr(args, "x0", None) is not None else np.array(robot_arm_cart.TABLE1_STATES)
+    labels = ["(" + ", ".join(f"{v:g}" for v in p) + ")" for p in phys]
+    return labels, robot_arm_cart.to_deviation(phys)
+
+
+def _cmd_loop(args) -> None:
+    from rti_qih.realtime_loop import StatusLine, combined_summary, loop_summary, run_loop
+
+    terminal, facets = _terminal_choice(args)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    budget = ocp.delta if args.budget is None else args.budget
+    period = (ocp.delta if args.period is None else args.period) if args.paced else None
+    if args.period is not None and not args.paced:
+        raise CliError("--period: only with --paced")
+    labels, states = _loop_states(args)
+    _warm_up(make, ocp, states[0])
+    live = sys.stdout.isatty() and not args.json
+    entries, results = [], []
+    for label, x0 in zip(labels, states):
+        status = StatusLine(f"x0 = {label}") if live else None
+        try:
+            res = run_loop(make(), ocp, x0, args.duration, budget_s=budget, period_s=period, on_step=status)
+        finally:
+            if status is not None:
+                status.close()
+        results.append(res)
+        entries.append({"x0_physical": [float(v) for v in label.strip("()").split(",")], "x0": x0,
+                        **loop_summary(res, ocp)})
+    total = combined_summary(results)
+    payload = {"controller": args.controller, "config": args.config, "terminal": terminal, "facets": facets,
+               "budget_s": budget, "mode": "paced" if args.paced else "fast", "period_s": period,
+               "delta": ocp.delta, "N": ocp.N, "duration_s": args.duration, **total, "states": entries,
+               "note": LOOP_NOTE}
+    lines = [f"time-budgeted loop: controller {args.controller}, {args.config} configuration (delta = {ocp.delta:g} s, "
+             f"N = {ocp.N}), budget {budget * 1e6:g} us per sample, "
+             + (f"paced at {period:g} s" if args.paced else "as fast as possible") + f", {args.duration:g} s per state",
+             "", f"{'initial state':<26}{'misses':>8}{'fallbacks':>10}{'late':>6}{'cost':>10}{'T1 marg':>9}"
+             f"{'T2 marg':>9}{'phi marg deg':>13}{'p50 us':>9}{'p99 us':>9}{'max us':>9}"]
+    for label, e in zip(labels, entries):
+        lat = e["latency_us"]["total"]
+        lines.append(f"{label:<26}{e['deadline_misses']:>4}/{e['samples']:<3}{e['fallbacks']:>10}"
+                     f"{e['late_solutions_replaced']:>6}{e['cost']:>10.4f}{e['input_margin'][0]:>9.3f}"
+                     f"{e['input_margin'][1]:>9.3f}{math.degrees(e['state_margin']):>13.3f}{lat['p50']:>9.1f}"
+                     f"{lat['p99']:>9.1f}{lat['max']:>9.1f}"
+                     + (f"  overruns {e['overruns']}" if args.paced else ""))
+    lines += ["", f"all {total['samples']} samples: {total['deadline_misses']} deadline misses, {total['fallbacks']} "
+              f"fallback inputs ({total['late_solutions_replaced']} late solutions replaced), total cost "
+              f"{total['cost_total']:.4f}", format_latency(total["latency_us"]), LOOP_NOTE]
+    _emit(args, payload, "\n".join(lines))
+
+
+LOOP_NOTE = ("compute per sample = preparation window (after the previous input was sent) + feedback window "
+             "(state in, input out), time.perf_counter_ns; a sample over budget is a deadline miss and applies "
+             "the fallback (first input of the shifted previous plan, clipped to U), also when OSQP solved too "
+             "late; OSQP's time limit is the budget left after the preparation minus a reserve for the feedback "
+             "phase outside OSQP; start-up SQP at t = 0 not budgeted; plant simulation excluded")
+
+
+def _cmd_profile(args) -> None:
+    from rti_qih.profiling import (format_profile, histogram_figure, profile_closed_loops, save_figure,
+                                   timeseries_figure)
+
+    terminal, facets = _terminal_choice(args)
+    plots = {}
+    if not args.no_plot:
+        for key, path in (("histogram", args.histogram), ("timeseries", args.timeseries)):
+            if not Path(path).parent.is_dir():
+                raise CliError(f"--{key}: directory {str(Path(path).parent)!r} does not exist")
+            plots[key] = path
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    labels, states = _loop_states(args)
+    prof = profile_closed_loops(ocp, make, states, labels, args.duration, args.controller, args.config)
+    for key, fig in (("histogram", histogram_figure), ("timeseries", timeseries_figure)):
+        if key in plots:
+            try:
+                save_figure(fig(prof), plots[key])
+            except OSError as exc:
+                raise CliError(f"--{key}: cannot write {plots[key]!r}: {exc.strerror or exc}") from None
+    js = prof.to_json(plots)
+    js["terminal"], js["facets"] = terminal, facets
+    _emit(args, js, format_profile(js))
+
+
 # -- parser ----------------------------------------------------------------------------------
 def _add_problem(p, controller_help="controller: A (feedback-linearisation terminal ingredients) or B "
                                     "(Jacobian linearisation, kappa = 0.48)") -> None:
@@ -422,6 +529,57 @@ def build_parser() -> argparse.ArgumentParser:
     term.add_argument("--facets", type=_positive_int, default=None, help="facets of the terminal polytope")
     term.add_argument("--json", action="store_true", help="print one JSON object")
     term.set_defaults(run=_cmd_terminal)
+
+    loop = sub.add_parser("loop", help="time-budgeted real-time loop against the simulated plant",
+                          description="The RTI against the simulated plant with a compute budget per sample "
+                                      "(default delta): misses, fallbacks, latency, margins, cost per Table 1 state "
+                                      "(or --x0). JSON keys: controller, config, terminal, facets, budget_s, mode, "
+                                      "period_s, delta, N, duration_s, samples, deadline_misses, fallbacks, "
+                                      "late_solutions_replaced, latency_us, cost_total, states [per state: "
+                                      "x0_physical, x0, samples, deadline_misses, fallbacks, late_solutions_replaced, "
+                                      "status_counts, latency_us, osqp_time_limit_us, osqp_iterations, cost, "
+                                      "input_margin, state_margin (rad), max_input_violation, max_state_violation, "
+                                      "inputs_finite, terminal_time, startup_s; paced: release_late_us, overruns], "
+                                      "note. " + LOOP_NOTE)
+    _add_problem(loop)
+    _add_terminal(loop)
+    loop.add_argument("--budget", type=_duration_s, default=None, metavar="TIME",
+                      help="compute budget per sample, e.g. 1ms, 100us, 1us, 0.2s or delta (default delta)")
+    loop.add_argument("--paced", action="store_true",
+                      help="pace the loop in wall-clock time (sleep to the period) instead of as fast as possible")
+    loop.add_argument("--period", type=_duration_s, default=None, metavar="TIME",
+                      help="wall-clock period with --paced (default delta: real time)")
+    loop.add_argument("--x0", type=parse_x0, default=None, metavar="PHI_DEG,DPHI,R,DR",
+                      help="one initial state (default: the four Table 1 states). " + X0_HELP)
+    loop.add_argument("--duration", type=_positive_float, default=10.0,
+                      help="simulated time per state [s], a multiple of delta (default 10)")
+    loop.add_argument("--json", action="store_true", help="print one JSON object")
+    loop.set_defaults(run=_cmd_loop)
+
+    prof = sub.add_parser("profile", help="latency profile: percentiles, per-step breakdown, histogram and time-series PNGs",
+                          description="Per-phase latency over the four Table 1 closed loops (or --x0) and the "
+                                      "per-step breakdown (linearisation kernel, QP data update, OSQP updates, OSQP "
+                                      "solve as OSQP reports it, Python overhead). JSON keys: latency_us {prepare, "
+                                      "feedback, total} x {p50, p90, p99, max}, breakdown_us {linearisation_kernel, "
+                                      "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
+                                      "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
+                                      "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
+                                      "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, "
+                                      "facets.")
+    _add_problem(prof)
+    _add_terminal(prof)
+    prof.add_argument("--x0", type=parse_x0, default=None, metavar="PHI_DEG,DPHI,R,DR",
+                      help="one initial state (default: the four Table 1 states). " + X0_HELP)
+    prof.add_argument("--duration", type=_positive_float, default=10.0,
+                      help="simulated time per state [s], a multiple of delta (default 10)")
+    prof.add_argument("--histogram", default="rti_qih_latency_hist.png", metavar="PATH",
+                      help="PNG of the per-phase histograms (default rti_qih_latency_hist.png)")
+    prof.add_argument("--timeseries", default="rti_qih_latency_timeseries.png", metavar="PATH",
+                      help="PNG of latency over the closed loops with active constraints "
+                           "(default rti_qih_latency_timeseries.png)")
+    prof.add_argument("--no-plot", action="store_true", help="do not write the PNGs")
+    prof.add_argument("--json", action="store_true", help="print one JSON object")
+    prof.set_defaults(run=_cmd_profile)
     return parser
 
 

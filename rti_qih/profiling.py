@@ -1,0 +1,330 @@
+"""Latency profile of the RTI over closed loops: per-phase percentiles, the per-step breakdown,
+active constraints, and the histogram / time-series plots.
+
+Two passes over the same closed loops (fresh controller per loop, after a warm-up loop that
+excludes Numba compilation):
+
+  timed pass         unmodified controller: prepare / feedback / total per step (``latency_us``).
+  instrumented pass  the pieces of each step timed by wrapping them on the controller instance
+                     (``time.perf_counter_ns`` around each call): ``breakdown_us``.
+
+Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the means add up to
+``total``):
+
+  linearisation_kernel     IntervalLinearisation.evaluate (RK4 + sensitivities + cost, one kernel)
+  qp_data_update           the rest of writing the QP values (terminal cost, write_qp_values) and
+                           scaling them (scale_qp_values)
+  osqp_update_matrices     OSQP's update of P, A, q, l, u (prepare: its refactorisation)
+  osqp_update_bounds       OSQP's update of l, u and the warm start (feedback)
+  osqp_solve               the solve time as OSQP reports it (``info.solve_time``)
+  osqp_solve_call          wall time of the solve call minus OSQP's own solve time (the extension
+                           call and reading its info)
+  python_overhead          total minus all the above minus the instrumentation's own cost: the
+                           controller's Python code and its small kernels (shift, state embedding,
+                           full step, records)
+  total                    prepare + feedback of the instrumented step, instrumentation removed
+
+The instrumentation's cost is calibrated by wrapping a no-op the same way (``instrumentation_us``
+per step, removed from python_overhead and total); the instrumented pass's totals therefore differ
+from the timed pass's by noise only.  Active constraints per step: input at its bound
+(|u_j| >= u_max_j (1 - 1e-3)), state bound touched on the plant's fine grid during the sample
+(within 1e-3 of the range), terminal row active (predicted terminal level E(x_N) >= alpha
+(1 - 1e-3)), and fallback steps.
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from rti_qih.closed_loop import ClosedLoopResult, simulate
+from rti_qih.latency import PERCENTILE_KEYS, percentiles_us, phase_latency_us
+from rti_qih.ocp import OCP
+from rti_qih.rti import RTIController
+
+#: Breakdown pieces in order (see the module docstring).
+PIECES = ("linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds", "osqp_solve",
+          "osqp_solve_call", "python_overhead", "total")
+#: Active-constraint flags per step.
+ACTIVE = ("input_T1", "input_T2", "state_x1", "terminal", "fallback")
+#: Keys of :meth:`Profile.to_json`.
+JSON_KEYS = ("latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps", "steps",
+             "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note")
+#: Relative tolerance of the active-constraint flags.
+ACTIVE_TOL = 1e-3
+#: Indices of the raw timers.
+_EVAL, _WRITE, _SCALE, _UPDM, _UPDB, _WARM, _SOLVE = range(7)
+
+
+@dataclass
+class LoopProfile:
+    """One closed loop: label, the plant result, per-step phases [ns], iterations, status names,
+    active flags (K, len(ACTIVE)) bool, breakdown (K, len(PIECES)) [ns] of the instrumented pass."""
+
+    label: str
+    result: ClosedLoopResult
+    prepare_ns: np.ndarray
+    feedback_ns: np.ndarray
+    iterations: np.ndarray
+    status: list
+    active: np.ndarray
+    breakdown_ns: np.ndarray
+
+
+@dataclass
+class Profile:
+    controller: str
+    config: str
+    ocp: OCP
+    loops: list
+    instrumentation_ns: float
+
+    def to_json(self, plots: dict | None = None) -> dict:
+        """The profile as plain JSON types; keys :data:`JSON_KEYS`."""
+        prep = np.concatenate([lp.prepare_ns for lp in self.loops])
+        feed = np.concatenate([lp.feedback_ns for lp in self.loops])
+        br = np.concatenate([lp.breakdown_ns for lp in self.loops])
+        iters = np.concatenate([lp.iterations for lp in self.loops])
+        active = np.concatenate([lp.active for lp in self.loops])
+        breakdown = {}
+        for j, name in enumerate(PIECES):
+            col = np.maximum(br[:, j], 0.0)
+            breakdown[name] = {**percentiles_us(col), "mean": float(br[:, j].mean() * 1e-3)}
+        counts = Counter(s for lp in self.loops for s in lp.status)
+        o = self.ocp
+        return {
+            "latency_us": phase_latency_us(prep, feed),
+            "breakdown_us": breakdown,
+            "osqp_iterations": {"p50": float(np.median(iters)), "p90": float(np.percentile(iters, 90)),
+                                "max": int(iters.max())},
+            "status_counts": dict(counts),
+            "active_constraint_steps": {name: int(active[:, j].sum()) for j, name in enumerate(ACTIVE)},
+            "steps": int(prep.size),
+            "loops": [{"label": lp.label, "cost": lp.result.cost, "steps": int(lp.prepare_ns.size),
+                       "latency_us": phase_latency_us(lp.prepare_ns, lp.feedback_ns)} for lp in self.loops],
+            "instrumentation_us": self.instrumentation_ns * 1e-3,
+            "controller": self.controller, "config": self.config, "N": o.N, "M": o.M, "delta": o.delta,
+            "plots": plots or {},
+            "note": "latency_us: timed pass, unmodified controller; breakdown_us: instrumented pass (pieces timed "
+                    "by wrapping), instrumentation cost removed; both after a warm-up closed loop",
+        }
+
+
+class _Timers:
+    """Wraps the pieces of one controller's step on the instance; accumulates ns per step."""
+
+    def __init__(self, ctrl: RTIController):
+        self.acc = [0] * 7
+        self.solve_own = 0.0
+        self.calls = 0
+        acc, clock = self.acc, time.perf_counter_ns
+        solver, lin = ctrl.solver, ctrl.lin
+
+        def wrap(fn, idx):
+            def timed(*a):
+                t = clock()
+                r = fn(*a)
+                acc[idx] += clock() - t
+                return r
+            return timed
+
+        lin.evaluate = wrap(lin.evaluate, _EVAL)
+        ctrl._write_values = wrap(ctrl._write_values, _WRITE)
+        ctrl._scale_values = wrap(ctrl._scale_values, _SCALE)
+        solver.update_matrices = wrap(solver.update_matrices, _UPDM)
+        solver.update_bounds = wrap(solver.update_bounds, _UPDB)
+        solver.warm_start = wrap(solver.warm_start, _WARM)
+        solver.solve = wrap(solver.solve, _SOLVE)
+
+    def clear(self) -> None:
+        for i in range(7):
+            self.acc[i] = 0
+
+
+def _wrapper_cost_ns(samples: int = 20000) -> tuple[float, float]:
+    """(extra wall time a wrapped call costs, the part of it inside the wrapper's own window) [ns],
+    medians of a no-op wrapped as :class:`_Timers` does."""
+    acc, clock = [0], time.perf_counter_ns
+
+    def noop():
+        return None
+
+    def timed():
+        t = clock()
+        r = noop()
+        acc[0] += clock() - t
+        return r
+
+    def median_ns(fn):
+        out = np.empty(samples)
+        for i in range(samples):
+            a = clock()
+            fn()
+            out[i] = clock() - a
+        return float(np.median(out))
+
+    median_ns(timed)
+    plain, wrapped = median_ns(noop), median_ns(timed)
+    acc[0] = 0
+    for _ in range(samples):
+        timed()
+    inside = acc[0] / samples - plain
+    return max(wrapped - plain, 0.0), max(inside, 0.0)
+
+
+class _Instrumented:
+    """Controller protocol for simulate(): steps the wrapped controller, stores the breakdown per step."""
+
+    def __init__(self, ctrl: RTIController, K: int, wrap_total: float, wrap_inside: float):
+        self.ctrl, self.timers = ctrl, _Timers(ctrl)
+        self.rows = np.zeros((K, len(PIECES)))
+        self.k = 0
+        self.wrap_total, self.wrap_inside = wrap_total, wrap_inside
+
+    def reset(self, x0):
+        self.k = 0
+        return self.ctrl.reset(x0)
+
+    def step(self, x):
+        self.timers.clear()
+        u = self.ctrl.step(x)
+        a, rec = self.timers.acc, self.ctrl.records
+        i = (rec.count - 1) % rec.capacity
+        total = float(rec.prepare_ns[i] + rec.feedback_ns[i])
+        own = float(rec.osqp_solve_ns[i])
+        wt, wi = self.wrap_total, self.wrap_inside
+        lin = a[_EVAL] - wi
+        data = (a[_WRITE] - wi - wt - lin) + (a[_SCALE] - wi)  # _write_values holds one wrapped evaluate
+        updm = a[_UPDM] - wi
+        updb = a[_UPDB] + a[_WARM] - 2 * wi
+        call = a[_SOLVE] - wi - own
+        n_wrapped = 7
+        total -= n_wrapped * wt
+        python = total - (lin + data + updm + updb + own + call)
+        self.rows[self.k] = (lin, data, updm, updb, own, call, python, total)
+        self.k += 1
+        return u
+
+
+def _active_flags(ctrl: RTIController, ocp: OCP, res: ClosedLoopResult) -> np.ndarray:
+    K = res.u.shape[0]
+    flags = np.zeros((K, len(ACTIVE)), dtype=bool)
+    u_max = np.asarray(ocp.u_max, float)
+    flags[:, 0:2] = np.abs(res.u) >= u_max * (1 - ACTIVE_TOL)
+    hv = ocp.model.path(res.x_fine)[:, 0]
+    tol = ACTIVE_TOL * float(ocp.h_max[0] - ocp.h_min[0])
+    touch = (hv >= ocp.h_max[0] - tol) | (hv <= ocp.h_min[0] + tol)
+    sub = (res.x_fine.shape[0] - 1) // K
+    flags[:, 2] = touch[:K * sub].reshape(K, sub).any(axis=1) | touch[sub::sub][:K]
+    flags[:, 3] = ctrl.terminal_levels()[-K:] >= ocp.terminal.alpha * (1 - ACTIVE_TOL)
+    flags[:, 4] = ctrl.records.view("status")[-K:] < 0
+    return flags
+
+
+def profile_closed_loops(ocp: OCP, make, states, labels=None, duration: float = 10.0, controller: str = "A",
+                         config: str = "realtime") -> Profile:
+    """Profile closed loops of ``duration`` [s] from each state of ``states`` (n, nx).
+
+    make(): a fresh RTIController of ``ocp`` (records holding a whole loop).  The first state's
+    loop runs once untimed first (warm-up)."""
+    states = np.atleast_2d(np.asarray(states, dtype=float))
+    labels = labels or [f"x0[{i}]" for i in range(len(states))]
+    K = int(round(duration / ocp.delta))
+    simulate(make(), ocp, states[0], duration)  # warm-up
+    warm = _Instrumented(make(), K, 0.0, 0.0)
+    simulate(warm, ocp, states[0], min(duration, 5 * ocp.delta))
+    wrap_total, wrap_inside = _wrapper_cost_ns()
+    loops = []
+    for label, x0 in zip(labels, states):
+        ctrl = make()
+        res = simulate(ctrl, ocp, x0, duration)
+        rec = ctrl.records
+        active = _active_flags(ctrl, ocp, res)
+        inst = _Instrumented(make(), K, wrap_total, wrap_inside)
+        simulate(inst, ocp, x0, duration)
+        loops.append(LoopProfile(label, res, rec.view("prepare_ns").copy(), rec.view("feedback_ns").copy(),
+                                 rec.view("iterations").copy(), rec.status_names(), active, inst.rows))
+    return Profile(controller, config, ocp, loops, 7 * wrap_total)
+
+
+# -- plots -----------------------------------------------------------------------------------
+def histogram_figure(profile: Profile) -> Figure:
+    """Per-phase latency histograms (prepare, feedback, total) with p50 and p99 marked."""
+    prep = np.concatenate([lp.prepare_ns for lp in profile.loops]) * 1e-3
+    feed = np.concatenate([lp.feedback_ns for lp in profile.loops]) * 1e-3
+    fig = Figure(figsize=(12, 3.8), layout="constrained")
+    axes = fig.subplots(1, 3)
+    for ax, (name, v) in zip(axes, (("prepare", prep), ("feedback", feed), ("total", prep + feed))):
+        p50, p99 = np.percentile(v, [50, 99])
+        hi = max(np.percentile(v, 99.5) * 1.3, p99 * 1.05)
+        ax.hist(np.minimum(v, hi), bins=60, range=(0, hi), color="C0", alpha=0.8)
+        ax.axvline(p50, color="C1", label=f"p50 {p50:.1f} us")
+        ax.axvline(p99, color="C3", linestyle="--", label=f"p99 {p99:.1f} us")
+        ax.set_title(f"{name} ({v.size} steps; max {v.max():.0f} us)")
+        ax.set_xlabel("latency [us] (last bin: >= its left edge)")
+        ax.legend()
+    axes[0].set_ylabel("steps")
+    fig.suptitle(f"RTI latency, controller {profile.controller}, {profile.config} configuration "
+                 f"(N = {profile.ocp.N}, {profile.ocp.M} substeps)")
+    return fig
+
+
+def timeseries_figure(profile: Profile) -> Figure:
+    """Latency per step over each closed loop (prepare, feedback, total; OSQP iterations on the right)
+    with the active constraints marked along the bottom."""
+    n = len(profile.loops)
+    fig = Figure(figsize=(11, 2.6 * n + 0.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(n, 1, sharex=True))
+    marks = {"input_T1": ("C2", "|T1| at bound"), "input_T2": ("C4", "|T2| at bound"),
+             "state_x1": ("C3", "phi at bound"), "terminal": ("C5", "terminal row active"),
+             "fallback": ("k", "fallback")}
+    for ax, lp in zip(axes, profile.loops):
+        t = lp.result.t[:-1]
+        ax.plot(t, (lp.prepare_ns + lp.feedback_ns) * 1e-3, "-o", ms=2.5, color="C0", label="total")
+        ax.plot(t, lp.prepare_ns * 1e-3, "-", lw=0.8, color="C1", label="prepare")
+        ax.plot(t, lp.feedback_ns * 1e-3, "-", lw=0.8, color="C9", label="feedback")
+        ax.set_yscale("log")
+        ax.set_ylabel("latency [us]")
+        ax.set_title(f"x0 = {lp.label}: cost {lp.result.cost:.4f}", fontsize=10)
+        tr = ax.get_xaxis_transform()
+        for j, (name, (color, text)) in enumerate(marks.items()):
+            on = lp.active[:, ACTIVE.index(name)]
+            ax.scatter(t[on], np.full(on.sum(), 0.04 + 0.05 * j), transform=tr, marker="s", s=9, color=color,
+                       label=text)
+        it = ax.twinx()
+        it.plot(t, lp.iterations, ":", color="0.4", lw=0.8)
+        it.set_ylabel("OSQP iterations (dotted)", fontsize=8)
+    axes[0].legend(fontsize=7, ncol=4, loc="upper right")
+    axes[-1].set_xlabel("t [s]")
+    return fig
+
+
+def save_figure(fig: Figure, path) -> Path:
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def format_profile(js: dict) -> str:
+    """Human summary of :meth:`Profile.to_json`."""
+    lines = [f"latency profile: controller {js['controller']}, {js['config']} configuration (N = {js['N']}, "
+             f"{js['M']} substeps), {js['steps']} steps over {len(js['loops'])} closed loops", "",
+             f"{'phase':<22}" + "".join(f"{k:>10}" for k in PERCENTILE_KEYS) + f"{'mean':>10}  [us]"]
+    for name in ("prepare", "feedback", "total"):
+        lines.append(f"{name:<22}" + "".join(f"{js['latency_us'][name][k]:>10.1f}" for k in PERCENTILE_KEYS))
+    lines += ["", "breakdown per step (instrumented pass):"]
+    for name in PIECES:
+        b = js["breakdown_us"][name]
+        lines.append(f"  {name:<20}" + "".join(f"{b[k]:>10.1f}" for k in PERCENTILE_KEYS) + f"{b['mean']:>10.1f}")
+    it = js["osqp_iterations"]
+    lines += ["", f"OSQP iterations p50 {it['p50']:g}, p90 {it['p90']:g}, max {it['max']}; "
+              f"status {', '.join(f'{k} {v}' for k, v in js['status_counts'].items())}",
+              "steps with active constraints: " + ", ".join(f"{k} {v}" for k, v in js["active_constraint_steps"].items()),
+              f"instrumentation cost removed: {js['instrumentation_us']:.2f} us per step", js["note"]]
+    for k, v in js["plots"].items():
+        lines.append(f"plot ({k}): {v}")
+    return "\n".join(lines)

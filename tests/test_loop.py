@@ -1,0 +1,130 @@
+"""The time-budgeted loop (rti_qih/realtime_loop.py) and the CLI verb ``loop``.
+
+No timing assertions: counts only, with budgets that are either impossible (1 us: every sample
+misses) or generous (delta = 0.2 s per sample for a ~100 us step: none misses)."""
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from rti_qih import cli
+from rti_qih.closed_loop import simulate
+from rti_qih.models import robot_arm_cart
+from rti_qih.realtime_loop import (NO_TIME_LIMIT_S, BudgetedController, StatusLine, combined_summary,
+                                   loop_summary, run_loop)
+from rti_qih.robot_example import robot_problem
+from rti_qih.rti import RTIController
+
+LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
+             "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
+             "cost_total", "states", "note"}
+STATE_KEYS = {"x0_physical", "x0", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced",
+              "status_counts", "latency_us", "osqp_time_limit_us", "osqp_iterations", "cost", "input_margin",
+              "state_margin", "max_input_violation", "max_state_violation", "inputs_finite", "terminal_time",
+              "startup_s"}
+
+
+@pytest.fixture(scope="module")
+def ocp():
+    ocp = robot_problem("A", "realtime")
+    simulate(RTIController(ocp), ocp, robot_arm_cart.table1_states()[0], 1.0)  # compile / warm caches
+    return ocp
+
+
+def run_cli(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(list(argv))
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.mark.parametrize("x0", robot_arm_cart.table1_states(), ids=range(4))
+def test_impossible_budget_misses_every_sample_with_finite_inputs_in_U(ocp, x0):
+    ctrl = RTIController(ocp)
+    res = run_loop(ctrl, ocp, x0, 10.0, budget_s=1e-6)
+    s, u = res.steps, res.closed_loop.u
+    assert s.missed.all() and s.fallback.all()
+    assert np.isfinite(u).all() and np.isfinite(res.closed_loop.x).all()
+    assert (u >= ocp.u_min).all() and (u <= ocp.u_max).all()
+    summary = loop_summary(res, ocp)
+    assert summary["deadline_misses"] == summary["samples"] == summary["fallbacks"] == 50
+    assert summary["inputs_finite"] and summary["max_input_violation"] == 0.0
+    assert ctrl.solver.settings["time_limit"] == NO_TIME_LIMIT_S  # restored after the loop
+
+
+def test_default_budget_misses_nothing_on_the_table1_states(ocp):
+    results = [run_loop(RTIController(ocp), ocp, x0, 10.0) for x0 in robot_arm_cart.table1_states()]
+    assert all(r.budget_s == ocp.delta for r in results)
+    total = combined_summary(results)
+    assert total["samples"] == 200
+    assert total["deadline_misses"] == 0 and total["fallbacks"] == 0
+    # same inputs as the unbudgeted closed loop (the generous budget never interferes)
+    ref = simulate(RTIController(ocp), ocp, robot_arm_cart.table1_states()[2], 10.0)
+    np.testing.assert_allclose(results[2].closed_loop.u, ref.u, rtol=0, atol=1e-6)
+
+
+def test_missed_sample_applies_the_clipped_first_input_of_the_prepared_plan(ocp):
+    ctrl = RTIController(ocp)
+    loop = BudgetedController(ctrl, 1e-6, capacity=3)
+    x0 = robot_arm_cart.table1_states()[1]
+    loop.reset(x0)
+    for k in range(3):
+        expected = np.clip(ctrl.us[0], ocp.u_min, ocp.u_max)  # the prepared (shifted) plan
+        u = loop.step(x0 if k == 0 else ctrl.xs[0].copy())
+        np.testing.assert_array_equal(u, expected)
+    steps = loop.steps()
+    assert steps.missed.all() and steps.fallback.all()
+    assert steps.late_solution.sum() == sum(name == "solved" for name in steps.status)
+    assert (steps.time_limit_s > 0).all()
+
+
+def test_paced_mode_and_live_status(ocp):
+    calls = []
+    res = run_loop(RTIController(ocp), ocp, robot_arm_cart.table1_states()[0], 1.0, period_s=2e-3,
+                   on_step=lambda k, c, m: calls.append((k, c, m)))
+    assert [c[0] for c in calls] == list(range(5))
+    summary = loop_summary(res, ocp)
+    assert {"release_late_us", "overruns"} <= summary.keys() and summary["samples"] == 5
+    buf = io.StringIO()
+    line = StatusLine("x0", stream=buf, interval_s=0.0)
+    line(4, 12345, 2)
+    assert buf.getvalue().startswith("\rx0") and "sample     5" in buf.getvalue() and "misses     2" in buf.getvalue()
+
+
+def test_budgeted_controller_rejects_bad_arguments(ocp):
+    with pytest.raises(ValueError):
+        BudgetedController(RTIController(ocp), 0.0)
+    with pytest.raises(TypeError):
+        BudgetedController(object(), 1e-3)
+    with pytest.raises(ValueError):
+        BudgetedController(RTIController(ocp), 1e-3, period_s=-1.0)
+
+
+@pytest.mark.parametrize("text, seconds", [("1ms", 1e-3), ("100us", 1e-4), ("1us", 1e-6), ("0.2s", 0.2),
+                                           ("0.05", 0.05), ("delta", None)])
+def test_duration_argument(text, seconds):
+    assert cli._duration_s(text) == (None if seconds is None else pytest.approx(seconds))
+
+
+def test_cli_loop_json(ocp):
+    code, out, err = run_cli("loop", "--x0", "240,1,1,1", "--duration", "2", "--budget", "1us", "--json")
+    assert code == 0, err
+    js = json.loads(out)
+    assert set(js) == LOOP_KEYS
+    assert set(js["states"][0]) == STATE_KEYS
+    assert js["budget_s"] == pytest.approx(1e-6) and js["mode"] == "fast"
+    assert js["deadline_misses"] == js["samples"] == 10
+    code, out, err = run_cli("loop", "--x0", "0,0,0.3,0", "--duration", "1", "--paced", "--period", "1ms")
+    assert code == 0, err
+    assert "paced at 0.001 s" in out and "overruns" in out
+
+
+@pytest.mark.parametrize("argv", [["--budget", "0"], ["--budget", "abc"], ["--budget", "-1ms"],
+                                  ["--period", "1ms"], ["--x0", "1,2,3"], ["--controller", "C"],
+                                  ["--duration", "0.3"], ["--facets", "8"]])
+def test_cli_loop_errors_exit_2(argv):
+    code, out, err = run_cli("loop", "--duration", "0.4", *argv)
+    assert code == 2
+    assert err.startswith("rti-qih: error:") and err.count("\n") == 1
