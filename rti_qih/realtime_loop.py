@@ -134,7 +134,7 @@ class BudgetedController:
         c.prepare()
         np.clip(c.us[0], self._u_min, self._u_max, out=self._u_fb)
         self._prep_ns = time.perf_counter_ns() - t0
-        self._release0 = time.perf_counter_ns()
+        self._release0 = 0
 
     def step(self, x) -> np.ndarray:
         """The feedback window of sample k at the measured state x, then the preparation of k+1."""
@@ -142,7 +142,11 @@ class BudgetedController:
         if k >= self.capacity:
             raise ValueError(f"capacity: {self.capacity} samples recorded already; make a new BudgetedController")
         if self.period_s is not None:
-            self._release_late[k] = self._wait_release(self._release0 + int(round(k * self.period_s * 1e9)))
+            if k == 0:  # sample 0 is released when the loop starts
+                self._release0 = time.perf_counter_ns()
+                self._release_late[0] = 0
+            else:
+                self._release_late[k] = self._wait_release(self._release0 + int(round(k * self.period_s * 1e9)))
         t0 = time.perf_counter_ns()
         # ---- feedback window ----
         left_ns = self._budget_ns - self._prep_ns - self._reserve_ns - RESERVE_DEVIATIONS * self._reserve_dev_ns

@@ -87,6 +87,7 @@ def test_paced_mode_and_live_status(ocp):
     assert [c[0] for c in calls] == list(range(5))
     summary = loop_summary(res, ocp)
     assert {"release_late_us", "overruns"} <= summary.keys() and summary["samples"] == 5
+    assert res.steps.release_late_ns[0] == 0  # sample 0 is released when the loop starts
     buf = io.StringIO()
     line = StatusLine("x0", stream=buf, interval_s=0.0)
     line(4, 12345, 2)
