@@ -57,7 +57,7 @@ JSON_KEYS = ("latency_us", "breakdown_us", "osqp_iterations", "status_counts", "
 #: Relative tolerance of the active-constraint flags.
 ACTIVE_TOL = 1e-3
 #: Indices of the raw timers.
-_EVAL, _WRITE, _SCALE, _UPDM, _UPDB, _WARM, _SOLVE = range(7)
+_EVAL, _WRITE, _UPDM, _UPDB, _WARM, _SOLVE = range(6)
 
 
 @dataclass
@@ -118,7 +118,7 @@ class _Timers:
     """Wraps the pieces of one controller's step on the instance; accumulates ns per step."""
 
     def __init__(self, ctrl: RTIController):
-        self.acc = [0] * 7
+        self.acc = [0] * 6
         self.solve_own = 0.0
         self.calls = 0
         acc, clock = self.acc, time.perf_counter_ns
@@ -133,15 +133,14 @@ class _Timers:
             return timed
 
         lin.evaluate = wrap(lin.evaluate, _EVAL)
-        ctrl._write_values = wrap(ctrl._write_values, _WRITE)
-        ctrl._scale_values = wrap(ctrl._scale_values, _SCALE)
+        ctrl._linearise = wrap(ctrl._linearise, _WRITE)
         solver.update_matrices = wrap(solver.update_matrices, _UPDM)
         solver.update_bounds = wrap(solver.update_bounds, _UPDB)
         solver.warm_start = wrap(solver.warm_start, _WARM)
         solver.solve = wrap(solver.solve, _SOLVE)
 
     def clear(self) -> None:
-        for i in range(7):
+        for i in range(6):
             self.acc[i] = 0
 
 
@@ -198,11 +197,11 @@ class _Instrumented:
         own = float(rec.osqp_solve_ns[i])
         wt, wi = self.wrap_total, self.wrap_inside
         lin = a[_EVAL] - wi
-        data = (a[_WRITE] - wi - wt - lin) + (a[_SCALE] - wi)  # _write_values holds one wrapped evaluate
+        data = a[_WRITE] - wi - wt - lin  # _linearise holds one wrapped evaluate
         updm = a[_UPDM] - wi
         updb = a[_UPDB] + a[_WARM] - 2 * wi
         call = a[_SOLVE] - wi - own
-        n_wrapped = 7
+        n_wrapped = 6
         total -= n_wrapped * wt
         python = total - (lin + data + updm + updb + own + call)
         self.rows[self.k] = (lin, data, updm, updb, own, call, python, total)

@@ -209,11 +209,16 @@ class QPLayout:
 
 
 @nb.njit(cache=True)
-def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alpha, mu, grid, critical, u_min,
-                    u_max, h_min, h_max, H_poly, h_poly, linearised_ellipsoid, slack_l1, slack_l2, pos_dynA, pos_dynB, pos_path,
-                    pos_path_s, pos_Pblk, pos_Pterm, pos_Pslack, pos_term, pos_term_s, row_dyn, row_in, row_path,
-                    row_term, col_s0, Px, Ax, q, l, u):
+def write_qp_values(E, mu, slack_l1, Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, alpha, grid, critical,
+                    u_min, u_max, h_min, h_max, H_poly, h_poly, linearised_ellipsoid, slack_l2, pos_dynA, pos_dynB,
+                    pos_path, pos_path_s, pos_Pblk, pos_Pterm, pos_Pslack, pos_term, pos_term_s, row_dyn, row_in,
+                    row_path, row_term, col_s0, Px, Ax, q, l, u, P_factor, A_factor, q_factor, E_row, Px_s, Ax_s,
+                    q_s, l_s, u_s):
     """Write every value of the RTI QP in place (CSC data Px, Ax and vectors q, l, u).
+
+    The first three arguments change between calls; the rest are arrays fixed at construction
+    (their contents change, the objects do not), so a caller can bind them once.  The scaled
+    copies ``*_s`` for OSQP are written at the end (:func:`scale_qp_values`).  Returns |dE|.
 
     Inputs are the outputs of ``linearize_all`` (Ssub, g, H, hsub, Jhsub, defects) at the
     linearisation trajectory (inputs us (N, nu), last node xbarN (nx,)), the terminal cost
@@ -271,12 +276,12 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alph
         q[c0 + a] = dE[a]
         for b in range(a, nx):
             Px[pos_Pterm[a, b]] = curvature * HE[a, b]
+    nrm = 0.0
+    for j in range(nx):
+        nrm += dE[j] * dE[j]
+    nrm = max(math.sqrt(nrm), 1e-12)
     if linearised_ellipsoid:
         # normalised like a polytope facet (unit normal), so the frozen row scaling stays valid
-        nrm = 0.0
-        for j in range(nx):
-            nrm += dE[j] * dE[j]
-        nrm = max(math.sqrt(nrm), 1e-12)
         for j in range(nx):
             Ax[pos_term[0, j]] = dE[j] / nrm
         l[row_term] = -1e30
@@ -294,6 +299,8 @@ def write_qp_values(Ssub, g, H, hsub, Jhsub, defects, us, xbarN, E, dE, HE, alph
         Px[pos_Pslack[s]] = slack_l2 * inv_l1 * inv_l1
     for s in range(col_s0, q.shape[0]):
         q[s] = 1.0
+    scale_qp_values(Px, Ax, q, l, u, P_factor, A_factor, q_factor, E_row, Px_s, Ax_s, q_s, l_s, u_s)
+    return nrm
 
 
 class QPScaling:
@@ -335,7 +342,7 @@ class QPScaling:
         self.q_factor = c * D
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline='always')
 def scale_qp_values(Px, Ax, q, l, u, P_factor, A_factor, q_factor, E, Px_s, Ax_s, q_s, l_s, u_s):
     """Scaled copies (``*_s``) of the QP values for OSQP; infinite bounds (|v| >= 1e30) stay infinite."""
     for i in range(Px.shape[0]):

@@ -31,7 +31,7 @@ import numpy as np
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
-from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, scale_qp_values, write_qp_values
+from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values
 from rti_qih.validation import as_finite_array
 
 if TYPE_CHECKING:
@@ -185,13 +185,26 @@ class RTIController:
         self._slack_l1 = ocp.slack_l1
         self._term_norm = 1.0
         self._mu = 0.0
-        self._write_values()
+        self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
+        self.q_s, self.l_s, self.u_s = np.zeros(lay.n), np.zeros(lay.m), np.zeros(lay.m)
+        # scaling factors: identity for the first (representative) linearisation, then frozen
+        self._P_factor, self._A_factor = np.ones_like(self.Px), np.ones_like(self.Ax)
+        self._q_factor, self._E_row = np.ones(lay.n), np.ones(lay.m)
+        lin, o = self.lin, ocp
+        self._write_args = (lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N], self.dE,
+                            self.HE, o.terminal.alpha, lay.grid, lay.critical_path_rows, o.u_min, o.u_max, o.h_min,
+                            o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, o.slack_l2, lay.pos_dynA,
+                            lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm, lay.pos_Pslack,
+                            lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path, lay.row_term,
+                            lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u, self._P_factor, self._A_factor,
+                            self._q_factor, self._E_row, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+        self._linearise()
         if lay.linearised_ellipsoid:  # a unit normal represents the (normalised) terminal row
             self.Ax[lay.pos_term[0]] = 1.0 / math.sqrt(nx)
         self.scaling = sc = QPScaling(lay, self.Px, self.Ax, self.q)
-        self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
-        self.q_s, self.l_s, self.u_s = np.zeros(lay.n), np.zeros(lay.m), np.zeros(lay.m)
-        self._scale_values()
+        self._P_factor[:], self._A_factor[:] = sc.P_factor, sc.A_factor
+        self._q_factor[:], self._E_row[:] = sc.q_factor, sc.E
+        self._linearise()
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
         self.y = np.zeros(lay.m)
@@ -206,28 +219,13 @@ class RTIController:
 
     # -- phases --------------------------------------------------------------------------
     def _linearise(self) -> None:
-        """Linearise at (xs, us) and write all (scaled) QP values except the initial-state rows."""
-        self._write_values()
-        self._scale_values()
-
-    def _scale_values(self) -> None:
-        sc = self.scaling
-        scale_qp_values(self.Px, self.Ax, self.q, self.l, self.u, sc.P_factor, sc.A_factor, sc.q_factor, sc.E,
-                        self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
-
-    def _write_values(self) -> None:
+        """Linearise at (xs, us) and write all QP values (unscaled and scaled for OSQP) except
+        the initial-state rows."""
         o, lay, lin = self.ocp, self.layout, self.lin
         lin.evaluate(self.xs, self.us, o.h)
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
-        self._term_norm = max(math.sqrt(float(self.dE @ self.dE)), 1e-12)
-        write_qp_values(lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N],
-                        self._last_level, self.dE, self.HE, o.terminal.alpha, self._mu, lay.grid,
-                        lay.critical_path_rows, o.u_min, o.u_max, o.h_min,
-                        o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, self._slack_l1, o.slack_l2,
-                        lay.pos_dynA, lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm,
-                        lay.pos_Pslack, lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path,
-                        lay.row_term, lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u)
+        self._term_norm = write_qp_values(self._last_level, self._mu, self._slack_l1, *self._write_args)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP."""
