@@ -1,0 +1,361 @@
+"""Export a built :class:`rti_qih.rti.RTIController` as a standalone C99 RTI controller.
+
+``export_c(controller, folder)`` writes a self-contained folder (no Python, no dynamic
+allocation, all workspace static, a plain ``Makefile``):
+
+    rti_model.h     model kernels from the SymPy spec (sympy's C printer, CSE'd): f, its forward
+                    sensitivity, the stage output of the controller's kind and its sensitivity,
+                    the path functions, the terminal output and its Jacobian, the terminal law
+    rti_data.h/.c   dimensions and every constant of the controller: parameters, grid, weights,
+                    bounds, terminal ingredients, the QP's CSC pattern positions (the same order as
+                    rti_qih.qp.QPLayout), the frozen Ruiz scaling factors, the dual-shift map and
+                    the start-up plan the controller held at export time
+    rti.h, rti.c    the controller: RK4 with forward sensitivities over the intervals, the in-place
+                    QP value update (scaling baked in), shift and warm start, OSQP calls, fallback
+    rti_bench.c     a timing main (clock_gettime) running closed loops on an RK4 plant
+    osqp/           OSQP's embedded solver (mode 2: matrix updates) from ``OSQP.codegen``
+    Makefile        librti.a, librti.so, rti_bench; gcc (or $(CC)) only
+
+The numbers are those of the Python controller: the model kernels come from the same symbolic
+expressions through the same common-subexpression elimination as the Numba kernels of
+``codegen.generate``, and the RK4, QP-writing, shift and step code follows
+``codegen/templates/rk4_kernels.py.in``, ``rti_qih.qp`` and ``rti_qih.rti`` operation by operation.
+
+Run ``python -m codegen.c_export --controller A --config realtime OUT`` (see docs/embedded.md).
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sps
+import sympy as sp
+from sympy.printing.c import C99CodePrinter
+
+from codegen.generate import KIND_FEEDBACK_LINEARISED, _Symbols, load_spec
+from codegen.spec import ModelSpec
+
+if TYPE_CHECKING:
+    from rti_qih.rti import RTIController
+
+TEMPLATES = Path(__file__).with_name("templates") / "c"
+OSQP_PREFIX = "rtiq_"
+_INDEX = re.compile(r"^(\w+)\[(\d+), (\d+)\]$")
+
+
+class _CKernelPrinter(C99CodePrinter):
+    """C99 printer: small integer powers unrolled into products (as the Numba printer does),
+    ``D[i, j]`` symbols flattened to row-major ``D[i*cols + j]``, floats printed round-trip."""
+
+    def __init__(self, cols: dict):
+        super().__init__()
+        self.cols = cols
+
+    def _print_Symbol(self, expr):
+        match = _INDEX.match(expr.name)
+        if match:
+            name, i, j = match.group(1), int(match.group(2)), int(match.group(3))
+            return f"{name}[{i * self.cols[name] + j}]"
+        return super()._print_Symbol(expr)
+
+    def _print_Pow(self, expr, rational=False):
+        base, exp = expr.as_base_exp()
+        if exp.is_Integer and 1 < abs(int(exp)) <= 4:
+            prod = "*".join([self.parenthesize(base, 100)] * abs(int(exp)))
+            return f"({prod})" if exp > 0 else f"(1.0/({prod}))"
+        if exp == -1:
+            return f"(1.0/{self.parenthesize(base, 100)})"
+        if exp == sp.Rational(1, 2):
+            return f"sqrt({self._print(base)})"
+        return super()._print_Pow(expr, rational=rational)
+
+    def _print_Float(self, expr):
+        return repr(float(expr))
+
+    def _print_Integer(self, expr):
+        return f"{int(expr)}.0"
+
+    def _print_Rational(self, expr):
+        return f"({int(expr.p)}.0/{int(expr.q)}.0)"
+
+
+def _c_target(target: str, cols: dict) -> str:
+    match = _INDEX.match(target)
+    if match:
+        name, i, j = match.group(1), int(match.group(2)), int(match.group(3))
+        return f"{name}[{i * cols[name] + j}]"
+    return target
+
+
+def _c_kernel(name: str, args: str, doc: str, assignments, cols: dict) -> list[str]:
+    """A static inline C function computing [(target, expr)] with CSE'd temporaries (the same
+    ``sp.cse`` call as codegen.generate, so the operations match the Numba kernels)."""
+    printer = _CKernelPrinter(cols)
+    lines = ["", f"/* {doc} */", f"static inline void {name}({args})", "{"]
+    if assignments:
+        exprs = [sp.sympify(e) for _, e in assignments]
+        temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
+        lines += [f"    const double {s} = {printer.doprint(v)};" for s, v in temps]
+        lines += [f"    {_c_target(t, cols)} = {printer.doprint(e)};" for (t, _), e in zip(assignments, reduced)]
+    used = {a.split()[-1].lstrip("*") for a in args.split(",")}
+    body = "\n".join(lines[4:])
+    for arg in sorted(used):
+        if not re.search(rf"\b{arg}\[", body):
+            lines.append(f"    (void){arg};")
+    lines.append("}")
+    return lines
+
+
+def _fwd_assignments(exprs, sym: _Symbols, uses_u: bool):
+    """Value and forward-sensitivity assignments of a vector function, as codegen.generate builds them."""
+    n = len(exprs)
+    e = sp.Matrix(sym(exprs)) if n else sp.zeros(0, 1)
+    jx = e.jacobian(sym.x)
+    dw = jx * sym.D
+    if uses_u:
+        ju = e.jacobian(sym.u)
+        for j in range(sym.nu):
+            dw[:, sym.nx + j] += ju[:, j]
+    assign = [(f"out[{i}]", e[i]) for i in range(n)]
+    assign += [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)]
+    return assign
+
+
+def model_source(spec: ModelSpec, kind: int) -> str:
+    """Text of ``rti_model.h``: the model kernels of ``spec`` for output kind ``kind``."""
+    spec.validate()
+    sym = _Symbols(spec)
+    nx, nu, nw = sym.nx, sym.nu, sym.nw
+    cols = {"D": nw, "dout": nw, "dx": nx}
+    fl = spec.feedback_linearisation
+    if kind == KIND_FEEDBACK_LINEARISED:
+        if fl is None:
+            raise ValueError(f"model {spec.name!r} has no feedback-linearising map (kind 1)")
+        stage, terminal = list(fl.z) + list(fl.v_of_u), list(fl.z)
+    else:
+        stage, terminal = list(spec.states) + list(spec.inputs), list(spec.states)
+    lines = ["/* Model kernels of '%s': %s." % (spec.name, spec.description),
+             " * GENERATED by codegen/c_export.py from the SymPy spec; do not edit. */",
+             "#ifndef RTI_MODEL_H", "#define RTI_MODEL_H", "#include <math.h>"]
+    fx = sp.Matrix(sym(spec.rhs))
+    lines += _c_kernel("rti_f", "const double *x, const double *u, const double *p, double *out",
+                       "ODE right-hand side f(x, u) -> out (nx)",
+                       [(f"out[{i}]", fx[i]) for i in range(nx)], cols)
+    args_u = "const double *x, const double *u, const double *p, const double *D, double *out, double *dout"
+    args_x = "const double *x, const double *p, const double *D, double *out, double *dout"
+    lines += _c_kernel("rti_f_fwd", args_u, "f and its forward sensitivity dout (nx, nw) = f_x D + f_u [0 I]",
+                       _fwd_assignments(spec.rhs, sym, True), cols)
+    lines += _c_kernel("rti_stage_output_fwd", args_u,
+                       f"stage output y (ny) of kind {kind} and its forward sensitivity dout (ny, nw)",
+                       _fwd_assignments(stage, sym, True), cols)
+    lines += _c_kernel("rti_path_fwd", args_x, "path functions h(x) (nh) and their forward sensitivity (nh, nw)",
+                       _fwd_assignments(spec.path, sym, False), cols)
+    ty = sp.Matrix(sym(terminal))
+    tj = ty.jacobian(sym.x)
+    lines += _c_kernel("rti_terminal_output_jac", "const double *x, const double *p, double *out, double *dx",
+                       f"terminal output (22b) of kind {kind} -> out (nx) and its Jacobian dx (nx, nx)",
+                       [(f"out[{i}]", ty[i]) for i in range(nx)]
+                       + [(f"dx[{i}, {j}]", tj[i, j]) for i in range(nx) for j in range(nx)], cols)
+    lines += _c_kernel("rti_terminal_output", "const double *x, const double *p, double *out",
+                       f"terminal output (22b) of kind {kind} -> out (nx)",
+                       [(f"out[{i}]", ty[i]) for i in range(nx)], cols)
+    law = ["", "/* Terminal feedback k(x) -> u (nu): "
+           + ("u = u(x, K Phi(x)), (19) */" if kind == KIND_FEEDBACK_LINEARISED else "u = K x */")]
+    if kind == KIND_FEEDBACK_LINEARISED:
+        vsyms = [sp.Symbol(f"v[{i}]", real=True) for i in range(nu)]
+        u_of_v = sp.Matrix([sp.sympify(e).xreplace(sym.subs).xreplace(dict(zip(fl.v, vsyms)))
+                            for e in fl.u_of_v])
+        lines += _c_kernel("rti_fl_control", "const double *x, const double *v, const double *p, double *out",
+                           "linearising feedback u = u(x, v), (18)", [(f"out[{i}]", u_of_v[i]) for i in range(nu)],
+                           cols)
+        law += ["static inline void rti_terminal_law(const double *x, const double *K, const double *p, double *u)",
+                "{", f"    double z[{nx}], v[{nu}];", "    int i, j;",
+                "    rti_terminal_output(x, p, z);",
+                f"    for (i = 0; i < {nu}; ++i) {{", "        double acc = 0.0;",
+                f"        for (j = 0; j < {nx}; ++j) acc += K[i * {nx} + j] * z[j];", "        v[i] = acc;", "    }",
+                "    rti_fl_control(x, v, p, u);", "}"]
+    else:
+        law += ["static inline void rti_terminal_law(const double *x, const double *K, const double *p, double *u)",
+                "{", "    int i, j;", "    (void)p;",
+                f"    for (i = 0; i < {nu}; ++i) {{", "        double acc = 0.0;",
+                f"        for (j = 0; j < {nx}; ++j) acc += K[i * {nx} + j] * x[j];", "        u[i] = acc;", "    }",
+                "}"]
+    lines += law
+    lines += ["", "#endif /* RTI_MODEL_H */", ""]
+    return "\n".join(lines)
+
+
+# -- constants ---------------------------------------------------------------------------------
+
+def _fmt(v: float) -> str:
+    v = float(v)
+    if v >= 1e30:
+        return "1e30"
+    if v <= -1e30:
+        return "-1e30"
+    return repr(v)
+
+
+def _array(ctype: str, name: str, values, per_line: int = 4) -> tuple[str, str]:
+    """(declaration, definition) of a static const C array."""
+    flat = np.asarray(values).ravel()
+    if flat.size == 0:
+        flat = np.zeros(1, dtype=np.asarray(values).dtype)
+    fmt = _fmt if ctype == "double" else (lambda v: str(int(v)))
+    items = [fmt(v) for v in flat]
+    rows = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    body = ",\n    ".join(rows)
+    return (f"extern const {ctype} {name}[{flat.size}];",
+            f"const {ctype} {name}[{flat.size}] = {{\n    {body}\n}};")
+
+
+def _current_rho(controller: "RTIController") -> float:
+    """OSQP's current rho of the controller's solver (adaptive rho changes it during solves)."""
+    return float(controller.solver._solver.get_settings().rho)
+
+
+def plan_state(controller: "RTIController") -> dict:
+    """What the C controller needs to continue from the Python controller's current state:
+    the plan (xs, us), the scaled duals y, the terminal multiplier mu, OSQP's rho, whether a
+    plan exists and whether a shift is pending."""
+    return {"xs": controller.xs.copy(), "us": controller.us.copy(), "y": np.array(controller.y, dtype=float),
+            "mu": float(controller._mu), "rho": _current_rho(controller), "has_plan": bool(controller._has_plan),
+            "shift_pending": bool(controller._shift_pending)}
+
+
+def data_source(controller: "RTIController") -> tuple[str, str]:
+    """Texts of ``rti_data.h`` and ``rti_data.c``: every constant of the controller."""
+    ocp, lay, sc = controller.ocp, controller.layout, controller.scaling
+    model = controller.model
+    nx, nu, nw, nh, N, M = lay.nx, lay.nu, lay.nw, lay.nh, lay.N, ocp.M
+    W = np.asarray(ocp.W, dtype=float)
+    w_diag = int(np.count_nonzero(W - np.diag(np.diag(W))) == 0)
+    state = plan_state(controller)
+    defines = {
+        "RTI_NX": nx, "RTI_NU": nu, "RTI_NW": nw, "RTI_NY": nw, "RTI_NH": nh, "RTI_NP": model.p.size,
+        "RTI_N": N, "RTI_M": M, "RTI_NGRID": lay.grid.size, "RTI_G": lay.G, "RTI_NF": lay.nf,
+        "RTI_NV": lay.n, "RTI_NC": lay.m, "RTI_NNZ_P": lay.P_data.size, "RTI_NNZ_A": lay.A_data.size,
+        "RTI_ROW_DYN": lay.row_dyn, "RTI_ROW_IN": lay.row_in, "RTI_ROW_PATH": lay.row_path,
+        "RTI_ROW_TERM": lay.row_term, "RTI_ROW_SLACK": lay.row_slack, "RTI_COL_S0": lay.col_s0,
+        "RTI_KIND": controller.kind, "RTI_W_DIAG": w_diag, "RTI_CRITICAL": int(lay.critical_path_rows),
+        "RTI_LINEARISED_ELLIPSOID": int(lay.linearised_ellipsoid),
+    }
+    scalars = {"rti_h": ocp.h, "rti_delta": ocp.delta, "rti_alpha": ocp.terminal.alpha,
+               "rti_slack_l1": ocp.slack_l1, "rti_slack_l2": ocp.slack_l2, "rti_cost_scaling": sc.c,
+               "rti_plan_mu": state["mu"], "rti_plan_rho": state["rho"]}
+    H_poly = controller.H_poly
+    h_poly = controller.h_poly
+    Ax_init = lay.A_data * sc.A_factor
+    arrays = [
+        ("double", "rti_p", model.p), ("double", "rti_W", W), ("double", "rti_P", controller.P),
+        ("double", "rti_K", controller.K), ("double", "rti_u_min", ocp.u_min), ("double", "rti_u_max", ocp.u_max),
+        ("double", "rti_h_min", ocp.h_min), ("double", "rti_h_max", ocp.h_max),
+        ("double", "rti_H_poly", H_poly), ("double", "rti_h_poly", h_poly),
+        ("int", "rti_grid", lay.grid),
+        ("int", "rti_pos_dynA", lay.pos_dynA), ("int", "rti_pos_dynB", lay.pos_dynB),
+        ("int", "rti_pos_path", lay.pos_path), ("int", "rti_pos_path_s", lay.pos_path_s),
+        ("int", "rti_pos_Pblk", np.where(lay.pos_Pblk >= 0, lay.pos_Pblk, 0)),
+        ("int", "rti_pos_Pterm", np.where(lay.pos_Pterm >= 0, lay.pos_Pterm, 0)),
+        ("int", "rti_pos_Pslack", lay.pos_Pslack), ("int", "rti_pos_term", lay.pos_term),
+        ("int", "rti_pos_term_s", lay.pos_term_s),
+        ("double", "rti_P_factor", sc.P_factor), ("double", "rti_A_factor", sc.A_factor),
+        ("double", "rti_q_factor", sc.q_factor), ("double", "rti_E", sc.E), ("double", "rti_D", sc.D),
+        ("int", "rti_dual_src", lay.dual_shift), ("double", "rti_dual_ratio", controller.dual_shift_ratio),
+        ("double", "rti_Ax_init", Ax_init),
+        ("double", "rti_plan_xs", state["xs"]), ("double", "rti_plan_us", state["us"]),
+        ("double", "rti_plan_y", state["y"]),
+    ]
+    head = ["/* Constants of the exported RTI controller (GENERATED by codegen/c_export.py; do not edit).",
+            f" * Model {model.name!r}, output kind {controller.kind}, N = {N}, M = {M}, delta = {ocp.delta} s,",
+            f" * h = {ocp.h} s, terminal set: "
+            + ("linearised ellipsoid" if lay.linearised_ellipsoid else f"polytope ({lay.nf} facets)")
+            + f", path rows: {'critical' if lay.critical_path_rows else 'all'}. */",
+            "#ifndef RTI_DATA_H", "#define RTI_DATA_H", ""]
+    head += [f"#define {k} {int(v)}" for k, v in defines.items()]
+    head.append(f"#define RTI_PLAN_HAS_PLAN {int(state['has_plan'])}")
+    head.append("")
+    body = ['#include "rti_data.h"', ""]
+    for name, value in scalars.items():
+        head.append(f"extern const double {name};")
+        body.append(f"const double {name} = {_fmt(value)};")
+    for ctype, name, values in arrays:
+        decl, defn = _array(ctype, name, values)
+        head.append(decl)
+        body += [defn, ""]
+    head += ["", "#endif /* RTI_DATA_H */", ""]
+    return "\n".join(head), "\n".join(body)
+
+
+# -- OSQP -------------------------------------------------------------------------------------
+
+def osqp_codegen(controller: "RTIController", folder: Path) -> Path:
+    """OSQP's embedded solver (mode 2, matrix updates) for the controller's scaled QP and settings."""
+    import osqp
+
+    lay = controller.layout
+    P = sps.csc_matrix((controller.Px_s.copy(), lay.P_indices, lay.P_indptr), shape=(lay.n, lay.n))
+    A = sps.csc_matrix((controller.Ax_s.copy(), lay.A_indices, lay.A_indptr), shape=(lay.m, lay.n))
+    settings = dict(controller.solver.settings)
+    settings.pop("time_limit", None)  # needs OSQP's timers (profiling) in embedded mode
+    problem = osqp.OSQP()
+    problem.setup(P, controller.q_s.copy(), A, controller.l_s.copy(), controller.u_s.copy(), **settings)
+    out = Path(folder) / "osqp"
+    if out.exists():
+        shutil.rmtree(out)
+    problem.codegen(str(out), parameters="matrices", extension_name=None, force_rewrite=True,
+                    prefix=OSQP_PREFIX, printing_enable=False, profiling_enable=False, interrupt_enable=False)
+    for extra in out.glob("*emosqp*.c"):
+        extra.unlink()  # its sample main
+    (out / "Makefile").unlink(missing_ok=True)
+    return out
+
+
+# -- the folder -------------------------------------------------------------------------------
+
+def export_c(controller: "RTIController", folder) -> Path:
+    """Write the standalone C controller of ``controller`` into ``folder``; return its path.
+
+    The plan, duals, multiplier estimate and rho the controller holds at export time become
+    the default start (``rti_init``); call ``controller.reset(x0)`` first to export the
+    start-up plan at x0 (``rti_set_plan`` loads any other plan at run time)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    spec, _ = load_spec(controller.model.name)
+    (folder / "rti_model.h").write_text(model_source(spec, controller.kind))
+    header, source = data_source(controller)
+    (folder / "rti_data.h").write_text(header)
+    (folder / "rti_data.c").write_text(source)
+    for name in ("rti.h", "rti.c", "rti_bench.c", "Makefile"):
+        text = (TEMPLATES / name).read_text().replace("@OSQP_PREFIX@", OSQP_PREFIX)
+        (folder / name).write_text(text)
+    osqp_codegen(controller, folder)
+    return folder
+
+
+def main(argv=None) -> int:
+    from rti_qih.models import robot_arm_cart
+    from rti_qih.robot_example import robot_problem, terminal_polytope
+    from rti_qih.rti import RTIController
+
+    parser = argparse.ArgumentParser(prog="python -m codegen.c_export",
+                                     description="Export the robot example's RTI controller as a C99 folder.")
+    parser.add_argument("folder", type=Path)
+    parser.add_argument("--controller", choices=("A", "B"), default="A")
+    parser.add_argument("--config", choices=("paper", "realtime"), default="realtime")
+    parser.add_argument("--polytope", action="store_true", help="polytopic terminal set (default: linearised ellipsoid)")
+    parser.add_argument("--x0", default=None, help="start-up state PHI_DEG,DPHI,R,DR (default: Table 1 state 1)")
+    args = parser.parse_args(argv)
+    ocp = robot_problem(args.controller, args.config)
+    ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None)
+    phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else [float(v) for v in args.x0.split(",")]
+    ctrl.reset(robot_arm_cart.to_deviation(phys))
+    print(export_c(ctrl, args.folder))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,479 @@
+/* Real-time-iteration NMPC, exported by codegen/c_export.py (template codegen/templates/c/rti.c).
+ *
+ * The operations follow the Python controller one by one (so the two agree to rounding):
+ *   RK4 with forward sensitivities and the cost quadrature  codegen/templates/rk4_kernels.py.in
+ *   QP values in CSC order, frozen scaling                   rti_qih/qp.py (write_qp_values, scale_qp_values)
+ *   shift, dual shift, state embedding, step, fallback      rti_qih/rti.py (RTIController)
+ */
+#include <math.h>
+#include <string.h>
+
+#include "rti.h"
+#include "rti_model.h"
+#include "osqp.h"
+#include "@OSQP_PREFIX@workspace.h"
+
+#define SOLVER (&@OSQP_PREFIX@solver)
+#define INF 1e30
+
+/* --- controller state (static) --------------------------------------------------------------- */
+static double xs[(RTI_N + 1) * RTI_NX]; /* linearisation trajectory: nodes */
+static double us[RTI_N * RTI_NU];       /* and inputs */
+static double y[RTI_NC];                /* scaled duals of the last solved QP */
+static double y_ws[RTI_NC];             /* dual warm start */
+static double z_ws[RTI_NV];             /* primal warm start (deviations: 0 but the dx_0 part) */
+static double Px_s[RTI_NNZ_P], Ax_s[RTI_NNZ_A]; /* scaled QP values, OSQP's CSC order */
+static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
+static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
+static double u_apply[RTI_NU];
+static double mu, term_norm = 1.0;
+static int has_plan, shift_pending;
+static rti_info_t info;
+
+/* --- RK4 work arrays (one interval at a time) ---------------------------------------------- */
+static double wk[4 * RTI_NX], wdk[4 * RTI_NX * RTI_NW], wX[RTI_NX], wD[RTI_NX * RTI_NW];
+static double wy[RTI_NY], wdy[RTI_NY * RTI_NW];
+static double ix[RTI_NX], iS[RTI_NX * RTI_NW];   /* grid state and its sensitivity */
+static double ig[RTI_NW], iH[RTI_NW * RTI_NW];     /* cost gradient, Gauss-Newton Hessian (upper) */
+static double ihs[RTI_M * (RTI_NH > 0 ? RTI_NH : 1)];
+static double iJh[RTI_M * (RTI_NH > 0 ? RTI_NH : 1) * RTI_NW];
+
+static double dmin(double a, double b) { return a < b ? a : b; }
+static double dmax(double a, double b) { return a > b ? a : b; }
+static double clip(double v, double lo, double hi) { return dmin(dmax(v, lo), hi); }
+
+/* g += 2c dy' W y; returns c y' W y */
+static double accumulate_gradient(double c)
+{
+    double val = 0.0;
+    int r, s, a;
+    for (r = 0; r < RTI_NY; ++r) {
+        double wyr = 0.0, t;
+#if RTI_W_DIAG
+        wyr = rti_W[r * RTI_NY + r] * wy[r];
+        (void)s;
+#else
+        for (s = 0; s < RTI_NY; ++s) wyr += rti_W[r * RTI_NY + s] * wy[s];
+#endif
+        val += wyr * wy[r];
+        t = 2.0 * c * wyr;
+        for (a = 0; a < RTI_NW; ++a) ig[a] += t * wdy[r * RTI_NW + a];
+    }
+    return c * val;
+}
+
+/* H += 2c dy' W dy, upper triangle */
+static void accumulate_hessian(double c)
+{
+    int r, a, b;
+#if RTI_W_DIAG
+    for (r = 0; r < RTI_NY; ++r) {
+        double t = 2.0 * c * rti_W[r * RTI_NY + r];
+        for (a = 0; a < RTI_NW; ++a) {
+            double ta = t * wdy[r * RTI_NW + a];
+            for (b = a; b < RTI_NW; ++b) iH[a * RTI_NW + b] += ta * wdy[r * RTI_NW + b];
+        }
+    }
+#else
+    int s;
+    for (a = 0; a < RTI_NW; ++a) {
+        for (r = 0; r < RTI_NY; ++r) {
+            double wd = 0.0, ta;
+            for (s = 0; s < RTI_NY; ++s) wd += rti_W[r * RTI_NY + s] * wdy[s * RTI_NW + a];
+            ta = 2.0 * c * wd;
+            for (b = a; b < RTI_NW; ++b) iH[a * RTI_NW + b] += ta * wdy[r * RTI_NW + b];
+        }
+    }
+#endif
+}
+
+/* One sampling interval: M RK4 steps of size h from x0 with constant u; leaves the end state and
+ * its sensitivity in ix, iS, the cost gradient and Hessian in ig, iH, the path functions at grid
+ * points 1..M in ihs, iJh; returns the stage-cost integral. */
+static double rk4_interval(const double *x0, const double *u)
+{
+    const double h = rti_h;
+    double q = 0.0;
+    int i, a, j, st;
+    for (i = 0; i < RTI_NX; ++i) {
+        ix[i] = x0[i];
+        for (a = 0; a < RTI_NW; ++a) iS[i * RTI_NW + a] = (a == i) ? 1.0 : 0.0;
+    }
+    for (a = 0; a < RTI_NW * RTI_NW; ++a) iH[a] = 0.0;
+    for (a = 0; a < RTI_NW; ++a) ig[a] = 0.0;
+    for (j = 0; j < RTI_M; ++j) {
+        double h6;
+        for (st = 0; st < 4; ++st) {
+            double c;
+            if (st == 0) {
+                memcpy(wX, ix, sizeof wX);
+                memcpy(wD, iS, sizeof wD);
+            } else {
+                const double cst = (st == 3) ? h : 0.5 * h;
+                for (i = 0; i < RTI_NX; ++i) {
+                    wX[i] = ix[i] + cst * wk[(st - 1) * RTI_NX + i];
+                    for (a = 0; a < RTI_NW; ++a)
+                        wD[i * RTI_NW + a] = iS[i * RTI_NW + a] + cst * wdk[((st - 1) * RTI_NX + i) * RTI_NW + a];
+                }
+            }
+            rti_f_fwd(wX, u, rti_p, wD, wk + st * RTI_NX, wdk + st * RTI_NX * RTI_NW);
+            rti_stage_output_fwd(wX, u, rti_p, wD, wy, wdy);
+            c = (st == 0 || st == 3) ? h / 6.0 : h / 3.0;
+            q += accumulate_gradient(c);
+            if (st == 0) accumulate_hessian(h);
+        }
+        h6 = h / 6.0;
+        for (i = 0; i < RTI_NX; ++i) {
+            ix[i] = ix[i] + h6 * (wk[i] + 2.0 * wk[RTI_NX + i] + 2.0 * wk[2 * RTI_NX + i] + wk[3 * RTI_NX + i]);
+            for (a = 0; a < RTI_NW; ++a) {
+                const int e = i * RTI_NW + a, d = RTI_NX * RTI_NW;
+                iS[e] = iS[e] + h6 * (wdk[e] + 2.0 * wdk[d + e] + 2.0 * wdk[2 * d + e] + wdk[3 * d + e]);
+            }
+        }
+#if RTI_NH > 0
+        rti_path_fwd(ix, rti_p, iS, ihs + j * RTI_NH, iJh + j * RTI_NH * RTI_NW);
+#endif
+    }
+    return q;
+}
+
+static double scale_l(double v, int r) { return v > -INF ? v * rti_E[r] : -INF; }
+static double scale_u(double v, int r) { return v < INF ? v * rti_E[r] : INF; }
+
+/* Scaled QP values of interval k from the RK4 results (write_qp_values + scale_qp_values). */
+static void write_interval(int k)
+{
+    const double inv_l1 = 1.0 / rti_slack_l1;
+    int i, j, a, b;
+    for (i = 0; i < RTI_NX; ++i) {
+        int r = RTI_ROW_DYN + k * RTI_NX + i, p;
+        double d;
+        for (j = 0; j < RTI_NX; ++j) {
+            p = rti_pos_dynA[(k * RTI_NX + i) * RTI_NX + j];
+            Ax_s[p] = -iS[i * RTI_NW + j] * rti_A_factor[p];
+        }
+        for (j = 0; j < RTI_NU; ++j) {
+            p = rti_pos_dynB[(k * RTI_NX + i) * RTI_NU + j];
+            Ax_s[p] = -iS[i * RTI_NW + RTI_NX + j] * rti_A_factor[p];
+        }
+        d = ix[i] - xs[(k + 1) * RTI_NX + i];
+        l_s[r] = scale_l(d, r);
+        u_s[r] = scale_u(d, r);
+    }
+    for (j = 0; j < RTI_NU; ++j) {
+        int r = RTI_ROW_IN + k * RTI_NU + j;
+        l_s[r] = scale_l(rti_u_min[j] - us[k * RTI_NU + j], r);
+        u_s[r] = scale_u(rti_u_max[j] - us[k * RTI_NU + j], r);
+    }
+#if RTI_NH > 0
+    {
+        int gi;
+        for (gi = 0; gi < RTI_G; ++gi) {
+            for (i = 0; i < RTI_NH; ++i) {
+                int jj = rti_grid[gi] - 1, r, p, base;
+                double hv;
+#if RTI_CRITICAL
+                int cc;
+                double best = INFINITY;
+                for (cc = 0; cc < RTI_NGRID; ++cc) { /* the grid point with the smallest margin */
+                    double hc = ihs[(rti_grid[cc] - 1) * RTI_NH + i];
+                    double margin = dmin(hc - rti_h_min[i], rti_h_max[i] - hc);
+                    if (margin < best) { best = margin; jj = rti_grid[cc] - 1; }
+                }
+#endif
+                hv = ihs[jj * RTI_NH + i];
+                base = ((k * RTI_G + gi) * RTI_NH + i);
+                for (a = 0; a < RTI_NW; ++a) {
+                    p = rti_pos_path[base * RTI_NW + a];
+                    Ax_s[p] = iJh[(jj * RTI_NH + i) * RTI_NW + a] * rti_A_factor[p];
+                }
+                p = rti_pos_path_s[base];  /* soften the nearer side; the far side stays hard */
+                Ax_s[p] = (hv - rti_h_min[i] <= rti_h_max[i] - hv ? inv_l1 : -inv_l1) * rti_A_factor[p];
+                r = RTI_ROW_PATH + base;
+                l_s[r] = scale_l(rti_h_min[i] - hv, r);
+                u_s[r] = scale_u(rti_h_max[i] - hv, r);
+            }
+        }
+    }
+#endif
+    for (a = 0; a < RTI_NW; ++a) {
+        q_s[k * RTI_NW + a] = ig[a] * rti_q_factor[k * RTI_NW + a];
+        for (b = a; b < RTI_NW; ++b) {
+            int p = rti_pos_Pblk[(k * RTI_NW + a) * RTI_NW + b];
+            Px_s[p] = iH[a * RTI_NW + b] * rti_P_factor[p];
+        }
+    }
+}
+
+/* E(x) = y'Py (22b), its gradient dE and Gauss-Newton Hessian HE = 2 J'PJ (terminal_cost). */
+static double terminal_cost(const double *x)
+{
+    double yv[RTI_NX], J[RTI_NX * RTI_NX], E = 0.0;
+    int i, j, a, b;
+    rti_terminal_output_jac(x, rti_p, yv, J);
+    for (i = 0; i < RTI_NX; ++i) {
+        double py = 0.0;
+        for (j = 0; j < RTI_NX; ++j) py += rti_P[i * RTI_NX + j] * yv[j];
+        E += yv[i] * py;
+    }
+    for (a = 0; a < RTI_NX; ++a) {
+        double acc = 0.0;
+        for (i = 0; i < RTI_NX; ++i) {
+            double py = 0.0;
+            for (j = 0; j < RTI_NX; ++j) py += rti_P[i * RTI_NX + j] * yv[j];
+            acc += J[i * RTI_NX + a] * py;
+        }
+        dE[a] = 2.0 * acc;
+        for (b = 0; b < RTI_NX; ++b) {
+            acc = 0.0;
+            for (i = 0; i < RTI_NX; ++i)
+                for (j = 0; j < RTI_NX; ++j) acc += J[i * RTI_NX + a] * rti_P[i * RTI_NX + j] * J[j * RTI_NX + b];
+            HE[a * RTI_NX + b] = 2.0 * acc;
+        }
+    }
+    return E;
+}
+
+/* Terminal rows and blocks, slack entries (the rest of write_qp_values). */
+static void write_terminal(double E)
+{
+    const double inv_l1 = 1.0 / rti_slack_l1;
+    const int c0 = RTI_N * RTI_NW;
+    const double curvature = RTI_LINEARISED_ELLIPSOID ? 1.0 + mu : 1.0;
+    int a, b, f, s;
+    for (a = 0; a < RTI_NX; ++a) {
+        q_s[c0 + a] = dE[a] * rti_q_factor[c0 + a];
+        for (b = a; b < RTI_NX; ++b) {
+            int p = rti_pos_Pterm[a * RTI_NX + b];
+            Px_s[p] = curvature * HE[a * RTI_NX + b] * rti_P_factor[p];
+        }
+    }
+#if RTI_LINEARISED_ELLIPSOID
+    {   /* normalised like a polytope facet, so the frozen row scaling stays valid */
+        double nrm = 0.0;
+        int j;
+        for (j = 0; j < RTI_NX; ++j) nrm += dE[j] * dE[j];
+        nrm = dmax(sqrt(nrm), 1e-12);
+        for (j = 0; j < RTI_NX; ++j) {
+            int p = rti_pos_term[j];
+            Ax_s[p] = dE[j] / nrm * rti_A_factor[p];
+        }
+        l_s[RTI_ROW_TERM] = -INF;
+        u_s[RTI_ROW_TERM] = scale_u((rti_alpha - E) / nrm, RTI_ROW_TERM);
+        (void)f;
+    }
+#else
+    for (f = 0; f < RTI_NF; ++f) {
+        double acc = 0.0;
+        int j;
+        for (j = 0; j < RTI_NX; ++j) acc += rti_H_poly[f * RTI_NX + j] * xs[RTI_N * RTI_NX + j];
+        l_s[RTI_ROW_TERM + f] = -INF;
+        u_s[RTI_ROW_TERM + f] = scale_u(rti_h_poly[f] - acc, RTI_ROW_TERM + f);
+    }
+#endif
+    for (f = 0; f < RTI_NF; ++f) {
+        int p = rti_pos_term_s[f];
+        Ax_s[p] = -inv_l1 * rti_A_factor[p];
+    }
+    for (s = 0; s < RTI_N + 1; ++s) {
+        int p = rti_pos_Pslack[s];
+        Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
+    }
+    for (s = RTI_COL_S0; s < RTI_NV; ++s) q_s[s] = 1.0 * rti_q_factor[s];
+}
+
+void rti_simulate(const double *x, const double *u, double h, int steps, double *out)
+{
+    double k1[RTI_NX], k2[RTI_NX], k3[RTI_NX], k4[RTI_NX], X[RTI_NX];
+    int i, s;
+    for (i = 0; i < RTI_NX; ++i) out[i] = x[i];
+    for (s = 0; s < steps; ++s) {
+        rti_f(out, u, rti_p, k1);
+        for (i = 0; i < RTI_NX; ++i) X[i] = out[i] + 0.5 * h * k1[i];
+        rti_f(X, u, rti_p, k2);
+        for (i = 0; i < RTI_NX; ++i) X[i] = out[i] + 0.5 * h * k2[i];
+        rti_f(X, u, rti_p, k3);
+        for (i = 0; i < RTI_NX; ++i) X[i] = out[i] + h * k3[i];
+        rti_f(X, u, rti_p, k4);
+        for (i = 0; i < RTI_NX; ++i) out[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+}
+
+/* u_out = k(x) clipped to U; x_out = RK4 over one interval from x under u_out */
+static void law_interval(const double *x, double *u_out, double *x_out)
+{
+    int i;
+    rti_terminal_law(x, rti_K, rti_p, u_out);
+    for (i = 0; i < RTI_NU; ++i) u_out[i] = clip(u_out[i], rti_u_min[i], rti_u_max[i]);
+    rti_simulate(x, u_out, rti_h, RTI_M, x_out);
+}
+
+/* Drop the first interval, append one under the terminal law clipped to U, as in (10). */
+static void shift_trajectory(void)
+{
+    memmove(xs, xs + RTI_NX, sizeof(double) * RTI_N * RTI_NX);
+    memmove(us, us + RTI_NU, sizeof(double) * (RTI_N - 1) * RTI_NU);
+    law_interval(xs + (RTI_N - 1) * RTI_NX, us + (RTI_N - 1) * RTI_NU, xs + RTI_N * RTI_NX);
+}
+
+static void reset_vectors(void)
+{
+    int i;
+    memcpy(Ax_s, rti_Ax_init, sizeof Ax_s);
+    memset(Px_s, 0, sizeof Px_s);
+    memset(q_s, 0, sizeof q_s);
+    memset(l_s, 0, sizeof l_s);
+    memset(u_s, 0, sizeof u_s);
+    memset(z_ws, 0, sizeof z_ws);
+    for (i = 0; i < RTI_NF; ++i) l_s[RTI_ROW_TERM + i] = -INF;
+    for (i = RTI_ROW_SLACK; i < RTI_NC; ++i) u_s[i] = INF;
+    memset(&info, 0, sizeof info);
+}
+
+int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, double mu_in, double rho,
+                 int has_plan_in, int shift_pending_in)
+{
+    int i;
+    reset_vectors();
+    memcpy(xs, xs_in, sizeof xs);
+    memcpy(us, us_in, sizeof us);
+    if (y_in) {
+        memcpy(y, y_in, sizeof y);
+    } else { /* duals consistent with unused slacks (P z + q + A'y = 0, q = 1) */
+        memset(y, 0, sizeof y);
+        for (i = RTI_ROW_SLACK; i < RTI_NC; ++i) y[i] = -rti_cost_scaling / rti_E[i];
+    }
+    mu = mu_in;
+    has_plan = has_plan_in;
+    shift_pending = shift_pending_in;
+    info.mu = mu;
+    info.rho = SOLVER->settings->rho;
+    if (rho > 0.0) {
+        int err = (int)osqp_update_rho(SOLVER, rho);
+        info.rho = SOLVER->settings->rho;
+        return err;
+    }
+    return 0;
+}
+
+int rti_init(void)
+{
+    return rti_set_plan(rti_plan_xs, rti_plan_us, rti_plan_y, rti_plan_mu, rti_plan_rho, RTI_PLAN_HAS_PLAN, 0);
+}
+
+int rti_set_rollout(const double *x0)
+{
+    static double xr[(RTI_N + 1) * RTI_NX], ur[RTI_N * RTI_NU];
+    int k;
+    memcpy(xr, x0, sizeof(double) * RTI_NX);
+    for (k = 0; k < RTI_N; ++k) law_interval(xr + k * RTI_NX, ur + k * RTI_NU, xr + (k + 1) * RTI_NX);
+    memcpy(xr, x0, sizeof(double) * RTI_NX);
+    return rti_set_plan(xr, ur, 0, 0.0, rti_plan_rho, 0, 0);
+}
+
+int rti_prepare(void)
+{
+    double E, nrm = 0.0;
+    int k, i, err;
+    if (shift_pending) {
+        shift_trajectory();
+        for (i = 0; i < RTI_NC; ++i) y_ws[i] = y[rti_dual_src[i]] * rti_dual_ratio[i];
+        shift_pending = 0;
+    } else {
+        memcpy(y_ws, y, sizeof y_ws);
+    }
+    for (k = 0; k < RTI_N; ++k) {
+        rk4_interval(xs + k * RTI_NX, us + k * RTI_NU);
+        write_interval(k);
+    }
+    E = terminal_cost(xs + RTI_N * RTI_NX);
+    for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
+    term_norm = dmax(sqrt(nrm), 1e-12);
+    info.level = E;
+    write_terminal(E);
+    for (i = 0; i < RTI_NX; ++i) l_s[i] = u_s[i] = 0.0; /* initial-state rows: set by the feedback */
+    err = (int)osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
+    if (err) return err;
+    return (int)osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
+}
+
+static int finite_state(const double *x)
+{
+    double s = 0.0;
+    int i;
+    for (i = 0; i < RTI_NX; ++i) s += x[i];
+    return isfinite(s);
+}
+
+int rti_feedback(const double *x, double *u)
+{
+    int i, status;
+    if (!finite_state(x)) {
+        for (i = 0; i < RTI_NU; ++i) u[i] = has_plan ? clip(us[i], rti_u_min[i], rti_u_max[i]) : 0.0;
+        info.status = RTI_BAD_STATE;
+        return RTI_BAD_STATE;
+    }
+    for (i = 0; i < RTI_NX; ++i) { /* initial-state rows dx_0 = x - xbar_0 */
+        const double d = x[i] - xs[i];
+        l_s[i] = d * rti_E[i];
+        u_s[i] = l_s[i];
+        z_ws[i] = d / rti_D[i];
+    }
+    osqp_update_data_vec(SOLVER, 0, l_s, u_s);
+    osqp_warm_start(SOLVER, z_ws, y_ws);
+    osqp_solve(SOLVER);
+    status = (int)SOLVER->info->status_val;
+    info.osqp_status = status;
+    info.iterations = (int)SOLVER->info->iter;
+    if (status == OSQP_SOLVED) {
+        const double *zhat = SOLVER->solution->x;
+        double slack = 0.0, projection = 0.0;
+        int k;
+        memcpy(y, SOLVER->solution->y, sizeof y);
+#if RTI_LINEARISED_ELLIPSOID   /* multiplier of E <= alpha (the row is normalised by |dE|) */
+        mu = dmax(y[RTI_ROW_TERM] * rti_E[RTI_ROW_TERM] / rti_cost_scaling, 0.0) / term_norm;
+#endif
+        for (k = 0; k < RTI_N; ++k) { /* full step: xs, us += D zhat */
+            for (i = 0; i < RTI_NX; ++i) xs[k * RTI_NX + i] += zhat[k * RTI_NW + i] * rti_D[k * RTI_NW + i];
+            for (i = 0; i < RTI_NU; ++i)
+                us[k * RTI_NU + i] += zhat[k * RTI_NW + RTI_NX + i] * rti_D[k * RTI_NW + RTI_NX + i];
+        }
+        for (i = 0; i < RTI_NX; ++i) xs[RTI_N * RTI_NX + i] += zhat[RTI_N * RTI_NW + i] * rti_D[RTI_N * RTI_NW + i];
+        for (i = RTI_N * RTI_NW + RTI_NX; i < RTI_NV; ++i) slack = dmax(slack, zhat[i] * rti_D[i]);
+        for (i = 0; i < RTI_NU; ++i) {
+            const double v = clip(us[i], rti_u_min[i], rti_u_max[i]);
+            projection = dmax(projection, fabs(v - us[i]));
+            u_apply[i] = v;
+        }
+        info.slack = slack * (1.0 / rti_slack_l1);
+        info.projection = projection;
+        has_plan = 1;
+        info.status = status;
+    } else {
+        info.slack = NAN;
+        info.projection = 0.0;
+        if (has_plan) {
+            for (i = 0; i < RTI_NU; ++i) u_apply[i] = clip(us[i], rti_u_min[i], rti_u_max[i]);
+            info.status = RTI_FALLBACK_SHIFTED_PLAN;
+        } else {
+            rti_terminal_law(x, rti_K, rti_p, u_apply);
+            for (i = 0; i < RTI_NU; ++i) u_apply[i] = clip(u_apply[i], rti_u_min[i], rti_u_max[i]);
+            info.status = RTI_FALLBACK_TERMINAL_LAW;
+        }
+    }
+    shift_pending = 1;
+    info.mu = mu;
+    info.rho = SOLVER->settings->rho;
+    info.steps += 1;
+    memcpy(u, u_apply, sizeof u_apply);
+    return info.status;
+}
+
+const rti_info_t *rti_status(void) { return &info; }
+
+void rti_get_plan(double *xs_out, double *us_out, double *y_out)
+{
+    memcpy(xs_out, xs, sizeof xs);
+    memcpy(us_out, us, sizeof us);
+    if (y_out) memcpy(y_out, y, sizeof y);
+}

@@ -1,0 +1,229 @@
+"""Drive the exported C controller (codegen/c_export.py) from Python through ctypes.
+
+:class:`CController` exports a built :class:`rti_qih.rti.RTIController`, builds the folder with
+its Makefile (the system's C compiler, ``make``) and offers the same ``reset`` / ``prepare`` /
+``feedback`` / ``step`` protocol, so :func:`rti_qih.closed_loop.simulate` runs it unchanged.
+The start-up SQP stays in Python: ``reset(x0)`` runs the Python controller's ``reset`` and loads
+its converged plan, duals, terminal multiplier and OSQP rho into the C controller
+(``rti_set_plan``); every later step runs in C only.
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from codegen.c_export import export_c, plan_state
+from rti_qih.rti import RTIController, StepRecords
+from rti_qih.validation import as_finite_array
+
+
+class RTIInfo(ctypes.Structure):
+    """Mirror of ``rti_info_t`` (rti.h)."""
+
+    _fields_ = [("status", ctypes.c_int), ("osqp_status", ctypes.c_int), ("iterations", ctypes.c_int),
+                ("slack", ctypes.c_double), ("projection", ctypes.c_double), ("mu", ctypes.c_double),
+                ("rho", ctypes.c_double), ("level", ctypes.c_double), ("steps", ctypes.c_long)]
+
+
+def compiler() -> str | None:
+    """The C compiler the Makefile will use ($CC or gcc), or None when it (or make) is missing."""
+    cc = os.environ.get("CC", "gcc")
+    if shutil.which(cc) is None or shutil.which("make") is None:
+        return None
+    return cc
+
+
+def build(folder, targets=("librti.so",), make_args=(), clean: bool = False) -> str:
+    """Run ``make`` in an exported folder; returns the compiler output (stdout and stderr).
+    Raises RuntimeError with that output when the build fails."""
+    folder = Path(folder)
+    if compiler() is None:
+        raise RuntimeError("no C compiler: install gcc (or set CC) and make to build the exported controller")
+    if clean:
+        subprocess.run(["make", "-C", str(folder), "clean"], capture_output=True, text=True, check=False)
+    jobs = str(max(1, min(8, os.cpu_count() or 1)))
+    proc = subprocess.run(["make", "-C", str(folder), "-j", jobs, *make_args, *targets], capture_output=True,
+                          text=True, check=False)
+    out = proc.stdout + proc.stderr
+    if proc.returncode != 0:
+        raise RuntimeError(f"building {folder} failed:\n{out}")
+    return out
+
+
+def _ptr(a: np.ndarray):
+    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+class CController:
+    """The C controller exported from ``controller`` (an RTIController), in the Python loop.
+
+    folder: where to export and build (default: a new temporary folder).  The Python controller
+    is kept as :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the
+    Python controller's (prepare_ns and feedback_ns measured around the ctypes calls).
+    """
+
+    def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000):
+        self.reference = controller
+        self.ocp = controller.ocp
+        self.model = controller.model
+        self.folder = Path(tempfile.mkdtemp(prefix="rti_c_")) if folder is None else Path(folder)
+        export_c(controller, self.folder)
+        self.build_log = build(self.folder)
+        self.lib = ctypes.CDLL(str((self.folder / "librti.so").resolve()))
+        lib = self.lib
+        dp = ctypes.POINTER(ctypes.c_double)
+        lib.rti_init.restype = ctypes.c_int
+        lib.rti_set_plan.argtypes = [dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_int]
+        lib.rti_set_plan.restype = ctypes.c_int
+        lib.rti_set_rollout.argtypes = [dp]
+        lib.rti_prepare.restype = ctypes.c_int
+        lib.rti_feedback.argtypes = [dp, dp]
+        lib.rti_feedback.restype = ctypes.c_int
+        lib.rti_status.restype = ctypes.POINTER(RTIInfo)
+        lib.rti_get_plan.argtypes = [dp, dp, dp]
+        lib.rti_simulate.argtypes = [dp, dp, ctypes.c_double, ctypes.c_int, dp]
+        lib.rti_init.argtypes = []
+        lay = controller.layout
+        self.nx, self.nu, self.N, self.m = lay.nx, lay.nu, lay.N, lay.m
+        self._x = np.zeros(self.nx)
+        self._u = np.zeros(self.nu)
+        self._x_ptr, self._u_ptr = _ptr(self._x), _ptr(self._u)
+        self._info = lib.rti_status().contents
+        self.records = StepRecords(record_capacity, self.nx)
+        self.startup = None
+        self._prepare_ns = 0
+        self._check(lib.rti_init(), "rti_init")
+
+    @staticmethod
+    def _check(code: int, what: str) -> None:
+        if code != 0:
+            raise RuntimeError(f"{what}: OSQP error code {code}")
+
+    # -- start ----------------------------------------------------------------------------
+    def load_plan(self, controller: RTIController | None = None) -> None:
+        """Continue from the state of a Python controller (default: the reference): its plan,
+        duals, terminal multiplier, OSQP rho and pending shift."""
+        s = plan_state(self.reference if controller is None else controller)
+        xs, us, y = (np.ascontiguousarray(s[k], dtype=float) for k in ("xs", "us", "y"))
+        self._check(self.lib.rti_set_plan(_ptr(xs), _ptr(us), _ptr(y), s["mu"], s["rho"], int(s["has_plan"]),
+                                          int(s["shift_pending"])), "rti_set_plan")
+        self.records.clear()
+
+    def reset(self, x0, **startup_options):
+        """Start-up at x0: the Python controller's SQP (``RTIController.reset``), then its plan
+        loaded into the C controller.  Returns the start-up report."""
+        self.startup = self.reference.reset(x0, **startup_options)
+        self.load_plan()
+        return self.startup
+
+    def reset_rollout(self, x0) -> None:
+        """Start without the SQP: the terminal law rolled out from x0 and clipped to U (C only)."""
+        x0 = np.ascontiguousarray(as_finite_array(x0, "x0", (self.nx,)))
+        self._check(self.lib.rti_set_rollout(_ptr(x0)), "rti_set_rollout")
+        self.records.clear()
+
+    # -- phases ---------------------------------------------------------------------------
+    def prepare(self) -> None:
+        t0 = time.perf_counter_ns()
+        code = self.lib.rti_prepare()
+        self._prepare_ns = time.perf_counter_ns() - t0
+        self._check(code, "rti_prepare")
+
+    def feedback(self, x) -> np.ndarray:
+        """Feedback at the measured state x (nx,); returns u (nu,).  Raises ValueError for a
+        wrong shape or a non-finite state (as the Python controller)."""
+        x = as_finite_array(x, "x", (self.nx,))
+        self._x[:] = x
+        t0 = time.perf_counter_ns()
+        self.lib.rti_feedback(self._x_ptr, self._u_ptr)
+        elapsed = time.perf_counter_ns() - t0
+        self._record(elapsed)
+        return self._u.copy()
+
+    def step(self, x) -> np.ndarray:
+        self.prepare()
+        return self.feedback(x)
+
+    def _record(self, feedback_ns: int) -> None:
+        r, info = self.records, self._info
+        i = r.count % r.capacity
+        r.prepare_ns[i] = self._prepare_ns
+        r.feedback_ns[i] = feedback_ns
+        r.status[i] = info.status
+        r.osqp_status[i] = info.osqp_status
+        r.iterations[i] = info.iterations
+        r.osqp_solve_ns[i] = 0
+        r.slack[i] = info.slack
+        r.projection[i] = info.projection
+        xs, _ = self.plan
+        r.plan_xN[i] = xs[-1]
+        r.count += 1
+
+    # -- inspection -----------------------------------------------------------------------
+    def status(self) -> dict:
+        """The C controller's statistics of the last step (``rti_status``)."""
+        info = self._info
+        return {name: getattr(info, name) for name, _ in RTIInfo._fields_}
+
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current trajectory (nodes (N+1, nx), inputs (N, nu)), copies."""
+        xs, us = np.zeros((self.N + 1, self.nx)), np.zeros((self.N, self.nu))
+        self.lib.rti_get_plan(_ptr(xs), _ptr(us), None)
+        return xs, us
+
+    @property
+    def duals(self) -> np.ndarray:
+        """OSQP's scaled duals of the last solved QP (m,)."""
+        xs, us, y = np.zeros((self.N + 1, self.nx)), np.zeros((self.N, self.nu)), np.zeros(self.m)
+        self.lib.rti_get_plan(_ptr(xs), _ptr(us), _ptr(y))
+        return y
+
+    def simulate(self, x, u, h: float, steps: int) -> np.ndarray:
+        """The C model's RK4: ``steps`` steps of size h [s] from x under constant u -> (nx,)."""
+        x = np.ascontiguousarray(as_finite_array(x, "x", (self.nx,)))
+        u = np.ascontiguousarray(as_finite_array(u, "u", (self.nu,)))
+        out = np.zeros(self.nx)
+        self.lib.rti_simulate(_ptr(x), _ptr(u), float(h), int(steps), _ptr(out))
+        return out
+
+    def terminal_levels(self) -> np.ndarray:
+        """E at the last node of each recorded step's plan."""
+        return self.ocp.terminal.level(self.model, self.records.view("plan_xN"))
+
+
+def lockstep(python: RTIController, c: CController, x0, duration: float = 10.0, plant_substeps: int = 200):
+    """Run the Python and the C controller side by side on the plant driven by the Python
+    controller's inputs (both see the same measured state every step).
+
+    Returns a dict: "u_py", "u_c" (K, nu) inputs, "status_py", "status_c" (K,) statuses,
+    "iter_py", "iter_c" (K,) ADMM iterations, "x" (K+1, nx) plant states.
+    """
+    ocp = python.ocp
+    K = int(round(duration / ocp.delta))
+    python.reset(x0)
+    c.load_plan(python)
+    nx, nu = c.nx, c.nu
+    x = np.empty((K + 1, nx))
+    x[0] = as_finite_array(x0, "x0", (nx,))
+    u_py, u_c = np.empty((K, nu)), np.empty((K, nu))
+    hp = ocp.delta / plant_substeps
+    for k in range(K):
+        u_py[k] = python.step(x[k])
+        u_c[k] = c.step(x[k])
+        xk = x[k].copy()
+        for _ in range(plant_substeps):
+            ocp.model.kernels.rk4_simulate(xk.copy(), u_py[k], ocp.model.p, hp, 1, xk)
+        x[k + 1] = xk
+    return {"u_py": u_py, "u_c": u_c, "status_py": python.records.view("status").copy(),
+            "status_c": c.records.view("status").copy(), "iter_py": python.records.view("iterations").copy(),
+            "iter_c": c.records.view("iterations").copy(), "x": x,
+            "max_rel_input_error": float(np.max(np.abs(u_py - u_c) / (ocp.u_max - ocp.u_min))) if K else math.nan}
