@@ -1,0 +1,137 @@
+"""The exported C controller (codegen/c_export.py) against the Python RTI, step by step."""
+import json
+import math
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from rti_qih.c_harness import CController, build, compiler, lockstep
+from rti_qih.closed_loop import simulate
+from rti_qih.models import robot_arm_cart
+from rti_qih.robot_example import robot_problem, terminal_polytope
+from rti_qih.rti import FALLBACK_SHIFTED_PLAN, FALLBACK_TERMINAL_LAW, RTIController
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler (gcc or $CC) and make on this machine")
+
+STATES = robot_arm_cart.table1_states()
+TOL = 1e-6  # inputs, relative to the bound range
+
+
+def _pair(controller, config, polytope=None, settings=None):
+    ocp = robot_problem(controller, config)
+    poly = terminal_polytope(controller) if polytope else None
+    python = RTIController(ocp, poly, settings=settings)
+    c = CController(RTIController(ocp, poly, settings=settings))
+    return ocp, python, c
+
+
+@pytest.fixture(scope="module", params=[("A", "realtime"), ("B", "paper")], ids=lambda p: "-".join(p))
+def pair(request):
+    return _pair(*request.param)
+
+
+def test_table1_closed_loops_match_the_python_controller(pair):
+    """Four Table 1 closed loops, 10 s, both controllers fed the same plant state every step from
+    the same start-up plan: inputs within 1e-6 of the bound range, identical statuses (every step
+    solved) and ADMM iteration counts."""
+    ocp, python, c = pair
+    for x0 in STATES:
+        run = lockstep(python, c, x0, 10.0)
+        assert run["max_rel_input_error"] <= TOL
+        np.testing.assert_array_equal(run["status_c"], run["status_py"])
+        np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+        assert np.all(run["status_c"] == 1)
+        xs_py, us_py = python.plan
+        xs_c, us_c = c.plan
+        np.testing.assert_allclose(us_c, us_py, rtol=0, atol=1e-9 * 40.0)
+        np.testing.assert_allclose(xs_c, xs_py, rtol=0, atol=1e-9)
+
+
+def test_simulate_runs_the_c_controller(pair):
+    """closed_loop.simulate drives the C controller through reset/step; the same closed loop as
+    with the Python controller (the C controller starts from the Python start-up plan)."""
+    ocp, python, c = pair
+    ref = simulate(python, ocp, STATES[2], 2.0)
+    run = simulate(c, ocp, STATES[2], 2.0)
+    assert np.max(np.abs(run.u - ref.u) / (ocp.u_max - ocp.u_min)) <= TOL
+    assert run.max_input_violation == 0.0
+    assert c.startup.converged
+
+
+def test_polytope_terminal_set_matches():
+    """The polytopic terminal set (A-realtime, Table 1 state 3, 4 s)."""
+    ocp, python, c = _pair("A", "realtime", polytope=True)
+    run = lockstep(python, c, STATES[2], 4.0)
+    assert run["max_rel_input_error"] <= TOL
+    np.testing.assert_array_equal(run["status_c"], run["status_py"])
+
+
+def test_fallback_decisions_match():
+    """With max_iter = 4 most QPs stop unsolved: the C controller falls back exactly when the
+    Python one does, to the shifted plan (after a start-up plan) or to the terminal law (no plan
+    yet: start-up with zero SQP iterations), with the same inputs."""
+    ocp, python, c = _pair("A", "realtime", settings={"max_iter": 4})
+    run = lockstep(python, c, STATES[0], 2.0)
+    assert FALLBACK_SHIFTED_PLAN in python.records.status_names()
+    np.testing.assert_array_equal(run["status_c"], run["status_py"])
+    assert run["max_rel_input_error"] <= TOL
+    python.reset(STATES[3], max_iterations=0)  # no plan: the first fallback is the terminal law
+    c.load_plan(python)
+    x = STATES[3]
+    for _ in range(3):
+        u_py, u_c = python.step(x), c.step(x)
+        assert np.max(np.abs(u_py - u_c) / (ocp.u_max - ocp.u_min)) <= TOL
+    assert python.records.status_names()[0] == FALLBACK_TERMINAL_LAW
+    np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
+
+
+def test_bad_state_is_rejected_and_the_input_stays_in_U(pair):
+    """A non-finite state: the harness raises ValueError (as the Python controller); the C API
+    returns RTI_BAD_STATE with a finite input inside U and can continue."""
+    ocp, python, c = pair
+    c.reset(STATES[0])
+    c.prepare()
+    with pytest.raises(ValueError, match="finite"):
+        c.feedback(np.array([np.nan, 0.0, 0.0, 0.0]))
+    x = np.array([math.inf, 0.0, 0.0, 0.0])
+    u = np.zeros(2)
+    code = c.lib.rti_feedback(x.ctypes.data_as(c._x_ptr.__class__), u.ctypes.data_as(c._x_ptr.__class__))
+    assert code == -3
+    assert np.all(np.isfinite(u)) and np.all(u >= ocp.u_min) and np.all(u <= ocp.u_max)
+    assert np.all(np.isfinite(c.feedback(STATES[0])))
+
+
+def test_rk4_model_matches_the_numba_kernels(pair):
+    """rti_simulate (generated C model, RK4) against the Numba kernel at random points."""
+    ocp, python, c = pair
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.uniform(-1.0, 1.0, 4)
+        u = rng.uniform(ocp.u_min, ocp.u_max)
+        ref = np.empty(4)
+        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.h, ocp.M, ref)
+        np.testing.assert_allclose(c.simulate(x, u, ocp.h, ocp.M), ref, rtol=1e-13, atol=1e-14)
+
+
+def test_own_sources_compile_without_warnings(pair):
+    """-Wall -Wextra (and -Wpedantic -Wshadow) on the controller's own sources: no warning.
+    OSQP's generated sources are built with their own flags (reported by scripts/bench_c.py)."""
+    ocp, python, c = pair
+    log = build(c.folder, targets=("all",), make_args=("WARN=-Wall -Wextra -Wpedantic -Wshadow",), clean=True)
+    own = [line for line in log.splitlines() if "warning" in line and re.search(r"\brti\w*\.[ch]\b", line)]
+    assert own == []
+
+
+def test_static_workspace_and_bench_main(pair):
+    """No dynamic allocation in the library (no malloc/calloc/realloc/free symbol referenced), and
+    the timing main runs a closed loop from the baked start-up plan with every QP solved."""
+    ocp, python, c = pair
+    build(c.folder, targets=("all",))
+    symbols = subprocess.run(["nm", "-u", str(c.folder / "librti.a")], capture_output=True, text=True).stdout
+    assert not re.search(r"\b(malloc|calloc|realloc|free)\b", symbols)
+    out = subprocess.run([str(c.folder / "rti_bench"), "10", "20"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    assert result["steps"] == 10 and all(s == 1 for s in result["status"])
+    assert all(t > 0 for t in result["feedback_ns"])
