@@ -257,6 +257,25 @@ def _cmd_terminal(args) -> None:
     _emit(args, report, format_terminal_report(report))
 
 
+def _cmd_table1(args) -> None:
+    from rti_qih.reproduction import format_table1, table1
+
+    report = table1(horizons=not args.no_horizons)
+    _emit(args, report, format_table1(report))
+
+
+def _cmd_fig1(args) -> None:
+    from rti_qih.reproduction import fig1
+
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise CliError(f"--out: directory {str(out.parent)!r} does not exist")
+    if not 1 <= args.state <= 4:
+        raise CliError(f"--state: expected a Table 1 state number 1..4, got {args.state}")
+    paths = fig1(out, args.state - 1, solver=args.solver)
+    _emit(args, {"plots": [str(p) for p in paths]}, "\n".join(f"wrote {p}" for p in paths))
+
+
 def _cmd_demo(args) -> None:
     from rti_qih.models import robot_arm_cart
 
@@ -529,6 +548,24 @@ def build_parser() -> argparse.ArgumentParser:
     term.add_argument("--facets", type=_positive_int, default=None, help="facets of the terminal polytope")
     term.add_argument("--json", action="store_true", help="print one JSON object")
     term.set_defaults(run=_cmd_terminal)
+
+    t1 = sub.add_parser("table1", help="the paper's Table 1: CPU time of 10 s closed loops, A and B, NLP and RTI",
+                        description="Table 1 reproduced: controller CPU time of a 10 s closed loop per Table 1 "
+                                    "state for controllers A and B (paper configuration) with the full NLP and "
+                                    "the RTI, next to the paper's numbers, B/A ratios, the realtime configuration "
+                                    "for A, and the minimal feasible horizons (JSON key min_horizon_s).")
+    t1.add_argument("--no-horizons", action="store_true", help="skip the minimal-horizon study (about 10 s)")
+    t1.add_argument("--json", action="store_true", help="print one JSON object")
+    t1.set_defaults(run=_cmd_table1)
+
+    f1 = sub.add_parser("fig1", help="the paper's Fig. 1: A solid, B dash-dot, for one Table 1 state and all four",
+                        description="Writes Fig. 1 (phi, r, T1, T2 against time, constraint lines; controller A "
+                                    "solid, B dash-dot) for one Table 1 state, and a four-state overview.")
+    f1.add_argument("--state", type=int, default=1, help="Table 1 state number 1..4 (default 1)")
+    f1.add_argument("--solver", choices=("nlp", "rti"), default="nlp", help="closed loops with the NLP or the RTI")
+    f1.add_argument("--out", default="fig1.png", help="PNG path (the overview is written beside it)")
+    f1.add_argument("--json", action="store_true", help="print one JSON object")
+    f1.set_defaults(run=_cmd_fig1)
 
     loop = sub.add_parser("loop", help="time-budgeted real-time loop against the simulated plant",
                           description="The RTI against the simulated plant with a compute budget per sample "

@@ -344,3 +344,32 @@ def test_plot_input_errors(two_runs):
         profile_figure([("A", "not a result", "-")])
     with pytest.raises(ValueError, match="colors"):
         profile_figure(two_runs, colors=["k"])
+
+
+def test_fig1_writes_the_state_figure_and_the_overview(tmp_path):
+    """`rti-qih fig1 --solver rti` writes Fig. 1 for one Table 1 state and the four-state overview."""
+    out = tmp_path / "fig1.png"
+    status, stdout, _ = run_main(["fig1", "--solver", "rti", "--out", str(out), "--json"])
+    assert status == 0
+    paths = json.loads(stdout)["plots"]
+    assert len(paths) == 2
+    for p in paths:
+        assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("argv", [["fig1", "--state", "5"], ["fig1", "--out", "/no/such/dir/f.png"],
+                                  ["fig1", "--solver", "qp"]])
+def test_fig1_rejects_bad_arguments(argv):
+    status, _, stderr = run_main(argv)
+    assert status == 2
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr
+
+
+@pytest.mark.slow
+def test_table1_json_has_the_documented_keys():
+    """`rti-qih table1 --json` (the closed loops of A and B with the NLP and the RTI, ~30 s)."""
+    status, stdout, _ = run_main(["table1", "--json"])
+    assert status == 0
+    d = json.loads(stdout)
+    assert {"rows", "totals", "min_horizon_s"} <= set(d)
+    assert len(d["rows"]) == 4 and len(d["min_horizon_s"]["A"]) == 4 and len(d["min_horizon_s"]["B"]) == 4
