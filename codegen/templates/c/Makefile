@@ -11,6 +11,7 @@ WARN ?= -Wall -Wextra
 OSQP_WARN ?=
 INCLUDES = -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private
 LDLIBS = -lm
+AR ?= ar
 
 OSQP_SRCS := $(wildcard osqp/src/*.c) $(wildcard osqp/*workspace.c)
 OSQP_OBJS := $(OSQP_SRCS:.c=.o)
@@ -29,10 +30,10 @@ rti_data.o: rti_data.c rti_data.h
 	$(CC) $(CFLAGS) $(WARN) $(INCLUDES) -c $< -o $@
 
 librti.a: $(OWN_OBJS) $(OSQP_OBJS)
-	ar rcs $@ $^
+	$(AR) rcs $@ $^
 
 librti.so: $(OWN_OBJS) $(OSQP_OBJS)
-	$(CC) -shared -o $@ $^ $(LDLIBS)
+	$(CC) $(CFLAGS) -shared -o $@ $^ $(LDLIBS)
 
 rti_bench: rti_bench.c librti.a rti.h
 	$(CC) $(CFLAGS) $(WARN) -D_POSIX_C_SOURCE=199309L $(INCLUDES) rti_bench.c librti.a $(LDLIBS) -o $@

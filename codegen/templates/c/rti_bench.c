@@ -15,7 +15,7 @@
 
 #include "rti.h"
 
-#define MAX_STEPS 100000
+#define MAX_STEPS 20000
 
 static long prep_ns[MAX_STEPS], fb_ns[MAX_STEPS];
 static int status[MAX_STEPS], iters[MAX_STEPS];
