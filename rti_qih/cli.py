@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from rti_qih.latency import format_latency, phase_latency_us
+from rti_qih.validation import positive_float, positive_int
 
 PROG = "rti-qih"
 #: Length of the warm-up closed loop [sampling periods] run before every timed closed loop.
@@ -69,24 +70,18 @@ def parse_x0(text: str) -> tuple[float, float, float, float]:
     return vals
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return v
+def _argument_type(check):
+    """An argparse type from a validation.* check: its message becomes the argparse error."""
+    def convert(text: str):
+        try:
+            return check(text)
+        except (TypeError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("value: ")) from None
+    return convert
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+_positive_float = _argument_type(lambda text: positive_float(text, "value"))
+_positive_int = _argument_type(lambda text: positive_int(int(text), "value"))
 
 
 # -- output ----------------------------------------------------------------------------------
