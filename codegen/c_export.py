@@ -246,7 +246,8 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
     }
     scalars = {"rti_h": ocp.h, "rti_delta": ocp.delta, "rti_alpha": ocp.terminal.alpha,
                "rti_slack_l1": ocp.slack_l1, "rti_slack_l2": ocp.slack_l2, "rti_cost_scaling": sc.c,
-               "rti_plan_mu": state["mu"], "rti_plan_rho": state["rho"]}
+               "rti_plan_mu": state["mu"], "rti_plan_rho": state["rho"],
+               "rti_rho0": float(controller.solver.settings.get("rho", 0.1))}
     H_poly = controller.H_poly
     h_poly = controller.h_poly
     Ax_init = lay.A_data * sc.A_factor

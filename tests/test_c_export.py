@@ -87,6 +87,19 @@ def test_fallback_decisions_match():
     np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
 
 
+def test_rollout_start_matches_an_uniterated_python_start():
+    """rti_set_rollout (pure-C start: terminal law rolled out, no SQP) against the Python
+    controller started with zero SQP iterations: the same inputs and statuses."""
+    ocp, python, c = _pair("A", "realtime")
+    x = STATES[0]
+    python.reset(x, max_iterations=0)
+    c.reset_rollout(x)
+    for _ in range(5):
+        u_py, u_c = python.step(x), c.step(x)
+        assert np.max(np.abs(u_py - u_c) / (ocp.u_max - ocp.u_min)) <= TOL
+    np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
+
+
 def test_bad_state_is_rejected_and_the_input_stays_in_U(pair):
     """A non-finite state: the harness raises ValueError (as the Python controller); the C API
     returns RTI_BAD_STATE with a finite input inside U and can continue."""

@@ -368,7 +368,7 @@ int rti_set_rollout(const double *x0)
     memcpy(xr, x0, sizeof(double) * RTI_NX);
     for (k = 0; k < RTI_N; ++k) law_interval(xr + k * RTI_NX, ur + k * RTI_NU, xr + (k + 1) * RTI_NX);
     memcpy(xr, x0, sizeof(double) * RTI_NX);
-    return rti_set_plan(xr, ur, 0, 0.0, rti_plan_rho, 0, 0);
+    return rti_set_plan(xr, ur, 0, 0.0, rti_rho0, 0, 0); /* the configured rho, as RTIController.reset */
 }
 
 int rti_prepare(void)
