@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,7 @@ def _ptr(a: np.ndarray):
 class CController:
     """The C controller exported from ``controller`` (an RTIController), in the Python loop.
 
-    folder: where to export and build (default: a new temporary folder).  The Python controller
+    folder: where to export and build (default: a temporary folder, removed with the object).  The Python controller
     is kept as :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the
     Python controller's (prepare_ns and feedback_ns measured around the ctypes calls).
     """
@@ -75,6 +76,8 @@ class CController:
         self.ocp = controller.ocp
         self.model = controller.model
         self.folder = Path(tempfile.mkdtemp(prefix="rti_c_")) if folder is None else Path(folder)
+        if folder is None:  # a temporary build: removed with the object (the library stays mapped)
+            weakref.finalize(self, shutil.rmtree, str(self.folder), True)
         export_c(controller, self.folder)
         self.build_log = build(self.folder)
         self.lib = ctypes.CDLL(str((self.folder / "librti.so").resolve()))
