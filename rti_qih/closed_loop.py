@@ -67,6 +67,11 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
     """
     model = ocp.model
     plant = model if plant is None else plant
+    if not isinstance(plant, Model):
+        raise TypeError(f"plant: expected an rti_qih.Model, got {type(plant).__name__}")
+    if (plant.nx, plant.nu) != (model.nx, model.nu):
+        raise ValueError(f"plant: expected a model with nx={model.nx}, nu={model.nu} like the OCP's, got "
+                         f"nx={plant.nx}, nu={plant.nu}")
     x0 = as_finite_array(x0, "x0", (model.nx,))
     duration = positive_float(duration, "duration")
     substeps = positive_int(plant_substeps, "plant_substeps")
@@ -87,12 +92,14 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
     startup = time.perf_counter() - t0
     cpu += startup
     for k in range(K):
-        measured = xs[k] if measurement_noise is None else measurement_noise(k, xs[k].copy())
+        measured = xs[k] if measurement_noise is None else as_finite_array(
+            measurement_noise(k, xs[k].copy()), "measurement_noise (its return value)", (nx,))
         t0 = time.perf_counter()
         u = controller.step(measured)
         cpu += time.perf_counter() - t0
         us[k] = u
-        u_plant = u if input_disturbance is None else input_disturbance(k, u.copy())
+        u_plant = u if input_disturbance is None else as_finite_array(
+            input_disturbance(k, u.copy()), "input_disturbance (its return value)", (nu,))
         base = k * substeps
         for j in range(substeps):
             plant.kernels.rk4_simulate(x_fine[base + j], u_plant, plant.p, hp, 1, x_fine[base + j + 1])

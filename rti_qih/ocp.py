@@ -31,7 +31,15 @@ class OCP:
     u_min, u_max (nu,): input bounds U.  h_min, h_max (nh,): path-constraint bounds (X).
     path_on_grid: the path constraints at every integration grid point (True) or only at the
     shooting nodes 1..N (False).
-    slack_l1, slack_l2: exact (L1) and quadratic penalty weights of the soft path and terminal rows.
+    slack_l1, slack_l2: exact (L1) and quadratic penalty weights of the soft path rows [cost per unit
+    of h], terminal_slack_l1, terminal_slack_l2 those of the terminal rows [cost per unit distance
+    along the terminal row's unit normal].  The L1 weights must exceed the constraints' multipliers
+    for the penalty to be exact (measured on the Table 1 problems: path <= 46, terminal <= 494;
+    the defaults 1e4 leave a factor 20).  When a slack is active (an infeasible state) its
+    multiplier equals the weight and OSQP's iterations grow with it (about 260 / 1100 / no
+    convergence in 20000 iterations at weights 1 / 100 / 1000 for a state 10 deg beyond the bound),
+    so such steps end in the documented fallback rather than in a slack-absorbed solution; lower
+    weights (100 / 1000) solve those, but made one Table 1 start-up stop (A-paper, state 1).
     """
 
     model: Model
@@ -47,6 +55,8 @@ class OCP:
     path_on_grid: bool = True
     slack_l1: float = 1e4
     slack_l2: float = 1e2
+    terminal_slack_l1: float = 1e4
+    terminal_slack_l2: float = 1e2
 
     @property
     def horizon(self) -> float:
@@ -61,7 +71,7 @@ class OCP:
 
 def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: int, *, u_min=None, u_max=None,
              h_min=None, h_max=None, path_on_grid: bool = True, slack_l1: float = 1e4,
-             slack_l2: float = 1e2) -> OCP:
+             slack_l2: float = 1e2, terminal_slack_l1: float = 1e4, terminal_slack_l2: float = 1e2) -> OCP:
     """Validate and build an :class:`OCP`; bounds default to the model's."""
     if not isinstance(model, Model):
         raise TypeError(f"model: expected a rti_qih.Model, got {type(model).__name__}")
@@ -71,6 +81,8 @@ def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: 
         raise ValueError(f"terminal: P/K shapes {terminal.P.shape}/{terminal.K.shape} do not fit the model "
                          f"(nx={model.nx}, nu={model.nu})")
     model.kind(terminal.kind)
+    if not isinstance(path_on_grid, (bool, np.bool_)):
+        raise TypeError(f"path_on_grid: expected True or False, got {path_on_grid!r}")
     M = substeps(delta, h)
     N = positive_int(N, "N")
     bounds = {}
@@ -89,6 +101,8 @@ def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: 
         arr.setflags(write=False)
     return OCP(model, terminal, float(delta), float(h), N, M, path_on_grid=bool(path_on_grid),
                slack_l1=positive_float(slack_l1, "slack_l1"), slack_l2=positive_float(slack_l2, "slack_l2"),
+               terminal_slack_l1=positive_float(terminal_slack_l1, "terminal_slack_l1"),
+               terminal_slack_l2=positive_float(terminal_slack_l2, "terminal_slack_l2"),
                **bounds)
 
 

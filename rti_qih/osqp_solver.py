@@ -51,6 +51,25 @@ STATUS_NAMES = {int(s): s.name.replace("OSQP_", "").lower() for s in osqp.Solver
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 
 
+#: Numeric OSQP settings and the open interval / lower bound they must lie in.
+_POSITIVE = ("rho", "sigma", "eps_prim_inf", "eps_dual_inf", "time_limit", "adaptive_rho_tolerance")
+_NON_NEGATIVE = ("eps_abs", "eps_rel", "check_termination", "scaling", "adaptive_rho_interval", "polish_refine_iter")
+
+
+def check_settings(settings: dict) -> None:
+    """ValueError naming the setting for values OSQP would reject (or misread) at setup."""
+    for key in _POSITIVE:
+        if key in settings and not (isinstance(settings[key], (int, float)) and settings[key] > 0):
+            raise ValueError(f"settings: {key} must be a positive number, got {settings[key]!r}")
+    for key in _NON_NEGATIVE:
+        if key in settings and not (isinstance(settings[key], (int, float)) and settings[key] >= 0):
+            raise ValueError(f"settings: {key} must be a non-negative number, got {settings[key]!r}")
+    if "max_iter" in settings and not (isinstance(settings["max_iter"], int) and settings["max_iter"] >= 1):
+        raise ValueError(f"settings: max_iter must be an integer >= 1, got {settings['max_iter']!r}")
+    if "alpha" in settings and not (isinstance(settings["alpha"], (int, float)) and 0 < settings["alpha"] < 2):
+        raise ValueError(f"settings: alpha must lie in (0, 2), got {settings['alpha']!r}")
+
+
 class SolveInfo(NamedTuple):
     """What one solve returned: OSQP's status value, iterations and its own solve time [s]."""
 
@@ -72,8 +91,13 @@ class QPSolver:
 
     def __init__(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, settings: dict | None = None):
         self.settings = {**REALTIME_SETTINGS, **(settings or {})}
+        check_settings(self.settings)
         self._problem = osqp.OSQP()
-        self._problem.setup(P, np.asarray(q, float), A, np.asarray(l, float), np.asarray(u, float), **self.settings)
+        try:
+            self._problem.setup(P, np.asarray(q, float), A, np.asarray(l, float), np.asarray(u, float),
+                                **self.settings)
+        except (ValueError, TypeError, osqp.OSQPException) as exc:
+            raise ValueError(f"settings: OSQP rejected {settings}: {exc}") from None
         self._solver = self._problem._solver
         self.n, self.m = P.shape[0], A.shape[0]
         self.nnz_P, self.nnz_A = P.nnz, A.nnz

@@ -3,10 +3,11 @@
 Decision variables (deviations from the linearisation trajectory xbar, ubar):
     [dx_0, du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N, s_0, ..., s_{N-1}, s_T]
 with s_k >= 0 the slack shared by the path rows of interval k and s_T the terminal slack.
-The QP variable of each slack is scaled to cost units, shat = slack_l1 * s: its cost is then
-``shat + slack_l2 / (2 slack_l1^2) shat^2`` (the same exact L1 + small L2 penalty) while every
-linear cost coefficient stays O(1), so OSQP's cost scaling is not dominated by the large L1
-weight and the multiplier of ``shat >= 0`` is 1 instead of slack_l1 when the slack is unused.
+The QP variable of each slack is scaled to cost units, shat = l1 * s (l1 = slack_l1 for the path
+slacks, terminal_slack_l1 for the terminal one): its cost is then ``shat + l2 / (2 l1^2) shat^2``
+(the same exact L1 + small L2 penalty) while every linear cost coefficient stays O(1), so OSQP's
+cost scaling is not dominated by the L1 weight and the multiplier of ``shat >= 0`` is 1 instead of
+l1 when the slack is unused.
 
 Rows of A (l <= A z <= u), in this order:
     x0       dx_0 = x - xbar_0                                     (initial-state embedding)
@@ -25,7 +26,7 @@ Rows of A (l <= A z <= u), in this order:
              (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
     slack    s >= 0
 Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
-      + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + slack_l1 * s + 1/2 slack_l2 * s^2.
+      + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + sum over slacks of l1 s + 1/2 l2 s^2.
 
 The sparsity of P (upper triangle) and A is built once with every structural entry explicit,
 so values that happen to be zero never change the pattern; :func:`write_qp_values` writes all
@@ -138,7 +139,7 @@ class QPLayout:
         for f in range(self.nf):
             for j in range(nx):
                 term[f, j] = add(self.row_term + f, self.col_x(N) + j, float(Hp[f, j]))
-            term_s[f] = add(self.row_term + f, self.col_sT, -1.0 / self.ocp.slack_l1)
+            term_s[f] = add(self.row_term + f, self.col_sT, -1.0 / self.ocp.terminal_slack_l1)
         for k in range(N + 1):
             add(self.row_slack + k, self.col_s0 + k, 1.0)
         order = np.lexsort((np.array(rows), np.array(cols)))  # CSC: by column, then row
@@ -183,7 +184,8 @@ class QPLayout:
         self.pos_Pterm = np.where(term >= 0, position[np.maximum(term, 0)], -1)
         self.pos_Pslack = position[sl]
         self.P_data = np.zeros(len(rows))
-        self.P_data[self.pos_Pslack] = self.ocp.slack_l2 / self.ocp.slack_l1**2
+        self.P_data[self.pos_Pslack[:-1]] = self.ocp.slack_l2 / self.ocp.slack_l1**2
+        self.P_data[self.pos_Pslack[-1]] = self.ocp.terminal_slack_l2 / self.ocp.terminal_slack_l1**2
 
     def _dual_shift_map(self) -> np.ndarray:
         """src[r]: the row of the previous QP whose dual warm-starts row r after a shift (-1: none)."""
@@ -209,14 +211,15 @@ class QPLayout:
 
 
 @nb.njit(cache=True)
-def write_qp_values(E, mu, slack_l1, Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, alpha, grid, critical,
-                    u_min, u_max, h_min, h_max, H_poly, h_poly, linearised_ellipsoid, slack_l2, pos_dynA, pos_dynB,
+def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, us, xbarN, dE, HE, alpha, grid,
+                    critical, u_min, u_max, h_min, h_max, H_poly, h_poly, linearised_ellipsoid, path_l2, term_l2,
+                    pos_dynA, pos_dynB,
                     pos_path, pos_path_s, pos_Pblk, pos_Pterm, pos_Pslack, pos_term, pos_term_s, row_dyn, row_in,
                     row_path, row_term, col_s0, Px, Ax, q, l, u, P_factor, A_factor, q_factor, E_row, Px_s, Ax_s,
                     q_s, l_s, u_s):
     """Write every value of the RTI QP in place (CSC data Px, Ax and vectors q, l, u).
 
-    The first three arguments change between calls; the rest are arrays fixed at construction
+    The first four arguments change between calls; the rest are arrays fixed at construction
     (their contents change, the objects do not), so a caller can bind them once.  The scaled
     copies ``*_s`` for OSQP are written at the end (:func:`scale_qp_values`).  Returns |dE|.
 
@@ -234,7 +237,8 @@ def write_qp_values(E, mu, slack_l1, Ssub, g, H, hsub, Jhsub, defects, us, xbarN
     nu = nw - nx
     nh = hsub.shape[2]
     G = 1 if critical else grid.shape[0]
-    inv_l1 = 1.0 / slack_l1
+    inv_l1 = 1.0 / path_l1
+    inv_l1_term = 1.0 / term_l1
     for k in range(N):
         for i in range(nx):
             for j in range(nx):
@@ -294,9 +298,10 @@ def write_qp_values(E, mu, slack_l1, Ssub, g, H, hsub, Jhsub, defects, us, xbarN
             l[row_term + f] = -1e30
             u[row_term + f] = h_poly[f] - acc
     for f in range(pos_term_s.shape[0]):
-        Ax[pos_term_s[f]] = -inv_l1
-    for s in range(pos_Pslack.shape[0]):
-        Px[pos_Pslack[s]] = slack_l2 * inv_l1 * inv_l1
+        Ax[pos_term_s[f]] = -inv_l1_term
+    for s in range(N):
+        Px[pos_Pslack[s]] = path_l2 * inv_l1 * inv_l1
+    Px[pos_Pslack[N]] = term_l2 * inv_l1_term * inv_l1_term
     for s in range(col_s0, q.shape[0]):
         q[s] = 1.0
     scale_qp_values(Px, Ax, q, l, u, P_factor, A_factor, q_factor, E_row, Px_s, Ax_s, q_s, l_s, u_s)

@@ -6,6 +6,7 @@ terminal ellipsoid (for an RTI controller with a polytopic terminal set).
 """
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 from rti_qih.ocp import OCP, configuration, make_ocp
@@ -45,8 +46,11 @@ def robot_problem(controller: str = "A", config: str = "realtime", *, horizon: f
     ocp_options go to :func:`rti_qih.ocp.make_ocp`."""
     cfg = configuration(config)
     design = terminal_design(_check_controller(controller))
-    T = cfg["horizon"][controller] if horizon is None else float(horizon)
-    N = int(round(T / cfg["delta"]))
+    try:
+        T = cfg["horizon"][controller] if horizon is None else float(horizon)
+    except (TypeError, ValueError):
+        raise TypeError(f"horizon: expected a number of seconds, got {horizon!r}") from None
+    N = int(round(T / cfg["delta"])) if math.isfinite(T) else 0
     if N < 1 or abs(N * cfg["delta"] - T) > 1e-9:
         raise ValueError(f"horizon: expected a positive multiple of delta={cfg['delta']} s, got {horizon}")
     return make_ocp(robot_arm_cart.model(), design, cfg["delta"], cfg["h"], N, **ocp_options)

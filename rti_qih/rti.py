@@ -32,7 +32,7 @@ from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
 from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values
-from rti_qih.validation import as_finite_array
+from rti_qih.validation import as_finite_array, positive_int
 
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
@@ -63,10 +63,11 @@ def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws):
 
 
 @nb.njit(cache=True)
-def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_l1):
+def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1):
     """Full step: xs, us += D zhat (unscaled); u_apply = us[0] clipped to U.
 
-    Returns (largest slack in constraint units, largest move of the input into U)."""
+    Returns (largest slack in constraint units, largest move of the input into U); the slack
+    variables are the path slacks (weight 1/inv_path_l1) then the terminal one."""
     N, nx, nu = us.shape[0], xs.shape[1], us.shape[1]
     nw = nx + nu
     for k in range(N):
@@ -78,14 +79,16 @@ def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_l1):
     for i in range(nx):
         xs[N, i] += zhat[c0 + i] * D[c0 + i]
     slack = 0.0
-    for s in range(c0 + nx, zhat.shape[0]):
-        slack = max(slack, zhat[s] * D[s])
+    for s in range(c0 + nx, zhat.shape[0] - 1):
+        slack = max(slack, zhat[s] * D[s] * inv_path_l1)
+    last = zhat.shape[0] - 1
+    slack = max(slack, zhat[last] * D[last] * inv_term_l1)
     projection = 0.0
     for j in range(nu):
         v = min(max(us[0, j], u_min[j]), u_max[j])
         projection = max(projection, abs(v - us[0, j]))
         u_apply[j] = v
-    return slack * inv_l1, projection
+    return slack, projection
 
 
 class StepRecords:
@@ -154,6 +157,17 @@ class RTIController:
 
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
                  record_capacity: int = 20000, path_rows: str = "critical"):
+        if not isinstance(ocp, OCP):
+            raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
+        if polytope is not None:
+            H = getattr(polytope, "H", None)
+            h = getattr(polytope, "h", None)
+            if not isinstance(H, np.ndarray) or not isinstance(h, np.ndarray):
+                raise TypeError(f"polytope: expected None or a Polytope (H x <= h), got {type(polytope).__name__}")
+            if H.ndim != 2 or H.shape[1] != ocp.model.nx or h.shape != (H.shape[0],):
+                raise ValueError(f"polytope: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
+                                 f"got {H.shape} and {h.shape}")
+        record_capacity = positive_int(record_capacity, "record_capacity")
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
         self.model = model
@@ -182,7 +196,7 @@ class RTIController:
         self._last_level = 0.0
         self._status = 0
         self._slack = self._projection = 0.0
-        self._slack_l1 = ocp.slack_l1
+        self._weights = [ocp.slack_l1, ocp.terminal_slack_l1]  # L1 weights in use (start-up homotopy)
         self._term_norm = 1.0
         self._mu = 0.0
         self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
@@ -193,7 +207,8 @@ class RTIController:
         lin, o = self.lin, ocp
         self._write_args = (lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N], self.dE,
                             self.HE, o.terminal.alpha, lay.grid, lay.critical_path_rows, o.u_min, o.u_max, o.h_min,
-                            o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, o.slack_l2, lay.pos_dynA,
+                            o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, o.slack_l2,
+                            o.terminal_slack_l2, lay.pos_dynA,
                             lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm, lay.pos_Pslack,
                             lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path, lay.row_term,
                             lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u, self._P_factor, self._A_factor,
@@ -225,7 +240,8 @@ class RTIController:
         lin.evaluate(self.xs, self.us, o.h)
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
-        self._term_norm = write_qp_values(self._last_level, self._mu, self._slack_l1, *self._write_args)
+        self._term_norm = write_qp_values(self._last_level, self._mu, self._weights[0], self._weights[1],
+                                          *self._write_args)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP."""
@@ -271,24 +287,41 @@ class RTIController:
         self.solver.warm_start(self.z_ws, self.y_ws)
         info = self.solver.solve()
         if info.status_val == SOLVED:
-            zhat, self.y = self.solver.solution()
-            if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
-                self._mu = max(float(self.y[lay.row_term]) * sc.E[lay.row_term] / sc.c, 0.0) / self._term_norm
-            self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
-                                                        self.ocp.u_max, self.u_apply, 1.0 / self._slack_l1)
-            self._has_plan = True
-            self._status = info.status_val
+            zhat, y = self.solver.solution()
+            if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
+                self.y = y
+                if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
+                    self._mu = max(float(y[lay.row_term]) * sc.E[lay.row_term] / sc.c, 0.0) / self._term_norm
+                self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
+                                                            self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
+                                                            1.0 / self._weights[1])
+                self._has_plan = True
+                self._status = info.status_val
+                return info
+        self._slack = float("nan")
+        self._projection = 0.0
+        if self._has_plan and np.all(np.isfinite(self.us[0])):
+            np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
+            self._status = -1
         else:
-            self._slack = float("nan")
-            self._projection = 0.0
-            if self._has_plan:
-                np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
-                self._status = -1
-            else:
-                self.u_apply[:] = self.ocp.terminal.law(self.model, x)
-                np.clip(self.u_apply, self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
-                self._status = -2
+            self._terminal_law_fallback(x)
+            self._status = -2
         return info
+
+    def _terminal_law_fallback(self, x) -> None:
+        """u_apply = the terminal law at x clipped to U (0 projected onto U if that is not finite);
+        a non-finite plan (a diverged prediction) is replaced by the terminal law rolled out from x."""
+        o = self.ocp
+        if not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
+            self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
+                                                    self.xs, self.us)
+            self.y[:] = 0.0
+            self.y[self.layout.row_slack:] = -self.scaling.c / self.scaling.E[self.layout.row_slack:]
+            self._has_plan = False
+        u = self.ocp.terminal.law(self.model, x)
+        if not np.all(np.isfinite(u)):
+            u = np.zeros(self.model.nu)
+        np.clip(u, o.u_min, o.u_max, out=self.u_apply)
 
     def _record(self, info, feedback_ns: int) -> None:
         r = self.records
@@ -333,7 +366,7 @@ class RTIController:
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
             # terminal rows, and slacks active at the full weight give multipliers of that size,
             # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration
-            self._slack_l1 = min(o.slack_l1, 10.0 ** (it - 1))
+            self._weights[:] = [min(o.slack_l1, 10.0 ** (it - 1)), min(o.terminal_slack_l1, 10.0 ** (it - 1))]
             xs_old, us_old = self.xs.copy(), self.us.copy()
             self.prepare()
             grad = self.q[:self.layout.n_traj].copy()
@@ -344,10 +377,10 @@ class RTIController:
                 self.xs[:], self.us[:] = xs_old, us_old
                 break
             t, step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
-            if step_norm < tol and self._slack_l1 == o.slack_l1:
+            if step_norm < tol and self._weights == [o.slack_l1, o.terminal_slack_l1]:
                 converged = True
                 break
-        self._slack_l1 = o.slack_l1
+        self._weights[:] = [o.slack_l1, o.terminal_slack_l1]
         self.solver.update_settings(**run_settings)
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
@@ -358,8 +391,8 @@ class RTIController:
 
         The step is (xs - xs_old, us - us_old) as the QP solve left it; the merit is objective (3)
         plus nu |defects|_1 (nu = 2 max|multiplier of the dynamics rows| + 1, an exact penalty)
-        plus the slack weight times the path and terminal violations; its directional derivative
-        along the QP step is grad'step - nu |defects|_1 - weight * violations.  Full Gauss-Newton
+        plus the slack weights times the path and terminal violations; its directional derivative
+        along the QP step is grad'step - nu |defects|_1 - the weighted violations.  Full Gauss-Newton
         steps can cycle (the neglected curvature of the dynamics); the search makes the SQP
         converge from the terminal-law guess.  Returns (step length t, t * max|du|).
         """
@@ -369,7 +402,7 @@ class RTIController:
         nu = 2.0 * float(np.abs(y_dyn).max(initial=0.0)) + 1.0
         step = np.concatenate([np.concatenate([dxs[:-1], dus], axis=1).ravel(), dxs[-1]])
         merit0, violation0 = self._merit(xs_old, us_old, nu)
-        slope = float(grad @ step) - nu * defect_norm - self._slack_l1 * violation0
+        slope = float(grad @ step) - nu * defect_norm - violation0
         t = 1.0
         while t > 1.0 / 64 and self._merit(xs_old + t * dxs, us_old + t * dus, nu)[0] > merit0 + 1e-4 * t * slope:
             t *= 0.5
@@ -378,18 +411,19 @@ class RTIController:
         return t, t * float(np.abs(dus).max())
 
     def _merit(self, xs: np.ndarray, us: np.ndarray, nu: float) -> tuple[float, float]:
-        """(L1 merit, path + terminal violation) of a trajectory; see :meth:`_line_search`."""
+        """(L1 merit, weighted path + terminal violation) of a trajectory; see :meth:`_line_search`."""
         o, lay, lin = self.ocp, self.layout, self.lin
         cost = lin.evaluate(np.ascontiguousarray(xs), np.ascontiguousarray(us), o.h)
         dE, HE = np.empty(self.model.nx), np.empty((self.model.nx, self.model.nx))
         level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, dE, HE)
         hs = lin.hsub[:, lay.grid - 1, :]
-        violation = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
+        path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
         if lay.linearised_ellipsoid:
-            violation += max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
+            term = max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
         else:
-            violation += max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
-        return cost + level + nu * float(np.abs(lin.defects).sum()) + self._slack_l1 * violation, violation
+            term = max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
+        violation = self._weights[0] * path + self._weights[1] * term
+        return cost + level + nu * float(np.abs(lin.defects).sum()) + violation, violation
 
     def terminal_levels(self) -> np.ndarray:
         """E at the last node of each recorded step's plan: the predicted terminal level, which can

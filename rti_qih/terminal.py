@@ -94,6 +94,8 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tupl
 
 
 def _weights(model: Model, Q, R):
+    if not isinstance(model, Model):
+        raise TypeError(f"model: expected an rti_qih.Model, got {type(model).__name__}")
     return (symmetric_matrix(Q, "Q", model.nx, "definite"), symmetric_matrix(R, "R", model.nu, "definite"))
 
 

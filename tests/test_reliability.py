@@ -92,8 +92,6 @@ def test_make_ocp_rejects_wrong_types_and_mismatched_design(robot):
         make_ocp(cart_pendulum.model(), terminal_design("A"), **OCP_ARGS)
 
 
-@pytest.mark.xfail(strict=True, reason="make_ocp: path_on_grid='no' is accepted as True (bool('no')); "
-                                       "a non-bool is not rejected")
 def test_make_ocp_rejects_a_non_bool_path_on_grid(robot):
     with pytest.raises(TypeError, match="path_on_grid"):
         make_ocp(robot, terminal_design("A"), **OCP_ARGS, path_on_grid="no")
@@ -111,8 +109,6 @@ def test_robot_problem_rejects_bad_arguments(args, kwargs, match):
         robot_problem(*args, **kwargs)
 
 
-@pytest.mark.xfail(strict=True, reason="robot_problem: horizon=nan raises 'cannot convert float NaN to integer' "
-                                       "and horizon='x' 'could not convert string to float', neither names horizon")
 @pytest.mark.parametrize("horizon", [math.nan, "x"])
 def test_robot_problem_names_a_non_numeric_horizon(horizon):
     with pytest.raises((ValueError, TypeError), match="horizon"):
@@ -146,8 +142,6 @@ def test_terminal_design_rejects_bad_arguments(robot, call, exc, match):
         call(robot)
 
 
-@pytest.mark.xfail(strict=True, reason="design_A/design_B: a model that is not a Model raises AttributeError "
-                                       "('str' object has no attribute 'nx'), not TypeError naming model")
 def test_terminal_design_rejects_a_non_model():
     with pytest.raises(TypeError, match="model"):
         T.design_A("robot", robot_arm_cart.Q, robot_arm_cart.R)
@@ -184,31 +178,23 @@ def test_rti_controller_rejects_bad_options(ocp):
         RTIController(ocp, settings={"bogus": 1})
 
 
-@pytest.mark.xfail(strict=True, reason="RTIController: a non-OCP raises AttributeError ('str' object has no "
-                                       "attribute 'model'), not TypeError naming ocp")
 def test_rti_controller_rejects_a_non_ocp():
     with pytest.raises(TypeError, match="ocp"):
         RTIController("A-realtime")
 
 
-@pytest.mark.xfail(strict=True, reason="RTIController: record_capacity=0 is accepted and the first step raises "
-                                       "ZeroDivisionError; -1 and 2.5 raise NumPy errors that do not name it")
 @pytest.mark.parametrize("capacity", [0, -1, 2.5])
 def test_rti_controller_rejects_a_bad_record_capacity(ocp, capacity):
     with pytest.raises((ValueError, TypeError), match="record_capacity"):
         RTIController(ocp, record_capacity=capacity)
 
 
-@pytest.mark.xfail(strict=True, reason="RTIController: polytope='abc' raises AttributeError and a polytope in "
-                                       "R^3 for a 4-state model raises IndexError; neither names polytope")
 @pytest.mark.parametrize("make", [lambda: "abc", lambda: inner_polytope(np.eye(3), 1.0, facets=8, mc_samples=100)])
 def test_rti_controller_rejects_a_bad_polytope(ocp, make):
     with pytest.raises((ValueError, TypeError), match="polytope"):
         RTIController(ocp, polytope=make())
 
 
-@pytest.mark.xfail(strict=True, reason="RTIController(settings={'max_iter': 0}): OSQP prints to stderr and raises "
-                                       "OSQPException(2), not ValueError naming max_iter")
 def test_rti_controller_rejects_an_invalid_osqp_setting(ocp):
     with pytest.raises(ValueError, match="max_iter"):
         RTIController(ocp, settings={"max_iter": 0})
@@ -244,20 +230,16 @@ def test_simulate_rejects_bad_arguments(ocp, kwargs, exc, match):
         simulate(RTIController(ocp), ocp, args.pop("x0"), **args)
 
 
-def test_measurement_hook_returning_nan_is_rejected_by_the_controller(ocp):
-    with pytest.raises(ValueError, match="x: expected finite"):
+def test_measurement_hook_returning_nan_is_rejected_at_once(ocp):
+    with pytest.raises(ValueError, match="measurement_noise .*expected finite"):
         simulate(RTIController(ocp), ocp, STATES[0], 0.4, measurement_noise=lambda k, x: x * np.nan)
 
 
-@pytest.mark.xfail(strict=True, reason="simulate: a plant whose input or state dimension differs from the OCP's "
-                                       "model (cart_pendulum: nu=1) is accepted and integrated with the wrong input")
 def test_simulate_rejects_a_plant_of_other_dimensions(ocp):
     with pytest.raises(ValueError, match="plant"):
         simulate(RTIController(ocp), ocp, STATES[0], 0.4, plant=cart_pendulum.model())
 
 
-@pytest.mark.xfail(strict=True, reason="simulate: an input_disturbance hook returning the wrong shape fails with "
-                                       "NumPy's broadcast error, not a message naming input_disturbance")
 def test_simulate_names_a_bad_input_disturbance_hook(ocp):
     with pytest.raises(ValueError, match="input_disturbance"):
         simulate(RTIController(ocp), ocp, STATES[0], 0.4, input_disturbance=lambda k, u: np.zeros(3))
@@ -389,9 +371,6 @@ def test_large_finite_states_give_finite_inputs_in_U(ocp, x):
     assert set(ctrl.records.status_names()) <= {"solved"} | FALLBACKS
 
 
-@pytest.mark.xfail(strict=True, reason="the RTI can return a NaN input: with a non-finite plan (what a diverged "
-                                       "prediction leaves), the failed step applies np.clip(us[0]) of the shifted "
-                                       "plan, and np.clip(nan) is nan")
 def test_input_stays_finite_when_the_plan_is_not_finite(ocp):
     ctrl = RTIController(ocp)
     ctrl.reset(STATES[2])
