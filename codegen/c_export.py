@@ -213,20 +213,6 @@ def _array(ctype: str, name: str, values, per_line: int = 4) -> tuple[str, str]:
             f"const {ctype} {name}[{flat.size}] = {{\n    {body}\n}};")
 
 
-def _current_rho(controller: "RTIController") -> float:
-    """OSQP's current rho of the controller's solver (adaptive rho changes it during solves)."""
-    return float(controller.solver._solver.get_settings().rho)
-
-
-def plan_state(controller: "RTIController") -> dict:
-    """What the C controller needs to continue from the Python controller's current state:
-    the plan (xs, us), the scaled duals y, the terminal multiplier mu, OSQP's rho, whether a
-    plan exists and whether a shift is pending."""
-    return {"xs": controller.xs.copy(), "us": controller.us.copy(), "y": np.array(controller.y, dtype=float),
-            "mu": float(controller._mu), "rho": _current_rho(controller), "has_plan": bool(controller._has_plan),
-            "shift_pending": bool(controller._shift_pending)}
-
-
 def data_source(controller: "RTIController") -> tuple[str, str]:
     """Texts of ``rti_data.h`` and ``rti_data.c``: every constant of the controller."""
     ocp, lay, sc = controller.ocp, controller.layout, controller.scaling
@@ -234,7 +220,7 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
     nx, nu, nw, nh, N, M = lay.nx, lay.nu, lay.nw, lay.nh, lay.N, ocp.M
     W = np.asarray(ocp.W, dtype=float)
     w_diag = int(np.count_nonzero(W - np.diag(np.diag(W))) == 0)
-    state = plan_state(controller)
+    state = controller.warm_state()
     defines = {
         "RTI_NX": nx, "RTI_NU": nu, "RTI_NW": nw, "RTI_NY": nw, "RTI_NH": nh, "RTI_NP": model.p.size,
         "RTI_N": N, "RTI_M": M, "RTI_NGRID": lay.grid.size, "RTI_G": lay.G, "RTI_NF": lay.nf,

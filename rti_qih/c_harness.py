@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from codegen.c_export import export_c, plan_state
+from codegen.c_export import export_c
 from rti_qih.rti import RTIController, StepRecords
 from rti_qih.validation import as_finite_array
 
@@ -114,7 +114,7 @@ class CController:
     def load_plan(self, controller: RTIController | None = None) -> None:
         """Continue from the state of a Python controller (default: the reference): its plan,
         duals, terminal multiplier, OSQP rho and pending shift."""
-        s = plan_state(self.reference if controller is None else controller)
+        s = (self.reference if controller is None else controller).warm_state()
         xs, us, y = (np.ascontiguousarray(s[k], dtype=float) for k in ("xs", "us", "y"))
         self._check(self.lib.rti_set_plan(_ptr(xs), _ptr(us), _ptr(y), s["mu"], s["rho"], int(s["has_plan"]),
                                           int(s["shift_pending"])), "rti_set_plan")

@@ -124,6 +124,11 @@ class QPSolver:
         self._solver.update_settings(settings)
         self.settings["time_limit"] = seconds
 
+    @property
+    def rho(self) -> float:
+        """The rho OSQP uses now (adaptive rho moves it away from the configured value)."""
+        return float(self._solver.get_settings().rho)
+
     def reset_rho(self) -> None:
         """Back to the configured rho (adaptive rho changes it during solves)."""
         self._solver.update_rho(self.settings.get("rho", 0.1))

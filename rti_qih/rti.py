@@ -425,6 +425,13 @@ class RTIController:
         violation = self._weights[0] * path + self._weights[1] * term
         return cost + level + nu * float(np.abs(lin.defects).sum()) + violation, violation
 
+    def warm_state(self) -> dict:
+        """The iteration state another implementation needs to continue exactly from here (the C
+        export): plan xs (N+1, nx), us (N, nu), scaled duals y (m,), terminal multiplier mu, OSQP's
+        current rho, whether a plan exists, whether a shift is pending before the next linearisation."""
+        return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
+                "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending)}
+
     def terminal_levels(self) -> np.ndarray:
         """E at the last node of each recorded step's plan: the predicted terminal level, which can
         exceed alpha while the linearised terminal row and the defects have not converged."""

@@ -38,7 +38,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from codegen.c_export import plan_state  # noqa: E402
 from rti_qih.c_harness import CController, build  # noqa: E402
 from rti_qih.closed_loop import simulate  # noqa: E402
 from rti_qih.latency import phase_latency_us  # noqa: E402
@@ -91,7 +90,7 @@ def run_case(name: str, duration: float, workdir: Path) -> dict:
     with plan_file.open("w") as fp:
         for x0 in states:
             python.reset(x0)
-            s = plan_state(python)
+            s = python.warm_state()
             nums = [*np.asarray(x0).ravel(), *s["xs"].ravel(), *s["us"].ravel(), *s["y"].ravel(), s["mu"], s["rho"]]
             fp.write(" ".join(repr(float(v)) for v in nums) + "\n")
     bench_cmd = [str(c.folder / "rti_bench"), str(steps), "200", str(plan_file)]
