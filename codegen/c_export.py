@@ -36,7 +36,7 @@ import scipy.sparse as sps
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from codegen.generate import KIND_FEEDBACK_LINEARISED, _Symbols, load_spec
+from codegen.generate import KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, load_spec
 from codegen.spec import ModelSpec
 
 if TYPE_CHECKING:
@@ -47,9 +47,11 @@ OSQP_PREFIX = "rtiq_"
 _INDEX = re.compile(r"^(\w+)\[(\d+), (\d+)\]$")
 
 
-class _CKernelPrinter(C99CodePrinter):
-    """C99 printer: small integer powers unrolled into products (as the Numba printer does),
-    ``D[i, j]`` symbols flattened to row-major ``D[i*cols + j]``, floats printed round-trip."""
+class _CKernelPrinter(NumericPrinting, C99CodePrinter):
+    """C99 printer with the Numba printer's numeric rules (codegen.generate.NumericPrinting);
+    ``D[i, j]`` symbols flattened to row-major ``D[i*cols + j]``."""
+
+    sqrt_function = "sqrt"
 
     def __init__(self, cols: dict):
         super().__init__()
@@ -61,26 +63,6 @@ class _CKernelPrinter(C99CodePrinter):
             name, i, j = match.group(1), int(match.group(2)), int(match.group(3))
             return f"{name}[{i * self.cols[name] + j}]"
         return super()._print_Symbol(expr)
-
-    def _print_Pow(self, expr, rational=False):
-        base, exp = expr.as_base_exp()
-        if exp.is_Integer and 1 < abs(int(exp)) <= 4:
-            prod = "*".join([self.parenthesize(base, 100)] * abs(int(exp)))
-            return f"({prod})" if exp > 0 else f"(1.0/({prod}))"
-        if exp == -1:
-            return f"(1.0/{self.parenthesize(base, 100)})"
-        if exp == sp.Rational(1, 2):
-            return f"sqrt({self._print(base)})"
-        return super()._print_Pow(expr, rational=rational)
-
-    def _print_Float(self, expr):
-        return repr(float(expr))
-
-    def _print_Integer(self, expr):
-        return f"{int(expr)}.0"
-
-    def _print_Rational(self, expr):
-        return f"({int(expr.p)}.0/{int(expr.q)}.0)"
 
 
 def _c_target(target: str, cols: dict) -> str:

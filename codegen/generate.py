@@ -39,16 +39,22 @@ KIND_FEEDBACK_LINEARISED = 1
 _INLINE = "@nb.njit(cache=True, inline='always')"
 
 
-class _KernelPrinter(PythonCodePrinter):
-    """Python printer with small integer powers unrolled into products (Numba-friendly)."""
+class NumericPrinting:
+    """Printing rules shared by the Numba (Python) and C kernel printers, so both evaluate the same
+    arithmetic: small integer powers unrolled into products, reciprocals as divisions, floats
+    printed round-trip, integers and rationals as floating-point literals."""
+
+    sqrt_function = "math.sqrt"
 
     def _print_Pow(self, expr, rational=False):
         base, exp = expr.as_base_exp()
         if exp.is_Integer and 1 < abs(int(exp)) <= 4:
             prod = "*".join([self.parenthesize(base, 100)] * abs(int(exp)))
             return f"({prod})" if exp > 0 else f"(1.0/({prod}))"
+        if exp == -1:
+            return f"(1.0/{self.parenthesize(base, 100)})"
         if exp == sp.Rational(1, 2):
-            return f"math.sqrt({self._print(base)})"
+            return f"{self.sqrt_function}({self._print(base)})"
         return super()._print_Pow(expr, rational=rational)
 
     def _print_Float(self, expr):
@@ -59,6 +65,10 @@ class _KernelPrinter(PythonCodePrinter):
 
     def _print_Rational(self, expr):
         return f"({int(expr.p)}.0/{int(expr.q)}.0)"
+
+
+class _KernelPrinter(NumericPrinting, PythonCodePrinter):
+    """Python printer for the Numba kernels."""
 
 
 _PRINTER = _KernelPrinter({"fully_qualified_modules": True, "standard": "python3"})

@@ -31,7 +31,7 @@ HAS_FEEDBACK_LINEARISATION = False
 def f(x, u, p, out):
     """ODE right-hand side f(x, u) -> out (4,)."""
     t0 = math.sin(x[1])
-    t1 = 1.0/(p[0] + p[1]*(t0*t0))
+    t1 = (1.0/(p[0] + p[1]*(t0*t0)))
     t2 = p[2]*(x[3]*x[3])
     t3 = math.cos(x[1])
     t4 = p[1]*t0
@@ -47,7 +47,7 @@ def f_jac(x, u, p, out, dx, du):
     t0 = math.sin(x[1])
     t1 = (t0*t0)
     t2 = p[1]*t1
-    t3 = 1.0/(p[0] + t2)
+    t3 = (1.0/(p[0] + t2))
     t4 = p[2]*(x[3]*x[3])
     t5 = math.cos(x[1])
     t6 = p[3]*t5
@@ -92,7 +92,7 @@ def f_fwd(x, u, p, D, out, dout):
     t0 = math.sin(x[1])
     t1 = (t0*t0)
     t2 = p[1]*t1
-    t3 = 1.0/(p[0] + t2)
+    t3 = (1.0/(p[0] + t2))
     t4 = (x[3]*x[3])
     t5 = p[2]*t4
     t6 = math.cos(x[1])
@@ -100,7 +100,7 @@ def f_fwd(x, u, p, D, out, dout):
     t8 = t5 - t7
     t9 = p[1]*t0
     t10 = t8*t9 + u[0]
-    t11 = 1.0/p[2]
+    t11 = (1.0/p[2])
     t12 = p[0] + p[1]
     t13 = t6*t9
     t14 = -p[3]*t0*t12 + t13*t5 + t6*u[0]

@@ -42,7 +42,7 @@ def f(x, u, p, out):
 def f_jac(x, u, p, out, dx, du):
     """ODE right-hand side f(x, u) and its exact Jacobians dx (4, nx), du (4, nu)."""
     t0 = p[3] + x[2]
-    t1 = 1.0/(p[0]*(t0*t0) + p[2])
+    t1 = (1.0/(p[0]*(t0*t0) + p[2]))
     t2 = x[1]*x[3]
     t3 = 2.0*t0
     t4 = p[0]*t2*t3 - u[0]
@@ -84,7 +84,7 @@ def f_jac(x, u, p, out, dx, du):
 def f_fwd(x, u, p, D, out, dout):
     """ODE right-hand side f(x, u) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
     t0 = p[3] + x[2]
-    t1 = 1.0/(p[0]*(t0*t0) + p[2])
+    t1 = (1.0/(p[0]*(t0*t0) + p[2]))
     t2 = x[1]*x[3]
     t3 = 2.0*t0
     t4 = p[0]*t2*t3 - u[0]
@@ -346,7 +346,7 @@ def _stage_output_fl_jac(x, u, p, out, dx, du):
     t2 = 2.0*p[0]
     t3 = t1*t2
     t4 = t0*t3 - u[0]
-    t5 = 1.0/(p[0]*(t1*t1) + p[2])
+    t5 = (1.0/(p[0]*(t1*t1) + p[2]))
     t6 = t5*(p[0]*(p[3]*p[3]) + p[2])
     t7 = p[0]*p[1]
     t8 = t7*(x[1]*x[1])
@@ -402,7 +402,7 @@ def _stage_output_fl_fwd(x, u, p, D, out, dout):
     t1 = p[3] + x[2]
     t2 = 2.0*t1
     t3 = p[0]*t0*t2 - u[0]
-    t4 = 1.0/(p[0]*(t1*t1) + p[2])
+    t4 = (1.0/(p[0]*(t1*t1) + p[2]))
     t5 = t4*(p[0]*(p[3]*p[3]) + p[2])
     t6 = p[0]*p[1]
     t7 = t6*(x[1]*x[1])
@@ -478,7 +478,7 @@ def fl_control_jac(x, v, p, out, dx, dv):
     t1 = p[3] + x[2]
     t2 = 2.0*p[0]
     t3 = t1*t2
-    t4 = 1.0/(p[0]*(p[3]*p[3]) + p[2])
+    t4 = (1.0/(p[0]*(p[3]*p[3]) + p[2]))
     t5 = t4*(p[0]*(t1*t1) + p[2])
     t6 = p[0]*p[1]*(x[1]*x[1])
     t7 = t3*x[1]
@@ -519,7 +519,7 @@ def fl_linear(p, A, B):
     A[3, 3] = 0.0
     B[0, 0] = 0.0
     B[0, 1] = 0.0
-    B[1, 0] = 1.0/(p[0]*(p[3]*p[3]) + p[2])
+    B[1, 0] = (1.0/(p[0]*(p[3]*p[3]) + p[2]))
     B[1, 1] = 0.0
     B[2, 0] = 0.0
     B[2, 1] = 0.0
