@@ -36,7 +36,8 @@ import scipy.sparse as sps
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from codegen.generate import KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, load_spec
+from codegen.generate import (KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, forward_sensitivity_assignments,
+                              load_spec)
 from codegen.spec import ModelSpec
 
 if TYPE_CHECKING:
@@ -92,21 +93,6 @@ def _c_kernel(name: str, args: str, doc: str, assignments, cols: dict) -> list[s
     return lines
 
 
-def _fwd_assignments(exprs, sym: _Symbols, uses_u: bool):
-    """Value and forward-sensitivity assignments of a vector function, as codegen.generate builds them."""
-    n = len(exprs)
-    e = sp.Matrix(sym(exprs)) if n else sp.zeros(0, 1)
-    jx = e.jacobian(sym.x)
-    dw = jx * sym.D
-    if uses_u:
-        ju = e.jacobian(sym.u)
-        for j in range(sym.nu):
-            dw[:, sym.nx + j] += ju[:, j]
-    assign = [(f"out[{i}]", e[i]) for i in range(n)]
-    assign += [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)]
-    return assign
-
-
 def model_source(spec: ModelSpec, kind: int) -> str:
     """Text of ``rti_model.h``: the model kernels of ``spec`` for output kind ``kind``."""
     spec.validate()
@@ -130,12 +116,12 @@ def model_source(spec: ModelSpec, kind: int) -> str:
     args_u = "const double *x, const double *u, const double *p, const double *D, double *out, double *dout"
     args_x = "const double *x, const double *p, const double *D, double *out, double *dout"
     lines += _c_kernel("rti_f_fwd", args_u, "f and its forward sensitivity dout (nx, nw) = f_x D + f_u [0 I]",
-                       _fwd_assignments(spec.rhs, sym, True), cols)
+                       forward_sensitivity_assignments(spec.rhs, sym, True), cols)
     lines += _c_kernel("rti_stage_output_fwd", args_u,
                        f"stage output y (ny) of kind {kind} and its forward sensitivity dout (ny, nw)",
-                       _fwd_assignments(stage, sym, True), cols)
+                       forward_sensitivity_assignments(stage, sym, True), cols)
     lines += _c_kernel("rti_path_fwd", args_x, "path functions h(x) (nh) and their forward sensitivity (nh, nw)",
-                       _fwd_assignments(spec.path, sym, False), cols)
+                       forward_sensitivity_assignments(spec.path, sym, False), cols)
     ty = sp.Matrix(sym(terminal))
     tj = ty.jacobian(sym.x)
     lines += _c_kernel("rti_terminal_output_jac", "const double *x, const double *p, double *out, double *dx",

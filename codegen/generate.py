@@ -126,17 +126,24 @@ def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix
         args.append("du")
     out += _kernel(f"{name}_jac", args, f"{doc} and its exact Jacobians dx ({n}, nx)"
                    + (f", du ({n}, nu)." if uses_u else "."), assign)
-    # forward sensitivity: d/dw of e(X(w), u) with dX/dw = D and du/dw = [0 I]
-    dw = jx * sym.D
+    out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
+                   f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].",
+                   forward_sensitivity_assignments(exprs, sym, uses_u))
+    return out
+
+
+def forward_sensitivity_assignments(exprs, sym: _Symbols, uses_u: bool) -> list:
+    """[(target, expr)] of e(x[, u]) -> out and its forward sensitivity d/dw e(X(w), u) -> dout,
+    with dX/dw = D and du/dw = [0 I] (w = (x0, u) of the interval)."""
+    n = len(exprs)
+    e = sp.Matrix(sym(exprs)) if n else sp.zeros(0, 1)
+    dw = e.jacobian(sym.x) * sym.D
     if uses_u:
         ju = e.jacobian(sym.u)
         for j in range(sym.nu):
             dw[:, sym.nx + j] += ju[:, j]
-    assign = [(f"out[{i}]", e[i]) for i in range(n)]
-    assign += [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)]
-    out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
-                   f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].", assign)
-    return out
+    return ([(f"out[{i}]", e[i]) for i in range(n)]
+            + [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)])
 
 
 def _dispatch(name, args, doc, branches):
