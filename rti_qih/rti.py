@@ -41,6 +41,8 @@ if TYPE_CHECKING:
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
+#: Fixed rho values a start-up QP is retried with when OSQP (adaptive rho) does not solve it.
+STARTUP_RETRY_RHO = (1.0, 10.0)
 #: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
 STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": True, "polish_refine_iter": 10}
 
@@ -359,7 +361,8 @@ class RTIController:
         self._shift_pending = False
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
         startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
-        run_settings = self.solver.current_settings(startup_settings)
+        run_settings = self.solver.current_settings([*startup_settings, "adaptive_rho", "rho"])
+        fixed = {"adaptive_rho": run_settings["adaptive_rho"], "rho": run_settings["rho"]}
         self.solver.update_settings(**startup_settings)
         self.solver.reset_rho()
         for it in range(1, max_iterations + 1):
@@ -373,6 +376,15 @@ class RTIController:
             defect_norm = float(np.abs(self.lin.defects).sum())
             info = self._solve_at(x0)
             qp_iters += info.iterations
+            for rho in STARTUP_RETRY_RHO if info.status_val != SOLVED else ():
+                # adaptive rho can run away on a QP whose solution sits on many active rows (it
+                # did on one Table 1 start-up); a fixed rho then converges in ~100 iterations
+                self.solver.update_settings(adaptive_rho=False, rho=rho)
+                info = self._solve_at(x0)
+                qp_iters += info.iterations
+                if info.status_val == SOLVED:
+                    break
+            self.solver.update_settings(**fixed)
             if info.status_val != SOLVED:
                 self.xs[:], self.us[:] = xs_old, us_old
                 break

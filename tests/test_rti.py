@@ -155,3 +155,18 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
     assert abs(cost - ref.cost) <= 1e-8 * ref.cost
     assert np.abs(us - ref.u).max() <= 1e-5 * 40.0
     assert abs(np.abs(ctrl.lin.hsub).max() - robot_arm_cart.X1_MAX) < 1e-6
+
+
+def test_startup_retries_a_qp_that_adaptive_rho_does_not_solve():
+    """With lower exact-penalty weights (path 100, terminal 1000; still above the multipliers of
+    this problem) the start-up QP at SQP iteration 7 from Table 1 state 1 (A-paper) is not solved
+    by OSQP with adaptive rho (it drives rho to ~500); the retry with a fixed rho solves it and the
+    start-up converges to the same optimum as with the default weights."""
+    ocp = robot_problem("A", "paper", slack_l1=100.0, slack_l2=1.0, terminal_slack_l1=1e3, terminal_slack_l2=10.0)
+    ctrl = RTIController(ocp, None)
+    report = ctrl.reset(STATES[0])
+    assert report.converged
+    reference = RTIController(robot_problem("A", "paper"), None)
+    assert reference.reset(STATES[0]).converged
+    np.testing.assert_allclose(ctrl.plan[1], reference.plan[1], rtol=0, atol=1e-5 * 40.0)
+    assert ctrl.solver.current_settings(["adaptive_rho"])["adaptive_rho"] == 1  # restored after the retry
