@@ -376,15 +376,16 @@ class RTIController:
             defect_norm = float(np.abs(self.lin.defects).sum())
             info = self._solve_at(x0)
             qp_iters += info.iterations
-            for rho in STARTUP_RETRY_RHO if info.status_val != SOLVED else ():
-                # adaptive rho can run away on a QP whose solution sits on many active rows (it
-                # did on one Table 1 start-up); a fixed rho then converges in ~100 iterations
-                self.solver.update_settings(adaptive_rho=False, rho=rho)
-                info = self._solve_at(x0)
-                qp_iters += info.iterations
-                if info.status_val == SOLVED:
-                    break
-            self.solver.update_settings(**fixed)
+            if info.status_val != SOLVED:
+                # adaptive rho can run away on a QP near the solution (it drove rho to ~500 on one
+                # start-up); a fixed rho then converges in ~100 iterations
+                for rho in STARTUP_RETRY_RHO:
+                    self.solver.update_settings(adaptive_rho=False, rho=rho)
+                    info = self._solve_at(x0)
+                    qp_iters += info.iterations
+                    if info.status_val == SOLVED:
+                        break
+                self.solver.update_settings(**fixed)
             if info.status_val != SOLVED:
                 self.xs[:], self.us[:] = xs_old, us_old
                 break
