@@ -313,11 +313,19 @@ class QPScaling:
 
     D (n,) variable scaling, E (m,) row scaling, c cost scaling; P_factor (nnz_P,) and
     A_factor (nnz_A,) multiply the CSC values entrywise; q_factor = c D.
+
+    terminal_row_weight multiplies the terminal rows' scaling on top of Ruiz for the real-time
+    steps (E, A_factor); E_startup, A_factor_startup are the plain Ruiz ones the start-up SQP uses.
+    A larger terminal row scale is a larger effective ADMM step for the terminal multiplier: the
+    first shifted step after the start-up, where that multiplier (~400 at t = 0 for A) has to
+    change, then takes 24-99 instead of 117-183 OSQP iterations (A-realtime; p50 unchanged); the
+    start-up from some states converges only with the plain scaling.
     """
 
     MIN_SCALING, MAX_SCALING = 1e-4, 1e4
 
-    def __init__(self, layout: QPLayout, Px: np.ndarray, Ax: np.ndarray, q: np.ndarray, iterations: int = 10):
+    def __init__(self, layout: QPLayout, Px: np.ndarray, Ax: np.ndarray, q: np.ndarray, iterations: int = 10,
+                 terminal_row_weight: float = 10.0):
         n, m = layout.n, layout.m
         P = sp.csc_matrix((Px.copy(), layout.P_indices, layout.P_indptr), shape=(n, n))
         P_full = (P + sp.triu(P, 1).T).tocsc()
@@ -339,11 +347,15 @@ class QPScaling:
             P_full = P_full * gamma
             q = q * gamma
             c *= gamma
-        self.D, self.E, self.c = D, E, c
+        self.D, self.c, self.E_startup = D, c, E
+        self.E = E.copy()
+        self.E[layout.row_term:layout.row_slack] *= terminal_row_weight
         P_rows = layout.P_indices
         P_cols = np.repeat(np.arange(n), np.diff(layout.P_indptr))
+        A_cols = np.repeat(np.arange(n), np.diff(layout.A_indptr))
         self.P_factor = c * D[P_rows] * D[P_cols]
-        self.A_factor = E[layout.A_indices] * D[np.repeat(np.arange(n), np.diff(layout.A_indptr))]
+        self.A_factor = self.E[layout.A_indices] * D[A_cols]
+        self.A_factor_startup = self.E_startup[layout.A_indices] * D[A_cols]
         self.q_factor = c * D
 
 

@@ -293,7 +293,7 @@ class RTIController:
             if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
                 self.y = y
                 if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
-                    self._mu = max(float(y[lay.row_term]) * sc.E[lay.row_term] / sc.c, 0.0) / self._term_norm
+                    self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
                                                             1.0 / self._weights[1])
@@ -318,7 +318,7 @@ class RTIController:
             self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                     self.xs, self.us)
             self.y[:] = 0.0
-            self.y[self.layout.row_slack:] = -self.scaling.c / self.scaling.E[self.layout.row_slack:]
+            self.y[self.layout.row_slack:] = -self.scaling.c / self._E_row[self.layout.row_slack:]
             self._has_plan = False
         u = self.ocp.terminal.law(self.model, x)
         if not np.all(np.isfinite(u)):
@@ -352,9 +352,11 @@ class RTIController:
         self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                 self.xs, self.us)
         self.xs[0] = x0
+        sc = self.scaling
+        self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
         # dual start consistent with unused slacks (OSQP's convention P z + q + A'y = 0, q = 1)
         self.y[:] = 0.0
-        self.y[self.layout.row_slack:] = -self.scaling.c / self.scaling.E[self.layout.row_slack:]
+        self.y[self.layout.row_slack:] = -sc.c / sc.E_startup[self.layout.row_slack:]
         self.z_ws[:] = 0.0
         self._mu = 0.0
         self._has_plan = False
@@ -395,6 +397,8 @@ class RTIController:
                 break
         self._weights[:] = [o.slack_l1, o.terminal_slack_l1]
         self.solver.update_settings(**run_settings)
+        self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
+        self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
         self.records.clear()
         return self.startup
