@@ -3,20 +3,22 @@
 Per sample:
   prepare()     before the new state is known: shift the trajectory (the appended interval
                 uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
-                write the QP values in place (one kernel), update OSQP (re-scaling and
-                refactorisation happen here).
+                write the QP values in place, scaled with the frozen scaling (one kernel),
+                update OSQP (its refactorisation happens here).
   feedback(x)   embed the measured state in the initial-state rows, warm-start from the shifted
                 primal/dual solution, solve, apply the full step; returns the first input.
   step(x)       both.
 
 Fallback (DESIGN §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
-infeasible, non-convex), the applied input is the first input of the shifted previous plan,
-clipped to U, or the terminal law clipped to U when there is no previous plan; the trajectory
-is not updated by the unusable step.  The applied input is always finite and inside U.
+infeasible, non-convex) or its solution is not finite, the applied input is the first input of
+the shifted previous plan, clipped to U, or the terminal law clipped to U when there is no
+(finite) previous plan; the trajectory is not updated by the unusable step (a non-finite one is
+re-initialised from the measured state).  The applied input is always finite and inside U.
 
 Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
-with full Gauss-Newton steps) from the terminal law rolled out and clipped to U, so the RTI
-starts on the optimal trajectory; its time is reported separately (``startup``).
+with Gauss-Newton steps, an Armijo line search on the L1 merit, a homotopy on the penalty
+weights, polished QPs) from the terminal law rolled out and clipped to U, so the RTI starts on
+the optimal trajectory; its time is reported separately (``startup``).
 """
 from __future__ import annotations
 
