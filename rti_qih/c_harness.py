@@ -156,19 +156,9 @@ class CController:
         return self.feedback(x)
 
     def _record(self, feedback_ns: int) -> None:
-        r, info = self.records, self._info
-        i = r.count % r.capacity
-        r.prepare_ns[i] = self._prepare_ns
-        r.feedback_ns[i] = feedback_ns
-        r.status[i] = info.status
-        r.osqp_status[i] = info.osqp_status
-        r.iterations[i] = info.iterations
-        r.osqp_solve_ns[i] = 0
-        r.slack[i] = info.slack
-        r.projection[i] = info.projection
-        xs, _ = self.plan
-        r.plan_xN[i] = xs[-1]
-        r.count += 1
+        info = self._info
+        self.records.append(self._prepare_ns, feedback_ns, info.status, info.osqp_status, info.iterations, 0,
+                            info.slack, info.projection, self.plan[0][-1])
 
     # -- inspection -----------------------------------------------------------------------
     def status(self) -> dict:

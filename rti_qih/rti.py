@@ -123,6 +123,21 @@ class StepRecords:
     def clear(self) -> None:
         self.count = 0
 
+    def append(self, prepare_ns: int, feedback_ns: int, status: int, osqp_status: int, iterations: int,
+               osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray) -> None:
+        """Record one step (overwrites the oldest once ``capacity`` steps are held)."""
+        i = self.count % self.capacity
+        self.prepare_ns[i] = prepare_ns
+        self.feedback_ns[i] = feedback_ns
+        self.status[i] = status
+        self.osqp_status[i] = osqp_status
+        self.iterations[i] = iterations
+        self.osqp_solve_ns[i] = osqp_solve_ns
+        self.slack[i] = slack
+        self.projection[i] = projection
+        self.plan_xN[i] = plan_xN
+        self.count += 1
+
     def view(self, name: str) -> np.ndarray:
         """The recorded values of ``name`` in step order (the last ``capacity`` steps)."""
         arr = getattr(self, name)
@@ -328,18 +343,8 @@ class RTIController:
         np.clip(u, o.u_min, o.u_max, out=self.u_apply)
 
     def _record(self, info, feedback_ns: int) -> None:
-        r = self.records
-        i = r.count % r.capacity
-        r.prepare_ns[i] = self._prepare_ns
-        r.feedback_ns[i] = feedback_ns
-        r.status[i] = self._status
-        r.osqp_status[i] = info.status_val
-        r.iterations[i] = info.iterations
-        r.osqp_solve_ns[i] = int(info.solve_time_s * 1e9)
-        r.slack[i] = self._slack
-        r.plan_xN[i] = self.xs[-1]
-        r.projection[i] = self._projection
-        r.count += 1
+        self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
+                            int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1])
 
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
