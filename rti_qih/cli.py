@@ -484,95 +484,99 @@ def _add_terminal(p) -> None:
                    help="facets of the terminal polytope (with --terminal polytope; default: the library's)")
 
 
+def _verb(sub, run, name: str, **kwargs) -> argparse.ArgumentParser:
+    """A verb's parser with the common --json flag and its handler."""
+    p = sub.add_parser(name, **kwargs)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run)
+    return p
+
+
+def _add_x0(p, required: bool) -> None:
+    p.add_argument("--x0", type=parse_x0, required=required, default=None, metavar="PHI_DEG,DPHI,R,DR",
+                   help=X0_HELP if required else "one initial state (default: the four Table 1 states). " + X0_HELP)
+
+
+def _add_duration(p, what: str) -> None:
+    p.add_argument("--duration", type=_positive_float, default=10.0,
+                   help=f"{what} [s], a multiple of delta (default 10)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    demo = sub.add_parser("demo", help="closed loops of the four Table 1 states: cost, margins, latency, PNG",
-                          description="Controller A, realtime configuration, RTI, all four Table 1 states, 10 s "
-                                      "each: prints cost, constraint margins, time to enter the terminal region, "
-                                      "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
+    demo = _verb(sub, _cmd_demo, "demo", help="closed loops of the four Table 1 states: cost, margins, latency, PNG",
+                 description="Controller A, realtime configuration, RTI, all four Table 1 states, 10 s "
+                             "each: prints cost, constraint margins, time to enter the terminal region, "
+                             "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
     _add_problem(demo)
     _add_terminal(demo)
-    demo.add_argument("--duration", type=_positive_float, default=10.0,
-                      help="simulated time per state [s], a multiple of delta (default 10)")
+    _add_duration(demo, "simulated time per state")
     demo.add_argument("--plot", default="rti_qih_demo.png", metavar="PATH",
                       help="PNG of the time profiles (default rti_qih_demo.png in the current directory)")
     demo.add_argument("--no-plot", action="store_true", help="do not write the PNG")
-    demo.add_argument("--json", action="store_true", help="print one JSON object")
-    demo.set_defaults(run=_cmd_demo)
 
-    cl = sub.add_parser("closed-loop", help="one closed loop from --x0 with the RTI or the NLP",
-                        description="One closed loop against an independently integrated plant (RK4, 200 steps "
-                                    "per sample). JSON keys: t, x, u, cost, max_input_violation, "
-                                    "max_state_violation, terminal_reached, qp_status_counts, latency_us "
-                                    "{prepare, feedback, total} x {p50, p90, p99, max}, cpu_time_s, and controller, "
-                                    "config, solver, terminal, facets, terminal_time, startup. " + LATENCY_NOTE +
-                                    ". With --solver nlp: prepare 0, feedback = total = the NLP solve time, "
-                                    "qp_status_counts holds the NLP statuses, startup is null.")
+    cl = _verb(sub, _cmd_closed_loop, "closed-loop", help="one closed loop from --x0 with the RTI or the NLP",
+               description="One closed loop against an independently integrated plant (RK4, 200 steps "
+                           "per sample). JSON keys: t, x, u, cost, max_input_violation, "
+                           "max_state_violation, terminal_reached, qp_status_counts, latency_us "
+                           "{prepare, feedback, total} x {p50, p90, p99, max}, cpu_time_s, and controller, "
+                           "config, solver, terminal, facets, terminal_time, startup. " + LATENCY_NOTE +
+                           ". With --solver nlp: prepare 0, feedback = total = the NLP solve time, "
+                           "qp_status_counts holds the NLP statuses, startup is null.")
     _add_problem(cl)
     cl.add_argument("--solver", choices=("rti", "nlp"), default="rti",
                     help="rti: one QP per sample (default); nlp: the converged reference NLP per sample")
-    cl.add_argument("--x0", type=parse_x0, required=True, metavar="PHI_DEG,DPHI,R,DR", help=X0_HELP)
-    cl.add_argument("--duration", type=_positive_float, default=10.0,
-                    help="simulated time [s], a multiple of delta (default 10)")
+    _add_x0(cl, required=True)
+    _add_duration(cl, "simulated time")
     _add_terminal(cl)
     cl.add_argument("--tol", type=_positive_float, default=1e-4,
                     help="NLP optimality tolerance with --solver nlp (default 1e-4, like the paper)")
-    cl.add_argument("--json", action="store_true", help="print one JSON object")
-    cl.set_defaults(run=_cmd_closed_loop)
 
-    nlp = sub.add_parser("nlp", help="the reference full NLP of Problem 1 at --x0",
-                         description="Solve the discretised Problem 1 at x0 to convergence (SLSQP, exact terminal "
-                                     "ellipsoid). JSON keys: feasible, cost (objective (3)), u [[u1,u2],...] (N), "
-                                     "x [[x1..x4],...] (nodes 0..N, deviation coordinates), solve_time_s, and "
-                                     "status, iterations, terminal_level, alpha, max_violation, "
-                                     "violated_constraint, controller, config. An infeasible problem is a result "
-                                     "(feasible false, exit status 0).")
+    nlp = _verb(sub, _cmd_nlp, "nlp", help="the reference full NLP of Problem 1 at --x0",
+                description="Solve the discretised Problem 1 at x0 to convergence (SLSQP, exact terminal "
+                            "ellipsoid). JSON keys: feasible, cost (objective (3)), u [[u1,u2],...] (N), "
+                            "x [[x1..x4],...] (nodes 0..N, deviation coordinates), solve_time_s, and "
+                            "status, iterations, terminal_level, alpha, max_violation, "
+                            "violated_constraint, controller, config. An infeasible problem is a result "
+                            "(feasible false, exit status 0).")
     _add_problem(nlp)
-    nlp.add_argument("--x0", type=parse_x0, required=True, metavar="PHI_DEG,DPHI,R,DR", help=X0_HELP)
+    _add_x0(nlp, required=True)
     nlp.add_argument("--tol", type=_positive_float, default=1e-8,
                      help="relative optimality tolerance (default 1e-8, the validation tolerance)")
-    nlp.add_argument("--json", action="store_true", help="print one JSON object")
-    nlp.set_defaults(run=_cmd_nlp)
 
-    term = sub.add_parser("terminal", help="terminal ingredients P, K, alpha and the terminal polytope",
-                          description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio}, "
-                                      "binding_constraint, alpha_seconds.")
+    term = _verb(sub, _cmd_terminal, "terminal", help="terminal ingredients P, K, alpha and the terminal polytope",
+                 description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio}, "
+                             "binding_constraint, alpha_seconds.")
     term.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help="A or B (default A)")
     term.add_argument("--facets", type=_positive_int, default=None, help="facets of the terminal polytope")
-    term.add_argument("--json", action="store_true", help="print one JSON object")
-    term.set_defaults(run=_cmd_terminal)
 
-    t1 = sub.add_parser("table1", help="the paper's Table 1: CPU time of 10 s closed loops, A and B, NLP and RTI",
-                        description="Table 1 reproduced: controller CPU time of a 10 s closed loop per Table 1 "
-                                    "state for controllers A and B (paper configuration) with the full NLP and "
-                                    "the RTI, next to the paper's numbers, B/A ratios, the realtime configuration "
-                                    "for A, and the minimal feasible horizons (JSON key min_horizon_s).")
+    t1 = _verb(sub, _cmd_table1, "table1", help="the paper's Table 1: CPU time of 10 s closed loops, A and B, NLP and RTI",
+               description="Table 1 reproduced: controller CPU time of a 10 s closed loop per Table 1 "
+                           "state for controllers A and B (paper configuration) with the full NLP and "
+                           "the RTI, next to the paper's numbers, B/A ratios, the realtime configuration "
+                           "for A, and the minimal feasible horizons (JSON key min_horizon_s).")
     t1.add_argument("--no-horizons", action="store_true", help="skip the minimal-horizon study (about 10 s)")
-    t1.add_argument("--json", action="store_true", help="print one JSON object")
-    t1.set_defaults(run=_cmd_table1)
 
-    f1 = sub.add_parser("fig1", help="the paper's Fig. 1: A solid, B dash-dot, for one Table 1 state and all four",
-                        description="Writes Fig. 1 (phi, r, T1, T2 against time, constraint lines; controller A "
-                                    "solid, B dash-dot) for one Table 1 state, and a four-state overview.")
+    f1 = _verb(sub, _cmd_fig1, "fig1", help="the paper's Fig. 1: A solid, B dash-dot, for one Table 1 state and all four",
+               description="Writes Fig. 1 (phi, r, T1, T2 against time, constraint lines; controller A "
+                           "solid, B dash-dot) for one Table 1 state, and a four-state overview.")
     f1.add_argument("--state", type=int, default=1, help="Table 1 state number 1..4 (default 1)")
     f1.add_argument("--solver", choices=("nlp", "rti"), default="nlp", help="closed loops with the NLP or the RTI")
     f1.add_argument("--out", default="fig1.png", help="PNG path (the overview is written beside it)")
-    f1.add_argument("--json", action="store_true", help="print one JSON object")
-    f1.set_defaults(run=_cmd_fig1)
 
-    loop = sub.add_parser("loop", help="time-budgeted real-time loop against the simulated plant",
-                          description="The RTI against the simulated plant with a compute budget per sample "
-                                      "(default delta): misses, fallbacks, latency, margins, cost per Table 1 state "
-                                      "(or --x0). JSON keys: controller, config, terminal, facets, budget_s, mode, "
-                                      "period_s, delta, N, duration_s, samples, deadline_misses, fallbacks, "
-                                      "late_solutions_replaced, latency_us, cost_total, states [per state: "
-                                      "x0_physical, x0, samples, deadline_misses, fallbacks, late_solutions_replaced, "
-                                      "status_counts, latency_us, osqp_time_limit_us, osqp_iterations, cost, "
-                                      "input_margin, state_margin (rad), max_input_violation, max_state_violation, "
-                                      "inputs_finite, terminal_time, startup_s; paced: release_late_us, overruns], "
-                                      "note. " + LOOP_NOTE)
+    loop = _verb(sub, _cmd_loop, "loop", help="time-budgeted real-time loop against the simulated plant",
+                 description="The RTI against the simulated plant with a compute budget per sample "
+                             "(default delta): misses, fallbacks, latency, margins, cost per Table 1 state "
+                             "(or --x0). JSON keys: controller, config, terminal, facets, budget_s, mode, "
+                             "period_s, delta, N, duration_s, samples, deadline_misses, fallbacks, "
+                             "late_solutions_replaced, latency_us, cost_total, states [per state: "
+                             "x0_physical, x0, samples, deadline_misses, fallbacks, late_solutions_replaced, "
+                             "status_counts, latency_us, osqp_time_limit_us, osqp_iterations, cost, "
+                             "input_margin, state_margin (rad), max_input_violation, max_state_violation, "
+                             "inputs_finite, terminal_time, startup_s; paced: release_late_us, overruns], "
+                             "note. " + LOOP_NOTE)
     _add_problem(loop)
     _add_terminal(loop)
     loop.add_argument("--budget", type=_duration_s, default=None, metavar="TIME",
@@ -581,37 +585,29 @@ def build_parser() -> argparse.ArgumentParser:
                       help="pace the loop in wall-clock time (sleep to the period) instead of as fast as possible")
     loop.add_argument("--period", type=_duration_s, default=None, metavar="TIME",
                       help="wall-clock period with --paced (default delta: real time)")
-    loop.add_argument("--x0", type=parse_x0, default=None, metavar="PHI_DEG,DPHI,R,DR",
-                      help="one initial state (default: the four Table 1 states). " + X0_HELP)
-    loop.add_argument("--duration", type=_positive_float, default=10.0,
-                      help="simulated time per state [s], a multiple of delta (default 10)")
-    loop.add_argument("--json", action="store_true", help="print one JSON object")
-    loop.set_defaults(run=_cmd_loop)
+    _add_x0(loop, required=False)
+    _add_duration(loop, "simulated time per state")
 
-    prof = sub.add_parser("profile", help="latency profile: percentiles, per-step breakdown, histogram and time-series PNGs",
-                          description="Per-phase latency over the four Table 1 closed loops (or --x0) and the "
-                                      "per-step breakdown (linearisation kernel, QP data update, OSQP updates, OSQP "
-                                      "solve as OSQP reports it, Python overhead). JSON keys: latency_us {prepare, "
-                                      "feedback, total} x {p50, p90, p99, max}, breakdown_us {linearisation_kernel, "
-                                      "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
-                                      "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
-                                      "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
-                                      "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, "
-                                      "facets.")
+    prof = _verb(sub, _cmd_profile, "profile", help="latency profile: percentiles, per-step breakdown, histogram and time-series PNGs",
+                 description="Per-phase latency over the four Table 1 closed loops (or --x0) and the "
+                             "per-step breakdown (linearisation kernel, QP data update, OSQP updates, OSQP "
+                             "solve as OSQP reports it, Python overhead). JSON keys: latency_us {prepare, "
+                             "feedback, total} x {p50, p90, p99, max}, breakdown_us {linearisation_kernel, "
+                             "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
+                             "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
+                             "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
+                             "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, "
+                             "facets.")
     _add_problem(prof)
     _add_terminal(prof)
-    prof.add_argument("--x0", type=parse_x0, default=None, metavar="PHI_DEG,DPHI,R,DR",
-                      help="one initial state (default: the four Table 1 states). " + X0_HELP)
-    prof.add_argument("--duration", type=_positive_float, default=10.0,
-                      help="simulated time per state [s], a multiple of delta (default 10)")
+    _add_x0(prof, required=False)
+    _add_duration(prof, "simulated time per state")
     prof.add_argument("--histogram", default="rti_qih_latency_hist.png", metavar="PATH",
                       help="PNG of the per-phase histograms (default rti_qih_latency_hist.png)")
     prof.add_argument("--timeseries", default="rti_qih_latency_timeseries.png", metavar="PATH",
                       help="PNG of latency over the closed loops with active constraints "
                            "(default rti_qih_latency_timeseries.png)")
     prof.add_argument("--no-plot", action="store_true", help="do not write the PNGs")
-    prof.add_argument("--json", action="store_true", help="print one JSON object")
-    prof.set_defaults(run=_cmd_profile)
     return parser
 
 

@@ -122,6 +122,7 @@ def _chain(Ssub, g, Jhsub, sel, nu, dE, Phi, grad, Jh, dEdU):
     nh = Jhsub.shape[2]
     nS = sel.shape[0]
     tmp = np.empty((nx, N * nu))
+    row = np.empty(N * nu)
     for i in range(nx):
         for c in range(N * nu):
             Phi[i, c] = 0.0
@@ -129,32 +130,14 @@ def _chain(Ssub, g, Jhsub, sel, nu, dE, Phi, grad, Jh, dEdU):
         grad[c] = 0.0
     for k in range(N):
         c0 = k * nu
-        for c in range(c0):
-            acc = 0.0
-            for i in range(nx):
-                acc += g[k, i] * Phi[i, c]
-            grad[c] += acc
-        for j in range(nu):
-            grad[c0 + j] += g[k, nx + j]
+        _through_inputs(g[k], nx, nu, Phi, c0, row)
+        for c in range(c0 + nu):
+            grad[c] += row[c]
         for s in range(nS):
-            m = sel[s]
             for l in range(nh):
-                r = (k * nS + s) * nh + l
-                for c in range(c0):
-                    acc = 0.0
-                    for i in range(nx):
-                        acc += Jhsub[k, m, l, i] * Phi[i, c]
-                    Jh[r, c] = acc
-                for j in range(nu):
-                    Jh[r, c0 + j] = Jhsub[k, m, l, nx + j]
+                _through_inputs(Jhsub[k, sel[s], l], nx, nu, Phi, c0, Jh[(k * nS + s) * nh + l])
         for i in range(nx):
-            for c in range(c0):
-                acc = 0.0
-                for a in range(nx):
-                    acc += Ssub[k, M, i, a] * Phi[a, c]
-                tmp[i, c] = acc
-            for j in range(nu):
-                tmp[i, c0 + j] = Ssub[k, M, i, nx + j]
+            _through_inputs(Ssub[k, M, i], nx, nu, Phi, c0, tmp[i])
         for i in range(nx):
             for c in range(c0 + nu):
                 Phi[i, c] = tmp[i, c]
@@ -163,6 +146,19 @@ def _chain(Ssub, g, Jhsub, sel, nu, dE, Phi, grad, Jh, dEdU):
         for i in range(nx):
             acc += dE[i] * Phi[i, c]
         dEdU[c] = acc
+
+
+@nb.njit(cache=True, inline='always')
+def _through_inputs(w, nx, nu, Phi, c0, out):
+    """A derivative w (nw,) with respect to (x_k, u_k) as one with respect to the inputs u_0..u_k:
+    out[:c0] = w[:nx] Phi[:, :c0] (x_k = x_k(u_0..u_{k-1})), out[c0:c0+nu] = w[nx:]."""
+    for c in range(c0):
+        acc = 0.0
+        for i in range(nx):
+            acc += w[i] * Phi[i, c]
+        out[c] = acc
+    for j in range(nu):
+        out[c0 + j] = w[nx + j]
 
 
 class ShootingProblem:

@@ -334,13 +334,18 @@ class RTIController:
         if not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
             self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                     self.xs, self.us)
-            self.y[:] = 0.0
-            self.y[self.layout.row_slack:] = -self.scaling.c / self._E_row[self.layout.row_slack:]
+            self._reset_duals()
             self._has_plan = False
         u = self.ocp.terminal.law(self.model, x)
         if not np.all(np.isfinite(u)):
             u = np.zeros(self.model.nu)
         np.clip(u, o.u_min, o.u_max, out=self.u_apply)
+
+    def _reset_duals(self) -> None:
+        """Duals consistent with unused slacks and no active row (OSQP's convention
+        P z + q + A'y = 0 with q = 1 on the scaled slacks), in the scaling in use."""
+        self.y[:] = 0.0
+        self.y[self.layout.row_slack:] = -self.scaling.c / self._E_row[self.layout.row_slack:]
 
     def _record(self, info, feedback_ns: int) -> None:
         self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
@@ -361,9 +366,7 @@ class RTIController:
         self.xs[0] = x0
         sc = self.scaling
         self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
-        # dual start consistent with unused slacks (OSQP's convention P z + q + A'y = 0, q = 1)
-        self.y[:] = 0.0
-        self.y[self.layout.row_slack:] = -sc.c / sc.E_startup[self.layout.row_slack:]
+        self._reset_duals()
         self.z_ws[:] = 0.0
         self._mu = 0.0
         self._has_plan = False
@@ -398,7 +401,7 @@ class RTIController:
             if info.status_val != SOLVED:
                 self.xs[:], self.us[:] = xs_old, us_old
                 break
-            t, step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
+            step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
             if step_norm < tol and self._weights == [o.slack_l1, o.terminal_slack_l1]:
                 converged = True
                 break
@@ -410,7 +413,7 @@ class RTIController:
         self.records.clear()
         return self.startup
 
-    def _line_search(self, xs_old, us_old, grad, defect_norm) -> tuple[float, float]:
+    def _line_search(self, xs_old, us_old, grad, defect_norm) -> float:
         """Armijo backtracking on the L1 merit along the QP step (start-up only).
 
         The step is (xs - xs_old, us - us_old) as the QP solve left it; the merit is objective (3)
@@ -418,7 +421,7 @@ class RTIController:
         plus the slack weights times the path and terminal violations; its directional derivative
         along the QP step is grad'step - nu |defects|_1 - the weighted violations.  Full Gauss-Newton
         steps can cycle (the neglected curvature of the dynamics); the search makes the SQP
-        converge from the terminal-law guess.  Returns (step length t, t * max|du|).
+        converge from the terminal-law guess.  Returns the accepted step's max|du|.
         """
         lay, sc = self.layout, self.scaling
         dxs, dus = self.xs - xs_old, self.us - us_old
@@ -432,7 +435,7 @@ class RTIController:
             t *= 0.5
         self.xs[:] = xs_old + t * dxs
         self.us[:] = us_old + t * dus
-        return t, t * float(np.abs(dus).max())
+        return t * float(np.abs(dus).max())
 
     def _merit(self, xs: np.ndarray, us: np.ndarray, nu: float) -> tuple[float, float]:
         """(L1 merit, weighted path + terminal violation) of a trajectory; see :meth:`_line_search`."""

@@ -56,11 +56,16 @@ def test_profile_json_has_every_documented_key(profile_json):
     assert hist.read_bytes()[:8] == PNG_MAGIC and ts.read_bytes()[:8] == PNG_MAGIC
 
 
-def test_breakdown_means_add_up_to_the_total(profile_json):
+def test_breakdown_pieces_do_not_double_count(profile_json):
+    """python_overhead is what the timed pieces leave of the step: a piece timed twice (e.g. the
+    linearisation kernel inside the QP data update) or an instrumentation cost subtracted too
+    often would make it negative.  Every piece is positive, and the timed pieces together stay
+    below the step total."""
     b = profile_json[0]["breakdown_us"]
-    parts = sum(b[k]["mean"] for k in BREAKDOWN_KEYS - {"total"})
-    assert parts == pytest.approx(b["total"]["mean"], rel=1e-9)
-    assert b["osqp_solve"]["p50"] > 0 and b["linearisation_kernel"]["p50"] > 0
+    timed = BREAKDOWN_KEYS - {"total", "python_overhead"}
+    assert all(b[k]["mean"] > 0 for k in timed)
+    assert b["python_overhead"]["mean"] > 0
+    assert sum(b[k]["mean"] for k in timed) < b["total"]["mean"]
 
 
 def test_active_flags_and_figures():
