@@ -31,7 +31,8 @@ class RTIInfo(ctypes.Structure):
 
     _fields_ = [("status", ctypes.c_int), ("osqp_status", ctypes.c_int), ("iterations", ctypes.c_int),
                 ("slack", ctypes.c_double), ("projection", ctypes.c_double), ("mu", ctypes.c_double),
-                ("rho", ctypes.c_double), ("level", ctypes.c_double), ("steps", ctypes.c_long)]
+                ("rho", ctypes.c_double), ("level", ctypes.c_double), ("steps", ctypes.c_long),
+                ("slack_l1", ctypes.c_double)]
 
 
 def compiler() -> str | None:
@@ -87,6 +88,8 @@ class CController:
         lib.rti_set_plan.argtypes = [dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_int]
         lib.rti_set_plan.restype = ctypes.c_int
         lib.rti_set_rollout.argtypes = [dp]
+        lib.rti_set_penalty.argtypes = [ctypes.c_double, ctypes.c_double, dp]
+        lib.rti_set_penalty.restype = None
         lib.rti_prepare.restype = ctypes.c_int
         lib.rti_feedback.argtypes = [dp, dp]
         lib.rti_feedback.restype = ctypes.c_int
@@ -113,11 +116,13 @@ class CController:
     # -- start ----------------------------------------------------------------------------
     def load_plan(self, controller: RTIController | None = None) -> None:
         """Continue from the state of a Python controller (default: the reference): its plan,
-        duals, terminal multiplier, OSQP rho and pending shift."""
+        duals, terminal multiplier, OSQP rho, pending shift, L1 weights and slack warm start."""
         s = (self.reference if controller is None else controller).warm_state()
         xs, us, y = (np.ascontiguousarray(s[k], dtype=float) for k in ("xs", "us", "y"))
         self._check(self.lib.rti_set_plan(_ptr(xs), _ptr(us), _ptr(y), s["mu"], s["rho"], int(s["has_plan"]),
                                           int(s["shift_pending"])), "rti_set_plan")
+        slacks = np.ascontiguousarray(s["slacks"], dtype=float)
+        self.lib.rti_set_penalty(s["weights"][0], s["weights"][1], _ptr(slacks))
         self.records.clear()
 
     def reset(self, x0, **startup_options):
@@ -158,7 +163,7 @@ class CController:
     def _record(self, feedback_ns: int) -> None:
         info = self._info
         self.records.append(self._prepare_ns, feedback_ns, info.status, info.osqp_status, info.iterations, 0,
-                            info.slack, info.projection, self.plan[0][-1])
+                            info.slack, info.projection, self.plan[0][-1], info.slack_l1)
 
     # -- inspection -----------------------------------------------------------------------
     def status(self) -> dict:

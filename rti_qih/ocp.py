@@ -35,11 +35,12 @@ class OCP:
     of h], terminal_slack_l1, terminal_slack_l2 those of the terminal rows [cost per unit distance
     along the terminal row's unit normal].  The L1 weights must exceed the constraints' multipliers
     for the penalty to be exact (measured on the Table 1 problems: path <= 46, terminal <= 494;
-    the defaults 1e4 leave a factor 20).  When a slack is active (an infeasible state) its
-    multiplier equals the weight and OSQP's iterations grow with it (about 260 / 1100 / no
-    convergence in 20000 iterations at weights 1 / 100 / 1000 for a state 10 deg beyond the bound),
-    so such steps end in the documented fallback rather than in a slack-absorbed solution; lower
-    weights (100 / 1000) solve those, but made one Table 1 start-up stop (A-paper, state 1).
+    the defaults 1e4 leave a factor 20).
+    recovery_slack_l1: the L1 weight (capped at the exact ones) of every soft row while the RTI recovers from an infeasible
+    situation (a measured state beyond a path bound by more than recovery_threshold [units of h],
+    or a QP that OSQP could not solve).  An active slack's multiplier equals its weight, and ADMM
+    needs thousands of iterations to build up one of 1e4 (a state 10 deg beyond the bound: no
+    convergence in 4000); at 10 the same steps take at most about 200 (rti_qih.rti, "Recovery").
     """
 
     model: Model
@@ -57,6 +58,8 @@ class OCP:
     slack_l2: float = 1e2
     terminal_slack_l1: float = 1e4
     terminal_slack_l2: float = 1e2
+    recovery_slack_l1: float = 10.0
+    recovery_threshold: float = 1e-3
 
     @property
     def horizon(self) -> float:
@@ -71,7 +74,8 @@ class OCP:
 
 def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: int, *, u_min=None, u_max=None,
              h_min=None, h_max=None, path_on_grid: bool = True, slack_l1: float = 1e4,
-             slack_l2: float = 1e2, terminal_slack_l1: float = 1e4, terminal_slack_l2: float = 1e2) -> OCP:
+             slack_l2: float = 1e2, terminal_slack_l1: float = 1e4, terminal_slack_l2: float = 1e2,
+             recovery_slack_l1: float = 10.0, recovery_threshold: float = 1e-3) -> OCP:
     """Validate and build an :class:`OCP`; bounds default to the model's."""
     if not isinstance(model, Model):
         raise TypeError(f"model: expected a rti_qih.Model, got {type(model).__name__}")
@@ -99,11 +103,11 @@ def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: 
         raise ValueError("h_min, h_max: the equilibrium state 0 must satisfy the path constraints (A2)")
     for arr in bounds.values():
         arr.setflags(write=False)
-    return OCP(model, terminal, float(delta), float(h), N, M, path_on_grid=bool(path_on_grid),
-               slack_l1=positive_float(slack_l1, "slack_l1"), slack_l2=positive_float(slack_l2, "slack_l2"),
-               terminal_slack_l1=positive_float(terminal_slack_l1, "terminal_slack_l1"),
-               terminal_slack_l2=positive_float(terminal_slack_l2, "terminal_slack_l2"),
-               **bounds)
+    weights = {name: positive_float(value, name) for name, value in (
+        ("slack_l1", slack_l1), ("slack_l2", slack_l2), ("terminal_slack_l1", terminal_slack_l1),
+        ("terminal_slack_l2", terminal_slack_l2), ("recovery_slack_l1", recovery_slack_l1),
+        ("recovery_threshold", recovery_threshold))}
+    return OCP(model, terminal, float(delta), float(h), N, M, path_on_grid=bool(path_on_grid), **weights, **bounds)
 
 
 def configuration(name: str) -> dict:

@@ -49,6 +49,7 @@ REALTIME_SETTINGS = {
 #: OSQP status value -> short name used in the controller's per-step records.
 STATUS_NAMES = {int(s): s.name.replace("OSQP_", "").lower() for s in osqp.SolverStatus}
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+TIME_LIMIT_REACHED = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
 
 
 #: Numeric OSQP settings and the open interval / lower bound they must lie in.

@@ -308,6 +308,26 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
     return nrm
 
 
+@nb.njit(cache=True)
+def write_slack_weights(path_l1, term_l1, path_l2, term_l2, pos_path_s, pos_term_s, pos_Pslack, Ax, Px, A_factor,
+                        P_factor, Ax_s, Px_s):
+    """Change the L1 weights of a written QP in place: the slack entries of A (the path rows keep
+    their softened side, the sign) and of P, unscaled and scaled; the rest of the QP is unchanged."""
+    inv_l1 = 1.0 / path_l1
+    inv_l1_term = 1.0 / term_l1
+    for p in pos_path_s.ravel():
+        Ax[p] = inv_l1 if Ax[p] > 0.0 else -inv_l1
+        Ax_s[p] = Ax[p] * A_factor[p]
+    for p in pos_term_s:
+        Ax[p] = -inv_l1_term
+        Ax_s[p] = Ax[p] * A_factor[p]
+    N = pos_Pslack.shape[0] - 1
+    for s in range(N + 1):
+        p = pos_Pslack[s]
+        Px[p] = path_l2 * inv_l1 * inv_l1 if s < N else term_l2 * inv_l1_term * inv_l1_term
+        Px_s[p] = Px[p] * P_factor[p]
+
+
 class QPScaling:
     """Frozen Ruiz equilibration of the KKT matrix (as OSQP's, computed once).
 

@@ -15,6 +15,22 @@ the shifted previous plan, clipped to U, or the terminal law clipped to U when t
 (finite) previous plan; the trajectory is not updated by the unusable step (a non-finite one is
 re-initialised from the measured state).  The applied input is always finite and inside U.
 
+Recovery.  The soft rows' exact-penalty weights (OCP.slack_l1, terminal_slack_l1, 1e4) make an
+active slack's multiplier 1e4, which ADMM builds up only in thousands of iterations (a state 10 deg
+beyond the bound: no convergence in 4000).  Where a slack must be active the controller therefore
+uses the recovery weights (OCP.recovery_slack_l1, 10: at most about 200 iterations on the same steps):
+  - from the feedback in which the measured state is beyond a path bound by more than
+    OCP.recovery_threshold (checked to first order one integration step after it, where the input
+    cannot prevent it); the prepared QP's slack entries are rewritten and OSQP refactorises;
+  - from the step after an unsolved QP (not after a time limit, which says nothing about the QP);
+    when that happens beyond a bound, the plan is restarted from the state (terminal law rolled out,
+    as the start-up's guess): the shifted plan does not start where the state is;
+  - after a start-up from a state beyond a bound (its homotopy stops at the recovery weights) or
+    one whose QP failed.
+Each solved step with the measured state inside the bounds multiplies the weights by 10 up to the
+exact ones (10, 100, 1000, 1e4).  Slacks are warm-started from the previous solution (shifted);
+``records.slack_l1`` is the path weight of each step's QP.
+
 Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
 with Gauss-Newton steps, an Armijo line search on the L1 merit, a homotopy on the penalty
 weights, polished QPs) from the terminal law rolled out and clipped to U, so the RTI starts on
@@ -32,8 +48,8 @@ import numpy as np
 
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
-from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver
-from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values
+from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver
+from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights
 from rti_qih.validation import as_finite_array, positive_int
 
 if TYPE_CHECKING:
@@ -50,25 +66,44 @@ STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polish
 
 
 @nb.njit(cache=True)
-def _shift_duals(y, src, ratio, y_ws):
-    """Dual warm start after a shift: y_ws[r] = y[src[r]] * ratio[r] (scaled space, qp.QPScaling)."""
+def _shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
+    """Warm start after a shift (scaled space, qp.QPScaling): duals y_ws[r] = y[src[r]] * ratio[r];
+    path slacks z_ws[col_s0 + k] = z_ws[col_s0 + k + 1] (the last interval's and the terminal
+    slack keep their values).  The trajectory part of z_ws is a deviation from the shifted plan
+    and stays 0 (the initial-state entries are written by the feedback)."""
     for r in range(y_ws.shape[0]):
         y_ws[r] = y[src[r]] * ratio[r]
+    for c in range(col_s0, z_ws.shape[0] - 2):
+        z_ws[c] = z_ws[c + 1]
 
 
 @nb.njit(cache=True)
-def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws):
-    """Initial-state rows dx_0 = x - xbar_0 (scaled bounds l_s = u_s) and the primal warm start."""
-    for i in range(x.shape[0]):
+def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws, h1, Jh1, h_min, h_max):
+    """Initial-state rows dx_0 = x - xbar_0 (scaled bounds l_s = u_s) and the primal warm start.
+
+    Returns the largest violation of the path bounds one integration step after x with the
+    planned input, to first order: h1 + Jh1[:, :nx] (x - xbar_0) with h1 (nh,), Jh1 (nh, nw) the
+    path functions and their Jacobian at grid point 1 of the linearisation (a violation the input
+    cannot prevent: rti.RTIController, "Recovery")."""
+    nx = x.shape[0]
+    for i in range(nx):
         d = x[i] - x0bar[i]
         l_s[i] = d * E_x0[i]
         u_s[i] = l_s[i]
         z_ws[i] = d / D_x0[i]
+    violation = 0.0
+    for i in range(h1.shape[0]):
+        v = h1[i]
+        for j in range(nx):
+            v += Jh1[i, j] * (x[j] - x0bar[j])
+        violation = max(violation, v - h_max[i], h_min[i] - v)
+    return violation
 
 
 @nb.njit(cache=True)
-def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1):
-    """Full step: xs, us += D zhat (unscaled); u_apply = us[0] clipped to U.
+def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1, z_ws):
+    """Full step: xs, us += D zhat (unscaled); u_apply = us[0] clipped to U; the slacks of zhat
+    into the primal warm start z_ws (absolute values, unlike the trajectory deviations).
 
     Returns (largest slack in constraint units, largest move of the input into U); the slack
     variables are the path slacks (weight 1/inv_path_l1) then the terminal one."""
@@ -85,7 +120,9 @@ def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1
     slack = 0.0
     for s in range(c0 + nx, zhat.shape[0] - 1):
         slack = max(slack, zhat[s] * D[s] * inv_path_l1)
+        z_ws[s] = zhat[s]
     last = zhat.shape[0] - 1
+    z_ws[last] = zhat[last]
     slack = max(slack, zhat[last] * D[last] * inv_term_l1)
     projection = 0.0
     for j in range(nu):
@@ -104,7 +141,8 @@ class StepRecords:
     plan_xN (capacity, nx) the last node of the plan after the step
     (:meth:`RTIController.terminal_levels`),
     projection (amount the applied input had to be moved into U; ADMM satisfies bounds to its
-    tolerance).
+    tolerance), slack_l1 the path rows' L1 weight of the step's QP (below OCP.slack_l1 while
+    recovering).
     """
 
     def __init__(self, capacity: int, nx: int):
@@ -119,12 +157,13 @@ class StepRecords:
         self.slack = np.zeros(capacity)
         self.plan_xN = np.zeros((capacity, nx))
         self.projection = np.zeros(capacity)
+        self.slack_l1 = np.zeros(capacity)
 
     def clear(self) -> None:
         self.count = 0
 
     def append(self, prepare_ns: int, feedback_ns: int, status: int, osqp_status: int, iterations: int,
-               osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray) -> None:
+               osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray, slack_l1: float) -> None:
         """Record one step (overwrites the oldest once ``capacity`` steps are held)."""
         i = self.count % self.capacity
         self.prepare_ns[i] = prepare_ns
@@ -136,6 +175,7 @@ class StepRecords:
         self.slack[i] = slack
         self.projection[i] = projection
         self.plan_xN[i] = plan_xN
+        self.slack_l1[i] = slack_l1
         self.count += 1
 
     def view(self, name: str) -> np.ndarray:
@@ -192,6 +232,7 @@ class RTIController:
         self.model = model
         self.layout = lay = QPLayout(ocp, polytope, path_rows)
         self.lin = IntervalLinearisation(model, ocp.N, ocp.M, term.kind, ocp.W)
+        self._h1, self._Jh1 = self.lin.hsub[0, 0], self.lin.Jhsub[0, 0]  # grid point 1 (views)
         nx, nu, N = model.nx, model.nu, ocp.N
         self.xs = np.zeros((N + 1, nx))
         self.us = np.zeros((N, nu))
@@ -215,7 +256,12 @@ class RTIController:
         self._last_level = 0.0
         self._status = 0
         self._slack = self._projection = 0.0
-        self._weights = [ocp.slack_l1, ocp.terminal_slack_l1]  # L1 weights in use (start-up homotopy)
+        self._exact_weights = [ocp.slack_l1, ocp.terminal_slack_l1]
+        self._recovery_weights = [min(ocp.recovery_slack_l1, w) for w in self._exact_weights]
+        self._weights = list(self._exact_weights)  # L1 weights in use (start-up homotopy, recovery)
+        self._at_exact, self._at_recovery = True, self._recovery_weights == self._exact_weights
+        self._violation = 0.0  # of the last measured state (_embed_state)
+        self._solved_l1 = ocp.slack_l1  # the path L1 weight of the last QP solved
         self._term_norm = 1.0
         self._mu = 0.0
         self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
@@ -269,7 +315,8 @@ class RTIController:
         if self._shift_pending:
             self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
                                                 o.u_min, o.u_max)
-            _shift_duals(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws)
+            _shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
+                              self.layout.col_s0)
             self._shift_pending = False
         else:
             self.y_ws[:] = self.y
@@ -287,7 +334,7 @@ class RTIController:
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (self.model.nx,)
                 and math.isfinite(x.sum())):
             x = as_finite_array(x, "x", (self.model.nx,))  # the slow path names what is wrong
-        info = self._solve_at(x)
+        info = self._solve_at(x, recover=True)
         self._shift_pending = True
         elapsed = time.perf_counter_ns() - t0
         self._record(info, elapsed)
@@ -298,13 +345,51 @@ class RTIController:
         self.prepare()
         return self.feedback(x)
 
-    def _solve_at(self, x):
-        """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo."""
-        lay, sc = self.layout, self.scaling
-        _embed_state(x, self.xs[0], self.E_x0, self.D_x0, self.l_s, self.u_s, self.z_ws)
+    def _embed(self, x) -> float:
+        o = self.ocp
+        return _embed_state(x, self.xs[0], self.E_x0, self.D_x0, self.l_s, self.u_s, self.z_ws, self._h1, self._Jh1,
+                            o.h_min, o.h_max)
+
+    def _solve_at(self, x, recover: bool = False):
+        """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo.
+
+        recover: adapt the L1 weights (the real-time steps; see the class docstring, "Recovery")."""
+        self._violation = self._embed(x)
+        if recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery:
+            self._set_weights(self._recovery_weights)  # now: the prepared QP would need a slack at weight 1e4
+            o, lay = self.ocp, self.layout
+            write_slack_weights(self._weights[0], self._weights[1], o.slack_l2, o.terminal_slack_l2, lay.pos_path_s,
+                                lay.pos_term_s, lay.pos_Pslack, self.Ax, self.Px, self._A_factor, self._P_factor,
+                                self.Ax_s, self.Px_s)
+            self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+        self._solved_l1 = self._weights[0]
         self.solver.update_bounds(self.l_s, self.u_s)
         self.solver.warm_start(self.z_ws, self.y_ws)
         info = self.solver.solve()
+        solved = self._use_solution(info, x, recover)
+        if recover:
+            if solved:
+                if not self._at_exact and self._violation <= self.ocp.recovery_threshold:
+                    self._set_weights([min(10.0 * w, e) for w, e in zip(self._weights, self._exact_weights)])
+            elif info.status_val != TIME_LIMIT_REACHED:
+                self._set_weights(self._recovery_weights)
+        return info
+
+    def _set_weights(self, weights) -> None:
+        """L1 weights for the next QP writes; the warm start of the slacks (shat = l1 s) follows."""
+        lay = self.layout
+        self.z_ws[lay.col_s0:lay.col_sT] *= weights[0] / self._weights[0]
+        self.z_ws[lay.col_sT] *= weights[1] / self._weights[1]
+        self._weights[:] = weights
+        self._at_exact = self._weights == self._exact_weights
+        self._at_recovery = self._weights == self._recovery_weights
+
+    def _use_solution(self, info, x, recover: bool) -> bool:
+        """Apply a solved QP's step, else the fallback (sets ``u_apply``); True when solved.
+
+        recover: a failure at a state beyond a path bound restarts the plan from x (the shifted
+        plan does not start where the state is: its linearisation is what failed)."""
+        lay, sc = self.layout, self.scaling
         if info.status_val == SOLVED:
             zhat, y = self.solver.solution()
             if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
@@ -313,28 +398,31 @@ class RTIController:
                     self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
-                                                            1.0 / self._weights[1])
+                                                            1.0 / self._weights[1], self.z_ws)
                 self._has_plan = True
                 self._status = info.status_val
-                return info
+                return True
         self._slack = float("nan")
         self._projection = 0.0
-        if self._has_plan and np.all(np.isfinite(self.us[0])):
+        restart = recover and self._violation > self.ocp.recovery_threshold
+        if self._has_plan and not restart and np.all(np.isfinite(self.us[0])):
             np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
             self._status = -1
         else:
-            self._terminal_law_fallback(x)
+            self._terminal_law_fallback(x, restart)
             self._status = -2
-        return info
+        return False
 
-    def _terminal_law_fallback(self, x) -> None:
-        """u_apply = the terminal law at x clipped to U (0 projected onto U if that is not finite);
-        a non-finite plan (a diverged prediction) is replaced by the terminal law rolled out from x."""
+    def _terminal_law_fallback(self, x, restart: bool) -> None:
+        """u_apply = the terminal law at x clipped to U (0 projected onto U if that is not finite).
+        With restart, or when the plan is not finite (a diverged prediction), the plan is
+        re-initialised with the terminal law rolled out from x (the start-up's initial guess)."""
         o = self.ocp
-        if not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
+        if restart or not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
             self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
                                                     self.xs, self.us)
             self._reset_duals()
+            self.z_ws[:] = 0.0
             self._has_plan = False
         u = self.ocp.terminal.law(self.model, x)
         if not np.all(np.isfinite(u)):
@@ -349,7 +437,8 @@ class RTIController:
 
     def _record(self, info, feedback_ns: int) -> None:
         self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
-                            int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1])
+                            int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1],
+                            self._solved_l1)
 
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
@@ -377,16 +466,21 @@ class RTIController:
         fixed = {"adaptive_rho": run_settings["adaptive_rho"], "rho": run_settings["rho"]}
         self.solver.update_settings(**startup_settings)
         self.solver.reset_rho()
+        recovering = False
+        self._weights[:] = [1.0, 1.0]
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
             # terminal rows, and slacks active at the full weight give multipliers of that size,
-            # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration
-            self._weights[:] = [min(o.slack_l1, 10.0 ** (it - 1)), min(o.terminal_slack_l1, 10.0 ** (it - 1))]
+            # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration,
+            # up to the recovery weights when x0 is beyond a path bound (the violation is unavoidable)
+            target = self._recovery_weights if recovering else self._exact_weights
+            self._set_weights([min(t, 10.0 ** (it - 1)) for t in target])
             xs_old, us_old = self.xs.copy(), self.us.copy()
             self.prepare()
             grad = self.q[:self.layout.n_traj].copy()
             defect_norm = float(np.abs(self.lin.defects).sum())
             info = self._solve_at(x0)
+            recovering = recovering or self._violation > o.recovery_threshold
             qp_iters += info.iterations
             if info.status_val != SOLVED:
                 # adaptive rho can run away on a QP near the solution (it drove rho to ~500 on one
@@ -400,12 +494,13 @@ class RTIController:
                 self.solver.update_settings(**fixed)
             if info.status_val != SOLVED:
                 self.xs[:], self.us[:] = xs_old, us_old
+                recovering = True
                 break
             step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
-            if step_norm < tol and self._weights == [o.slack_l1, o.terminal_slack_l1]:
+            if step_norm < tol and self._weights == self._exact_weights:
                 converged = True
                 break
-        self._weights[:] = [o.slack_l1, o.terminal_slack_l1]
+        self._set_weights(self._recovery_weights if recovering else self._exact_weights)
         self.solver.update_settings(**run_settings)
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
@@ -455,9 +550,16 @@ class RTIController:
     def warm_state(self) -> dict:
         """The iteration state another implementation needs to continue exactly from here (the C
         export): plan xs (N+1, nx), us (N, nu), scaled duals y (m,), terminal multiplier mu, OSQP's
-        current rho, whether a plan exists, whether a shift is pending before the next linearisation."""
+        current rho, whether a plan exists, whether a shift is pending before the next linearisation,
+        the L1 weights in use (path, terminal) and the scaled slack warm start (N+1,)."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
-                "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending)}
+                "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
+                "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy()}
+
+    @property
+    def recovery_weights(self) -> list[float]:
+        """The L1 weights (path, terminal) of the recovery steps: OCP.recovery_slack_l1 capped at the exact ones."""
+        return list(self._recovery_weights)
 
     def terminal_levels(self) -> np.ndarray:
         """E at the last node of each recorded step's plan: the predicted terminal level, which can

@@ -87,6 +87,34 @@ def test_fallback_decisions_match():
     np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
 
 
+def test_recovery_weights_and_restart_match(pair):
+    """A start beyond the phi bound (the start-up ends at the recovery weights, loaded with its slack
+    warm start) and a state pushed beyond the bound mid-run (the fallback restarts the plan from the
+    state): the same statuses, iterations, weights in use and inputs as the Python controller."""
+    ocp, python, c = pair
+    x_beyond = robot_arm_cart.to_deviation(np.array([280.0, 0.0, 0.635, 0.0]))
+    run = lockstep(python, c, x_beyond, 3.0)
+    assert run["max_rel_input_error"] <= TOL
+    np.testing.assert_array_equal(run["status_c"], run["status_py"])
+    np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+    np.testing.assert_array_equal(c.records.view("slack_l1"), python.records.view("slack_l1"))
+    assert python.records.view("slack_l1")[0] == ocp.recovery_slack_l1
+    python.reset(STATES[0])
+    c.load_plan(python)
+    x = STATES[0].copy()
+    for k in range(20):
+        if k == 5:
+            x = x_beyond.copy()
+        u_py, u_c = python.step(x), c.step(x)
+        assert np.max(np.abs(u_py - u_c) / (ocp.u_max - ocp.u_min)) <= TOL
+        ocp.model.kernels.rk4_simulate(x.copy(), u_py, ocp.model.p, ocp.delta / 40, 40, x)
+    np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
+    np.testing.assert_array_equal(c.records.view("slack_l1"), python.records.view("slack_l1"))
+    assert ocp.recovery_slack_l1 in python.records.view("slack_l1")
+    if ocp.delta == 0.2:  # A-realtime: OSQP does not solve the QP along the stale plan: a restart
+        assert python.records.status_names()[5] == FALLBACK_TERMINAL_LAW
+
+
 def test_rollout_start_matches_an_uniterated_python_start():
     """rti_set_rollout (pure-C start: terminal law rolled out, no SQP) against the Python
     controller started with zero SQP iterations: the same inputs and statuses."""

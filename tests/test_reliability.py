@@ -1,8 +1,8 @@
 """Reliability: bad input, infeasible and hard states, solver failures, disturbances and mismatch.
 
-Each test states the failure mode and the documented behaviour (docs/reliability.md).  Tests marked
-``xfail(strict=True)`` show a behaviour that is wrong or missing in the library today; the reason
-says what, docs/reliability.md lists the finding, its reproducer and the proposed fix.
+Each test states the failure mode and the documented behaviour (docs/reliability.md).  A behaviour
+found wrong or missing gets an ``xfail(strict=True)`` test until it is fixed (none open); the
+findings, reproducers and fixes are listed in docs/reliability.md.
 Cases already tested elsewhere are not repeated (docs/reliability.md has the map).
 """
 import math
@@ -75,6 +75,8 @@ OCP_ARGS = dict(delta=0.2, h=0.02, N=5)
     ({"u_min": [1.0, 1.0]}, ValueError, "equilibrium input 0 must lie in U"),
     ({"h_max": [-0.1]}, ValueError, "h_min, h_max"),
     ({"slack_l1": 0.0}, ValueError, "slack_l1: expected a positive"),
+    ({"recovery_slack_l1": -1.0}, ValueError, "recovery_slack_l1: expected a positive"),
+    ({"recovery_threshold": float("nan")}, ValueError, "recovery_threshold: expected a positive"),
     ({"slack_l2": -1.0}, ValueError, "slack_l2: expected a positive"),
 ])
 def test_make_ocp_rejects_bad_arguments(robot, kwargs, exc, match):
@@ -300,49 +302,70 @@ def check_loop(ctrl, res, ocp):
     return Counter(names)
 
 
-def test_state_beyond_the_bound_finite_inputs_in_U_and_recovery(ocp):
+def test_nlp_names_the_path_row_of_a_state_beyond_the_bound(ocp):
     """phi = 280 deg at rest (10 deg beyond X): the NLP reports the path row at the first grid point
-    (t = h = 0.02 s) infeasible; the RTI applies finite inputs inside U, records what each step did
-    (the first steps fall back, see test_soft_constraints_absorb_a_state_beyond_the_bound), brings the
-    arm back inside X and converges."""
-    x0 = dev(280.0, 0.0, 0.635, 0.0)
-    ref = solve_nlp(ocp, x0)
+    (t = h = 0.02 s) infeasible."""
+    ref = solve_nlp(ocp, dev(280.0, 0.0, 0.635, 0.0))
     assert ref.status == "infeasible" and not ref.feasible
     assert ref.violated_constraint.startswith("path: h[0] at t = 0.02 s: h - h_max = ")
+
+
+@pytest.mark.parametrize("phys", [(280.0, 0.0, 0.635, 0.0), (290.0, 0.0, 0.635, 0.0), (-15.0, 0.0, 0.635, 0.0)])
+def test_state_beyond_the_bound_every_step_solved_and_recovered(ocp, phys):
+    """A state at rest beyond the phi bound: every step is solved at the recovery weight while the
+    measured state is outside, the plant's violation never exceeds the one at t = 0, the arm is back
+    inside X within 1 s and stays, and the exact weights are restored (10x per step) once inside."""
+    x0 = dev(*phys)
+    initial = max(abs(x0[0]) - X1_MAX, 0.0)
     ctrl = RTIController(ocp)
     res = simulate(ctrl, ocp, x0, 6.0, plant_substeps=40)
     counts = check_loop(ctrl, res, ocp)
-    assert counts["solved"] >= 25
+    assert counts == {"solved": res.u.shape[0]}
+    assert res.max_state_violation <= initial + 1e-6
     k_back = int(np.flatnonzero(np.abs(res.x[:, 0]) <= X1_MAX)[0])
-    assert k_back <= 5 and np.all(np.abs(res.x[k_back:, 0]) <= X1_MAX + 1e-3)  # back inside within 1 s, stays
+    assert k_back <= 5 and np.all(np.abs(res.x[k_back:, 0]) <= X1_MAX + 1e-3)
+    weights = ctrl.records.view("slack_l1")
+    assert weights[0] == ocp.recovery_slack_l1
+    assert np.all(weights[-10:] == ocp.slack_l1)
     assert res.terminal_reached and np.linalg.norm(res.x[-1]) < 0.2
 
 
-@pytest.mark.xfail(strict=True, reason="soft constraints do not absorb a state beyond the bound in the real-time "
-                                       "settings: with slack_l1=1e4 OSQP stops at max_iter=4000 (max_iter_reached) "
-                                       "whenever a path slack is active, so the step falls back and no slack is "
-                                       "reported (slack_l1=1e2 solves it in < 800 iterations)")
 def test_soft_constraints_absorb_a_state_beyond_the_bound(ocp):
-    x0 = dev(280.0, 0.0, 0.635, 0.0)
-    ctrl = RTIController(ocp)
-    ctrl.reset(x0)
-    u = ctrl.step(x0)
-    assert inside_U(u, ocp)
-    assert ctrl.records.status_names() == ["solved"]
-    assert ctrl.records.view("slack")[0] > 0.1  # about 10 deg of violation absorbed and reported
-
-
-def test_startup_from_a_state_beyond_the_bound_is_reported_not_converged(ocp):
-    """The start-up SQP does not hide the failure: converged is False, the records say fallback."""
+    """The first step at phi = 280 deg is solved with the violation in a reported slack: at least the
+    10 deg (0.1745 rad) less what the arm can move within the first integration step (at rest,
+    |d2phi| <= 10 Nm / J gives 1e-3 rad in 0.02 s); the start-up says it did not solve the exact-penalty
+    problem (converged False: it stopped at the recovery weight)."""
     x0 = dev(280.0, 0.0, 0.635, 0.0)
     ctrl = RTIController(ocp)
     rep = ctrl.reset(x0)
     assert rep.converged is False and math.isfinite(rep.step_norm)
     u = ctrl.step(x0)
     assert inside_U(u, ocp)
-    name = ctrl.records.status_names()[0]
-    osqp = STATUS_NAMES[int(ctrl.records.view("osqp_status")[0])]
-    assert name == "solved" or (name in FALLBACKS and osqp != "solved" and math.isnan(ctrl.records.view("slack")[0]))
+    assert ctrl.records.status_names() == ["solved"]
+    assert ctrl.records.view("slack")[0] >= math.radians(10.0) - 1e-3
+    assert ctrl.records.view("slack_l1")[0] == ocp.recovery_slack_l1
+
+
+@pytest.mark.parametrize("kick", [(280.0, 0.0, 0.635, 0.0), (275.0, 2.0, 0.635, 0.0)])
+def test_state_pushed_beyond_the_bound_mid_run_restarts_and_recovers(ocp, kick):
+    """A Table 1 loop whose plant state is set beyond the bound at t = 1 s (no reset): the plan then
+    does not start where the state is; that step is solved or, when OSQP does not solve the QP
+    linearised along the stale plan, applies the terminal law and restarts the plan from the state.
+    Every later step is solved and the loop converges with the exact weights restored."""
+    ctrl = RTIController(ocp)
+    x = STATES[0].copy()
+    ctrl.reset(x)
+    hp = ocp.delta / 40
+    for k in range(40):
+        if k == 5:
+            x = dev(*kick)
+        u = ctrl.step(x)
+        assert inside_U(u, ocp)
+        ocp.model.kernels.rk4_simulate(x.copy(), u, ocp.model.p, hp, 40, x)
+    names = ctrl.records.status_names()
+    assert names[:5] == ["solved"] * 5 and names[5] in ("solved", "fallback_terminal_law")
+    assert names[6:] == ["solved"] * 34
+    assert ctrl.records.view("slack_l1")[-1] == ocp.slack_l1 and np.linalg.norm(x) < 0.2
 
 
 @pytest.mark.parametrize("phys", [(260.0, 3.0, 0.635, 0.0), (240.0, 5.0, 1.0, 3.0)])
@@ -437,6 +460,12 @@ def test_forced_solver_failures_fall_back_are_counted_and_recover(ocp, bad, time
         np.testing.assert_allclose(res.u[k], wrapped.expected[k], rtol=0, atol=1e-12)
     assert names[6] == "solved" and osqp[6] == "solved"
     assert res.terminal_reached
+    weights = ctrl.records.view("slack_l1")
+    if osqp_status == "time_limit_reached":  # says nothing about the QP: the exact weights stay
+        assert np.all(weights == ocp.slack_l1)
+    else:  # the recovery weight, then 10x per solved step back to the exact one
+        r = ocp.recovery_slack_l1
+        assert list(weights[3:10]) == [ocp.slack_l1, r, r, r, 10 * r, 100 * r, ocp.slack_l1]
 
 
 def test_fallback_longer_than_the_horizon_stays_in_U_and_recovers(ocp):

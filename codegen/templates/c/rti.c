@@ -3,7 +3,8 @@
  * The operations follow the Python controller one by one (so the two agree to rounding):
  *   RK4 with forward sensitivities and the cost quadrature  codegen/templates/rk4_kernels.py.in
  *   QP values in CSC order, frozen scaling                   rti_qih/qp.py (write_qp_values, scale_qp_values)
- *   shift, dual shift, state embedding, step, fallback      rti_qih/rti.py (RTIController)
+ *   shift, dual shift, state embedding, step, fallback,     rti_qih/rti.py (RTIController)
+ *   recovery weights and restart
  */
 #include <math.h>
 #include <string.h>
@@ -21,12 +22,14 @@ static double xs[(RTI_N + 1) * RTI_NX]; /* linearisation trajectory: nodes */
 static double us[RTI_N * RTI_NU];       /* and inputs */
 static double y[RTI_NC];                /* scaled duals of the last solved QP */
 static double y_ws[RTI_NC];             /* dual warm start */
-static double z_ws[RTI_NV];             /* primal warm start (deviations: 0 but the dx_0 part) */
+static double z_ws[RTI_NV];             /* primal warm start (deviations: 0 but the dx_0 part; slacks) */
 static double Px_s[RTI_NNZ_P], Ax_s[RTI_NNZ_A]; /* scaled QP values, OSQP's CSC order */
 static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
 static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
+static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or recovery) */
+static double h1[RTI_NH > 0 ? RTI_NH : 1], Jh1[(RTI_NH > 0 ? RTI_NH : 1) * RTI_NW]; /* grid point 1 */
 static int has_plan, shift_pending;
 static rti_info_t info;
 
@@ -143,7 +146,7 @@ static double scale_u(double v, int r) { return v < INF ? v * rti_E[r] : INF; }
 /* Scaled QP values of interval k from the RK4 results (write_qp_values + scale_qp_values). */
 static void write_interval(int k)
 {
-    const double inv_l1 = 1.0 / rti_slack_l1;
+    const double inv_l1 = 1.0 / w_path;
     int i, j, a, b;
     for (i = 0; i < RTI_NX; ++i) {
         int r = RTI_ROW_DYN + k * RTI_NX + i, p;
@@ -237,7 +240,7 @@ static double terminal_cost(const double *x)
 /* Terminal rows and blocks, slack entries (the rest of write_qp_values). */
 static void write_terminal(double E)
 {
-    const double inv_l1 = 1.0 / rti_slack_l1;
+    const double inv_l1 = 1.0 / w_path, inv_l1_term = 1.0 / w_term;
     const int c0 = RTI_N * RTI_NW;
     const double curvature = RTI_LINEARISED_ELLIPSOID ? 1.0 + mu : 1.0;
     int a, b, f, s;
@@ -273,13 +276,45 @@ static void write_terminal(double E)
 #endif
     for (f = 0; f < RTI_NF; ++f) {
         int p = rti_pos_term_s[f];
-        Ax_s[p] = -inv_l1 * rti_A_factor[p];
+        Ax_s[p] = -inv_l1_term * rti_A_factor[p];
     }
-    for (s = 0; s < RTI_N + 1; ++s) {
+    for (s = 0; s < RTI_N; ++s) {
         int p = rti_pos_Pslack[s];
         Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
     }
+    Px_s[rti_pos_Pslack[RTI_N]] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[rti_pos_Pslack[RTI_N]];
     for (s = RTI_COL_S0; s < RTI_NV; ++s) q_s[s] = 1.0 * rti_q_factor[s];
+}
+
+/* Change the L1 weights of the written QP (qp.write_slack_weights): the slack entries only. */
+static void write_slack_weights(void)
+{
+    const double inv_l1 = 1.0 / w_path, inv_l1_term = 1.0 / w_term;
+    int i, p;
+    for (i = 0; i < RTI_N * RTI_G * RTI_NH; ++i) {
+        p = rti_pos_path_s[i];
+        Ax_s[p] = (Ax_s[p] > 0.0 ? inv_l1 : -inv_l1) * rti_A_factor[p];
+    }
+    for (i = 0; i < RTI_NF; ++i) {
+        p = rti_pos_term_s[i];
+        Ax_s[p] = -inv_l1_term * rti_A_factor[p];
+    }
+    for (i = 0; i < RTI_N; ++i) {
+        p = rti_pos_Pslack[i];
+        Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
+    }
+    p = rti_pos_Pslack[RTI_N];
+    Px_s[p] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[p];
+}
+
+/* L1 weights for the next QP writes; the slack warm start (shat = l1 s) follows. */
+static void set_weights(double path_l1, double term_l1)
+{
+    int c;
+    for (c = RTI_COL_S0; c < RTI_NV - 1; ++c) z_ws[c] *= path_l1 / w_path;
+    z_ws[RTI_NV - 1] *= term_l1 / w_term;
+    w_path = path_l1;
+    w_term = term_l1;
 }
 
 void rti_simulate(const double *x, const double *u, double h, int steps, double *out)
@@ -328,20 +363,28 @@ static void reset_vectors(void)
     for (i = 0; i < RTI_NF; ++i) l_s[RTI_ROW_TERM + i] = -INF;
     for (i = RTI_ROW_SLACK; i < RTI_NC; ++i) u_s[i] = INF;
     memset(&info, 0, sizeof info);
+    w_path = rti_slack_l1;
+    w_term = rti_terminal_slack_l1;
+}
+
+/* Duals consistent with unused slacks (P z + q + A'y = 0, q = 1) and no active row. */
+static void reset_duals(void)
+{
+    int i;
+    memset(y, 0, sizeof y);
+    for (i = RTI_ROW_SLACK; i < RTI_NC; ++i) y[i] = -rti_cost_scaling / rti_E[i];
 }
 
 int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, double mu_in, double rho,
                  int has_plan_in, int shift_pending_in)
 {
-    int i;
     reset_vectors();
     memcpy(xs, xs_in, sizeof xs);
     memcpy(us, us_in, sizeof us);
     if (y_in) {
         memcpy(y, y_in, sizeof y);
-    } else { /* duals consistent with unused slacks (P z + q + A'y = 0, q = 1) */
-        memset(y, 0, sizeof y);
-        for (i = RTI_ROW_SLACK; i < RTI_NC; ++i) y[i] = -rti_cost_scaling / rti_E[i];
+    } else {
+        reset_duals();
     }
     mu = mu_in;
     has_plan = has_plan_in;
@@ -356,9 +399,19 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     return 0;
 }
 
+void rti_set_penalty(double path_l1, double term_l1, const double *slacks)
+{
+    int i;
+    w_path = path_l1;
+    w_term = term_l1;
+    for (i = 0; i < RTI_N + 1; ++i) z_ws[RTI_COL_S0 + i] = slacks ? slacks[i] : 0.0;
+}
+
 int rti_init(void)
 {
-    return rti_set_plan(rti_plan_xs, rti_plan_us, rti_plan_y, rti_plan_mu, rti_plan_rho, RTI_PLAN_HAS_PLAN, 0);
+    int err = rti_set_plan(rti_plan_xs, rti_plan_us, rti_plan_y, rti_plan_mu, rti_plan_rho, RTI_PLAN_HAS_PLAN, 0);
+    rti_set_penalty(rti_plan_l1[0], rti_plan_l1[1], rti_plan_slacks);
+    return err;
 }
 
 int rti_set_rollout(const double *x0)
@@ -378,6 +431,7 @@ int rti_prepare(void)
     if (shift_pending) {
         shift_trajectory();
         for (i = 0; i < RTI_NC; ++i) y_ws[i] = y[rti_dual_src[i]] * rti_dual_ratio[i];
+        for (i = RTI_COL_S0; i < RTI_NV - 2; ++i) z_ws[i] = z_ws[i + 1]; /* path slacks shift */
         shift_pending = 0;
     } else {
         memcpy(y_ws, y, sizeof y_ws);
@@ -385,6 +439,10 @@ int rti_prepare(void)
     for (k = 0; k < RTI_N; ++k) {
         rk4_interval(xs + k * RTI_NX, us + k * RTI_NU);
         write_interval(k);
+        if (k == 0) {
+            memcpy(h1, ihs, sizeof h1);
+            memcpy(Jh1, iJh, sizeof Jh1);
+        }
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
@@ -407,6 +465,7 @@ static int finite_state(const double *x)
 
 int rti_feedback(const double *x, double *u)
 {
+    double violation;
     int i, status;
     if (!finite_state(x)) {
         for (i = 0; i < RTI_NU; ++i) u[i] = has_plan ? clip(us[i], rti_u_min[i], rti_u_max[i]) : 0.0;
@@ -419,6 +478,20 @@ int rti_feedback(const double *x, double *u)
         u_s[i] = l_s[i];
         z_ws[i] = d / rti_D[i];
     }
+    violation = 0.0; /* path bounds one integration step after x, first order (rti._embed_state) */
+    for (i = 0; i < RTI_NH; ++i) {
+        double v = h1[i];
+        int j;
+        for (j = 0; j < RTI_NX; ++j) v += Jh1[i * RTI_NW + j] * (x[j] - xs[j]);
+        violation = dmax(dmax(violation, v - rti_h_max[i]), rti_h_min[i] - v);
+    }
+    if (violation > rti_recovery_threshold && (w_path != rti_recovery_l1[0] || w_term != rti_recovery_l1[1])) {
+        set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
+        write_slack_weights();
+        osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
+        osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
+    }
+    info.slack_l1 = w_path;
     osqp_update_data_vec(SOLVER, 0, l_s, u_s);
     osqp_warm_start(SOLVER, z_ws, y_ws);
     osqp_solve(SOLVER);
@@ -430,6 +503,7 @@ int rti_feedback(const double *x, double *u)
         double slack = 0.0, projection = 0.0;
         int k;
         memcpy(y, SOLVER->solution->y, sizeof y);
+        memcpy(z_ws + RTI_COL_S0, zhat + RTI_COL_S0, sizeof(double) * (RTI_NV - RTI_COL_S0));
 #if RTI_LINEARISED_ELLIPSOID   /* multiplier of E <= alpha (the row is normalised by |dE|) */
         mu = dmax(y[RTI_ROW_TERM] * rti_E[RTI_ROW_TERM] / rti_cost_scaling, 0.0) / term_norm;
 #endif
@@ -439,19 +513,32 @@ int rti_feedback(const double *x, double *u)
                 us[k * RTI_NU + i] += zhat[k * RTI_NW + RTI_NX + i] * rti_D[k * RTI_NW + RTI_NX + i];
         }
         for (i = 0; i < RTI_NX; ++i) xs[RTI_N * RTI_NX + i] += zhat[RTI_N * RTI_NW + i] * rti_D[RTI_N * RTI_NW + i];
-        for (i = RTI_N * RTI_NW + RTI_NX; i < RTI_NV; ++i) slack = dmax(slack, zhat[i] * rti_D[i]);
+        for (i = RTI_N * RTI_NW + RTI_NX; i < RTI_NV - 1; ++i) slack = dmax(slack, zhat[i] * rti_D[i] * (1.0 / w_path));
+        slack = dmax(slack, zhat[RTI_NV - 1] * rti_D[RTI_NV - 1] * (1.0 / w_term));
         for (i = 0; i < RTI_NU; ++i) {
             const double v = clip(us[i], rti_u_min[i], rti_u_max[i]);
             projection = dmax(projection, fabs(v - us[i]));
             u_apply[i] = v;
         }
-        info.slack = slack * (1.0 / rti_slack_l1);
+        info.slack = slack;
         info.projection = projection;
         has_plan = 1;
         info.status = status;
+        if ((w_path != rti_slack_l1 || w_term != rti_terminal_slack_l1) && violation <= rti_recovery_threshold)
+            set_weights(dmin(10.0 * w_path, rti_slack_l1), dmin(10.0 * w_term, rti_terminal_slack_l1));
     } else {
+        const int restart = violation > rti_recovery_threshold; /* the plan does not start at x */
         info.slack = NAN;
         info.projection = 0.0;
+        set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
+        if (restart) { /* the terminal law rolled out from x (the start-up's guess), duals reset */
+            int k;
+            memcpy(xs, x, sizeof(double) * RTI_NX);
+            for (k = 0; k < RTI_N; ++k) law_interval(xs + k * RTI_NX, us + k * RTI_NU, xs + (k + 1) * RTI_NX);
+            reset_duals();
+            memset(z_ws, 0, sizeof z_ws);
+            has_plan = 0;
+        }
         if (has_plan) {
             for (i = 0; i < RTI_NU; ++i) u_apply[i] = clip(us[i], rti_u_min[i], rti_u_max[i]);
             info.status = RTI_FALLBACK_SHIFTED_PLAN;

@@ -35,6 +35,7 @@ typedef struct {
     double rho;        /* OSQP's current rho (adaptive) */
     double level;      /* E at the last node of the linearisation trajectory (last prepare) */
     long steps;        /* feedback calls since the last start */
+    double slack_l1;   /* the path rows' L1 weight of the last QP (below rti_slack_l1 while recovering) */
 } rti_info_t;
 
 /* Load the plan baked in at export time; returns 0, or OSQP's error code. */
@@ -46,6 +47,11 @@ int rti_init(void);
  * the previous sample, shift it at the next prepare).  Returns 0 or OSQP's error code. */
 int rti_set_plan(const double *xs, const double *us, const double *y, double mu, double rho,
                  int has_plan, int shift_pending);
+
+/* The L1 weights in use (path, terminal) and the slack warm start (RTI_N + 1 scaled values, NULL:
+ * zero), e.g. from a start-up that ended in recovery; rti_set_plan resets them to the exact weights
+ * and zero. */
+void rti_set_penalty(double path_l1, double term_l1, const double *slacks);
 
 /* Start without a plan: the terminal law rolled out from x0 and clipped to U (the start-up guess
  * of the Python controller, without its SQP iterations). */
