@@ -40,7 +40,8 @@ class OCP:
     situation (a measured state beyond a path bound by more than recovery_threshold [units of h],
     or a QP that OSQP could not solve).  An active slack's multiplier equals its weight, and ADMM
     needs thousands of iterations to build up one of 1e4 (a state 10 deg beyond the bound: no
-    convergence in 4000); at 10 the same steps take at most about 200 (rti_qih.rti, "Recovery").
+    convergence in 4000); at 30 the same steps take at most about 600 (rti_qih.rti, "Recovery";
+    the measurements behind the choice of 30 are in docs/reliability.md, finding 1).
     """
 
     model: Model
@@ -58,7 +59,7 @@ class OCP:
     slack_l2: float = 1e2
     terminal_slack_l1: float = 1e4
     terminal_slack_l2: float = 1e2
-    recovery_slack_l1: float = 10.0
+    recovery_slack_l1: float = 30.0
     recovery_threshold: float = 1e-3
 
     @property
@@ -75,7 +76,7 @@ class OCP:
 def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: int, *, u_min=None, u_max=None,
              h_min=None, h_max=None, path_on_grid: bool = True, slack_l1: float = 1e4,
              slack_l2: float = 1e2, terminal_slack_l1: float = 1e4, terminal_slack_l2: float = 1e2,
-             recovery_slack_l1: float = 10.0, recovery_threshold: float = 1e-3) -> OCP:
+             recovery_slack_l1: float = 30.0, recovery_threshold: float = 1e-3) -> OCP:
     """Validate and build an :class:`OCP`; bounds default to the model's."""
     if not isinstance(model, Model):
         raise TypeError(f"model: expected a rti_qih.Model, got {type(model).__name__}")

@@ -18,7 +18,7 @@ re-initialised from the measured state).  The applied input is always finite and
 Recovery.  The soft rows' exact-penalty weights (OCP.slack_l1, terminal_slack_l1, 1e4) make an
 active slack's multiplier 1e4, which ADMM builds up only in thousands of iterations (a state 10 deg
 beyond the bound: no convergence in 4000).  Where a slack must be active the controller therefore
-uses the recovery weights (OCP.recovery_slack_l1, 10: at most about 200 iterations on the same steps):
+uses the recovery weights (OCP.recovery_slack_l1, 30: at most about 600 iterations on the same steps):
   - from the feedback in which the measured state is beyond a path bound by more than
     OCP.recovery_threshold (checked to first order one integration step after it, where the input
     cannot prevent it); the prepared QP's slack entries are rewritten and OSQP refactorises;
@@ -28,7 +28,7 @@ uses the recovery weights (OCP.recovery_slack_l1, 10: at most about 200 iteratio
   - after a start-up from a state beyond a bound (its homotopy stops at the recovery weights) or
     one whose QP failed.
 Each solved step with the measured state inside the bounds multiplies the weights by 10 up to the
-exact ones (10, 100, 1000, 1e4).  Slacks are warm-started from the previous solution (shifted);
+exact ones (30, 300, 3000, 1e4).  Slacks are warm-started from the previous solution (shifted);
 ``records.slack_l1`` is the path weight of each step's QP.
 
 Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
