@@ -88,6 +88,8 @@ class CController:
         lib.rti_set_plan.argtypes = [dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_int]
         lib.rti_set_plan.restype = ctypes.c_int
         lib.rti_set_rollout.argtypes = [dp]
+        lib.rti_set_time_limit.argtypes = [ctypes.c_double]
+        lib.rti_set_time_limit.restype = ctypes.c_int
         lib.rti_set_penalty.argtypes = [ctypes.c_double, ctypes.c_double, dp]
         lib.rti_set_penalty.restype = None
         lib.rti_prepare.restype = ctypes.c_int
@@ -137,6 +139,12 @@ class CController:
         x0 = np.ascontiguousarray(as_finite_array(x0, "x0", (self.nx,)))
         self._check(self.lib.rti_set_rollout(_ptr(x0)), "rti_set_rollout")
         self.records.clear()
+
+    def set_time_limit(self, seconds: float) -> None:
+        """The C controller's ADMM time limit per feedback [s] (0: none; ``rti_set_time_limit``)."""
+        seconds = float(seconds)
+        if self.lib.rti_set_time_limit(seconds) != 0:
+            raise ValueError(f"seconds: expected a time limit >= 0 (and a clock), got {seconds}")
 
     # -- phases ---------------------------------------------------------------------------
     def prepare(self) -> None:

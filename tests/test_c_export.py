@@ -115,6 +115,39 @@ def test_recovery_weights_and_restart_match(pair):
         assert python.records.status_names()[5] == FALLBACK_TERMINAL_LAW
 
 
+def test_time_limit(pair):
+    """rti_set_time_limit: a limit no step reaches gives the unlimited steps exactly (ADMM in
+    chunks that continue from the last iterates); a 1 ns limit stops every step after its first
+    chunk unless it converged in it: OSQP_TIME_LIMIT_REACHED, the shifted plan, the exact
+    weights kept (a time limit says nothing about the QP); negative or NaN limits are rejected."""
+    ocp, python, c = pair
+    run = lockstep(python, c, STATES[0], 4.0)
+    c.set_time_limit(10.0)
+    limited = lockstep(python, c, STATES[0], 4.0)
+    assert np.max(python.records.view("iterations")) < 50  # below the rho adaptation interval
+    np.testing.assert_array_equal(limited["u_c"], run["u_c"])
+    np.testing.assert_array_equal(limited["iter_c"], run["iter_c"])
+    c.set_time_limit(1e-9)
+    python.reset(STATES[2])
+    c.load_plan(python)
+    chunk = 2 * 3  # check_termination = 3 (osqp_solver.REALTIME_SETTINGS)
+    x = STATES[2].copy()
+    for _ in range(10):
+        u = c.step(x)
+        assert np.all(u >= ocp.u_min) and np.all(u <= ocp.u_max)
+        ocp.model.kernels.rk4_simulate(x.copy(), u, ocp.model.p, ocp.delta / 40, 40, x)
+    names = c.records.status_names()
+    its = c.records.view("iterations")
+    osqp = c.records.view("osqp_status")
+    for name, k, s in zip(names, its, osqp):
+        assert (name == "solved" and k <= chunk) or (name == FALLBACK_SHIFTED_PLAN and k == chunk and s == 8)
+    assert FALLBACK_SHIFTED_PLAN in names and np.all(c.records.view("slack_l1") == ocp.slack_l1)
+    c.set_time_limit(0.0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="seconds"):
+            c.set_time_limit(bad)
+
+
 def test_rollout_start_matches_an_uniterated_python_start():
     """rti_set_rollout (pure-C start: terminal law rolled out, no SQP) against the Python
     controller started with zero SQP iterations: the same inputs and statuses."""

@@ -6,8 +6,14 @@
  *   shift, dual shift, state embedding, step, fallback,     rti_qih/rti.py (RTIController)
  *   recovery weights and restart
  */
+#if !defined(_POSIX_C_SOURCE) && (defined(__unix__) || defined(__APPLE__))
+#define _POSIX_C_SOURCE 199309L /* clock_gettime, the default clock of the time limit */
+#endif
 #include <math.h>
 #include <string.h>
+#if defined(_POSIX_C_SOURCE)
+#include <time.h>
+#endif
 
 #include "rti.h"
 #include "rti_model.h"
@@ -32,6 +38,19 @@ static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or reco
 static double h1[RTI_NH > 0 ? RTI_NH : 1], Jh1[(RTI_NH > 0 ? RTI_NH : 1) * RTI_NW]; /* grid point 1 */
 static int has_plan, shift_pending;
 static rti_info_t info;
+static double time_limit;               /* [s] of ADMM per feedback, 0: none (rti_set_time_limit) */
+
+#if defined(_POSIX_C_SOURCE)
+static double posix_clock(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+static double (*clock_s)(void) = posix_clock;
+#else
+static double (*clock_s)(void) = 0;     /* no default clock: rti_set_clock first */
+#endif
 
 /* --- RK4 work arrays (one interval at a time) ---------------------------------------------- */
 static double wk[4 * RTI_NX], wdk[4 * RTI_NX * RTI_NW], wX[RTI_NX], wD[RTI_NX * RTI_NW];
@@ -463,6 +482,59 @@ static int finite_state(const double *x)
     return isfinite(s);
 }
 
+/* OSQP's solve, within the time limit when one is set: ADMM in chunks of two termination-check
+ * intervals, the clock read between chunks (the limit is exceeded by at most one chunk).  A chunk
+ * continues from the iterates of the last (warm start), and its termination checks fall on the same
+ * iterations as in one solve, so the iterates are those of one solve until rho would adapt (every
+ * adaptive_rho_interval iterations, which does not happen within a chunked solve).  Returns OSQP's
+ * status, OSQP_TIME_LIMIT_REACHED when the limit stopped it; sets info.iterations. */
+static int solve(void)
+{
+    OSQPSettings *st = SOLVER->settings;
+    const OSQPInt max_iter = st->max_iter;
+    const OSQPInt chunk = 2 * (st->check_termination > 0 ? st->check_termination : 1);
+    OSQPInt done = 0;
+    double t0;
+    int status;
+    if (time_limit <= 0.0 || !clock_s) {
+        osqp_solve(SOLVER);
+        info.iterations = (int)SOLVER->info->iter;
+        return (int)SOLVER->info->status_val;
+    }
+    t0 = clock_s();
+    for (;;) {
+        st->max_iter = chunk < max_iter - done ? chunk : max_iter - done;
+        SOLVER->info->status_val = OSQP_UNSOLVED;
+        osqp_solve(SOLVER);
+        done += SOLVER->info->iter;
+        status = (int)SOLVER->info->status_val;
+        if ((status != OSQP_MAX_ITER_REACHED && status != OSQP_SOLVED_INACCURATE) || done >= max_iter) break;
+        if (clock_s() - t0 >= time_limit) {
+            status = OSQP_TIME_LIMIT_REACHED;
+            break;
+        }
+    }
+    st->max_iter = max_iter;
+    info.iterations = (int)done;
+    return status;
+}
+
+int rti_set_time_limit(double seconds)
+{
+    if (!(seconds >= 0.0) || (seconds > 0.0 && !clock_s)) return -1;
+    time_limit = seconds;
+    return 0;
+}
+
+void rti_set_clock(double (*now_s)(void))
+{
+#if defined(_POSIX_C_SOURCE)
+    clock_s = now_s ? now_s : posix_clock;
+#else
+    clock_s = now_s;
+#endif
+}
+
 int rti_feedback(const double *x, double *u)
 {
     double violation;
@@ -494,10 +566,8 @@ int rti_feedback(const double *x, double *u)
     info.slack_l1 = w_path;
     osqp_update_data_vec(SOLVER, 0, l_s, u_s);
     osqp_warm_start(SOLVER, z_ws, y_ws);
-    osqp_solve(SOLVER);
-    status = (int)SOLVER->info->status_val;
+    status = solve();
     info.osqp_status = status;
-    info.iterations = (int)SOLVER->info->iter;
     if (status == OSQP_SOLVED) {
         const double *zhat = SOLVER->solution->x;
         double slack = 0.0, projection = 0.0;
@@ -530,7 +600,7 @@ int rti_feedback(const double *x, double *u)
         const int restart = violation > rti_recovery_threshold; /* the plan does not start at x */
         info.slack = NAN;
         info.projection = 0.0;
-        set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
+        if (status != OSQP_TIME_LIMIT_REACHED) set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
         if (restart) { /* the terminal law rolled out from x (the start-up's guess), duals reset */
             int k;
             memcpy(xs, x, sizeof(double) * RTI_NX);

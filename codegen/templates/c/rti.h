@@ -65,6 +65,17 @@ int rti_prepare(void);
  * input without a plan) and leaves the controller as it was (call rti_feedback again). */
 int rti_feedback(const double *x, double *u);
 
+/* ADMM time limit per feedback [s] (0: none, the default): OSQP then runs in chunks of two
+ * termination-check intervals with the clock read between chunks; a solve stopped by the limit
+ * returns osqp_status OSQP_TIME_LIMIT_REACHED and the fallback, without the recovery weights.
+ * Returns 0, or -1 for a negative or NaN limit or a positive one without a clock. */
+int rti_set_time_limit(double seconds);
+
+/* The clock of the time limit: a function returning seconds (monotonic).  Default on POSIX
+ * systems: clock_gettime(CLOCK_MONOTONIC); elsewhere there is none until one is set.  NULL
+ * restores the default. */
+void rti_set_clock(double (*now_s)(void));
+
 /* Statistics of the last step. */
 const rti_info_t *rti_status(void);
 
