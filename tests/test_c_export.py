@@ -161,6 +161,26 @@ def test_rollout_start_matches_an_uniterated_python_start():
     np.testing.assert_array_equal(c.records.view("status"), python.records.view("status"))
 
 
+def test_pure_c_start_closed_loops(pair):
+    """Without any Python start-up (rti_set_rollout, then the RTI steps): the four Table 1 closed
+    loops solve every QP, respect X and U on the plant and enter Omega (measured: closed-loop
+    costs 0 to 19 % below those started from the converged start-up plan, docs/embedded.md)."""
+    ocp, python, c = pair
+
+    class RolloutStart:
+        def reset(self, x0):
+            c.reset_rollout(x0)
+
+        def step(self, x):
+            return c.step(x)
+
+    for x0 in STATES:
+        res = simulate(RolloutStart(), ocp, x0, 6.0 if ocp.delta == 0.2 else 5.0, plant_substeps=40)
+        assert set(c.records.status_names()) == {"solved"}
+        assert res.max_state_violation == 0.0 and res.max_input_violation == 0.0
+        assert res.terminal_reached
+
+
 def test_bad_state_is_rejected_and_the_input_stays_in_U(pair):
     """A non-finite state: the harness raises ValueError (as the Python controller); the C API
     returns RTI_BAD_STATE with a finite input inside U and can continue."""
