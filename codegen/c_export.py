@@ -196,7 +196,7 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
         "RTI_ROW_DYN": lay.row_dyn, "RTI_ROW_IN": lay.row_in, "RTI_ROW_PATH": lay.row_path,
         "RTI_ROW_TERM": lay.row_term, "RTI_ROW_SLACK": lay.row_slack, "RTI_COL_S0": lay.col_s0,
         "RTI_KIND": controller.kind, "RTI_W_DIAG": w_diag, "RTI_CRITICAL": int(lay.critical_path_rows),
-        "RTI_LINEARISED_ELLIPSOID": int(lay.linearised_ellipsoid),
+        "RTI_LINEARISED_ELLIPSOID": int(lay.linearised_ellipsoid), "RTI_PRESOLVE": int(controller.presolve),
     }
     scalars = {"rti_h": ocp.h, "rti_delta": ocp.delta, "rti_alpha": ocp.terminal.alpha,
                "rti_slack_l1": ocp.slack_l1, "rti_slack_l2": ocp.slack_l2,

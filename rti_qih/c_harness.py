@@ -32,7 +32,7 @@ class RTIInfo(ctypes.Structure):
     _fields_ = [("status", ctypes.c_int), ("osqp_status", ctypes.c_int), ("iterations", ctypes.c_int),
                 ("slack", ctypes.c_double), ("projection", ctypes.c_double), ("mu", ctypes.c_double),
                 ("rho", ctypes.c_double), ("level", ctypes.c_double), ("steps", ctypes.c_long),
-                ("slack_l1", ctypes.c_double)]
+                ("slack_l1", ctypes.c_double), ("presolve_iterations", ctypes.c_int)]
 
 
 def compiler() -> str | None:
@@ -91,6 +91,8 @@ class CController:
         lib.rti_set_time_limit.argtypes = [ctypes.c_double]
         lib.rti_set_time_limit.restype = ctypes.c_int
         lib.rti_set_penalty.argtypes = [ctypes.c_double, ctypes.c_double, dp]
+        lib.rti_set_last.argtypes = [dp, dp]
+        lib.rti_set_last.restype = None
         lib.rti_set_penalty.restype = None
         lib.rti_prepare.restype = ctypes.c_int
         lib.rti_feedback.argtypes = [dp, dp]
@@ -125,6 +127,8 @@ class CController:
                                           int(s["shift_pending"])), "rti_set_plan")
         slacks = np.ascontiguousarray(s["slacks"], dtype=float)
         self.lib.rti_set_penalty(s["weights"][0], s["weights"][1], _ptr(slacks))
+        x_last, u_last = (np.ascontiguousarray(s[k], dtype=float) for k in ("x_last", "u_last"))
+        self.lib.rti_set_last(_ptr(x_last), _ptr(u_last))
         self.records.clear()
 
     def reset(self, x0, **startup_options):
@@ -171,7 +175,8 @@ class CController:
     def _record(self, feedback_ns: int) -> None:
         info = self._info
         self.records.append(self._prepare_ns, feedback_ns, info.status, info.osqp_status, info.iterations, 0,
-                            info.slack, info.projection, self.plan[0][-1], info.slack_l1)
+                            info.slack, info.projection, self.plan[0][-1], info.slack_l1,
+                            info.presolve_iterations)
 
     # -- inspection -----------------------------------------------------------------------
     def status(self) -> dict:

@@ -125,6 +125,13 @@ class QPSolver:
         self._solver.update_settings(settings)
         self.settings["time_limit"] = seconds
 
+    def set_check_termination(self, interval: int) -> None:
+        """OSQP's termination-check interval for the next solves (hot path, as set_time_limit)."""
+        settings = self._problem.settings
+        settings.check_termination = interval
+        self._solver.update_settings(settings)
+        self.settings["check_termination"] = interval
+
     @property
     def rho(self) -> float:
         """The rho OSQP uses now (adaptive rho moves it away from the configured value)."""

@@ -142,7 +142,7 @@ class StepRecords:
     (:meth:`RTIController.terminal_levels`),
     projection (amount the applied input had to be moved into U; ADMM satisfies bounds to its
     tolerance), slack_l1 the path rows' L1 weight of the step's QP (below OCP.slack_l1 while
-    recovering).
+    recovering), presolve_iterations the ADMM iterations of the prepare's presolve (0: none).
     """
 
     def __init__(self, capacity: int, nx: int):
@@ -158,12 +158,14 @@ class StepRecords:
         self.plan_xN = np.zeros((capacity, nx))
         self.projection = np.zeros(capacity)
         self.slack_l1 = np.zeros(capacity)
+        self.presolve_iterations = np.zeros(capacity, dtype=np.int64)
 
     def clear(self) -> None:
         self.count = 0
 
     def append(self, prepare_ns: int, feedback_ns: int, status: int, osqp_status: int, iterations: int,
-               osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray, slack_l1: float) -> None:
+               osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray, slack_l1: float,
+               presolve_iterations: int) -> None:
         """Record one step (overwrites the oldest once ``capacity`` steps are held)."""
         i = self.count % self.capacity
         self.prepare_ns[i] = prepare_ns
@@ -176,6 +178,7 @@ class StepRecords:
         self.projection[i] = projection
         self.plan_xN[i] = plan_xN
         self.slack_l1[i] = slack_l1
+        self.presolve_iterations[i] = presolve_iterations
         self.count += 1
 
     def view(self, name: str) -> np.ndarray:
@@ -215,7 +218,7 @@ class RTIController:
     """
 
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
-                 record_capacity: int = 20000, path_rows: str = "critical"):
+                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = True):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         if polytope is not None:
@@ -227,6 +230,9 @@ class RTIController:
                 raise ValueError(f"polytope: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
                                  f"got {H.shape} and {h.shape}")
         record_capacity = positive_int(record_capacity, "record_capacity")
+        if not isinstance(presolve, (bool, np.bool_)):
+            raise TypeError(f"presolve: expected True or False, got {presolve!r}")
+        self.presolve = bool(presolve)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
         self.model = model
@@ -262,6 +268,9 @@ class RTIController:
         self._at_exact, self._at_recovery = True, self._recovery_weights == self._exact_weights
         self._violation = 0.0  # of the last measured state (_embed_state)
         self._solved_l1 = ocp.slack_l1  # the path L1 weight of the last QP solved
+        self._presolved = False  # the prepared QP was solved at the predicted state (presolve)
+        self._presolve_iterations = 0
+        self._x_last, self._x_pred = np.zeros(nx), np.zeros(nx)  # last measured state, its prediction
         self._term_norm = 1.0
         self._mu = 0.0
         self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
@@ -309,9 +318,14 @@ class RTIController:
                                           *self._write_args)
 
     def prepare(self) -> None:
-        """Preparation phase: shift (after an applied step), linearise, update OSQP."""
+        """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
+        presolve, solve the QP at the predicted state (see the class docstring)."""
+        self._prepare(self.presolve)
+
+    def _prepare(self, presolve: bool) -> None:
         t0 = time.perf_counter_ns()
         o = self.ocp
+        shifted = self._shift_pending
         if self._shift_pending:
             self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
                                                 o.u_min, o.u_max)
@@ -322,6 +336,21 @@ class RTIController:
             self.y_ws[:] = self.y
         self._linearise()
         self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+        self._presolved = False
+        self._presolve_iterations = 0
+        if presolve and self._has_plan:
+            if shifted:  # the state the applied input leads to, by the model over delta
+                self.model.kernels.rk4_simulate(self._x_last, self.u_apply, self.model.p, o.h, o.M, self._x_pred)
+            else:  # the plan starts at the state it was computed for
+                self._x_pred[:] = self.xs[0]
+            if math.isfinite(self._x_pred.sum()):
+                if self._embed(self._x_pred) > o.recovery_threshold and not self._at_recovery:
+                    self._enter_recovery()
+                self.solver.update_bounds(self.l_s, self.u_s)
+                self.solver.warm_start(self.z_ws, self.y_ws)
+                info = self.solver.solve()
+                self._presolve_iterations = info.iterations
+                self._presolved = info.status_val == SOLVED
         self._prepare_ns = time.perf_counter_ns() - t0
 
     def feedback(self, x) -> np.ndarray:
@@ -335,6 +364,7 @@ class RTIController:
                 and math.isfinite(x.sum())):
             x = as_finite_array(x, "x", (self.model.nx,))  # the slow path names what is wrong
         info = self._solve_at(x, recover=True)
+        self._x_last[:] = x
         self._shift_pending = True
         elapsed = time.perf_counter_ns() - t0
         self._record(info, elapsed)
@@ -356,16 +386,20 @@ class RTIController:
         recover: adapt the L1 weights (the real-time steps; see the class docstring, "Recovery")."""
         self._violation = self._embed(x)
         if recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery:
-            self._set_weights(self._recovery_weights)  # now: the prepared QP would need a slack at weight 1e4
-            o, lay = self.ocp, self.layout
-            write_slack_weights(self._weights[0], self._weights[1], o.slack_l2, o.terminal_slack_l2, lay.pos_path_s,
-                                lay.pos_term_s, lay.pos_Pslack, self.Ax, self.Px, self._A_factor, self._P_factor,
-                                self.Ax_s, self.Px_s)
-            self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+            self._enter_recovery()  # now: the prepared QP would need a slack at weight 1e4
         self._solved_l1 = self._weights[0]
         self.solver.update_bounds(self.l_s, self.u_s)
-        self.solver.warm_start(self.z_ws, self.y_ws)
-        info = self.solver.solve()
+        if recover and self._presolved:  # continue ADMM from the presolve's iterates
+            interval = self.solver.settings["check_termination"]
+            if interval > 1:  # near its solution: a check at every iteration ends it soonest
+                self.solver.set_check_termination(1)
+                info = self.solver.solve()
+                self.solver.set_check_termination(interval)
+            else:
+                info = self.solver.solve()
+        else:
+            self.solver.warm_start(self.z_ws, self.y_ws)
+            info = self.solver.solve()
         solved = self._use_solution(info, x, recover)
         if recover:
             if solved:
@@ -374,6 +408,16 @@ class RTIController:
             elif info.status_val != TIME_LIMIT_REACHED:
                 self._set_weights(self._recovery_weights)
         return info
+
+    def _enter_recovery(self) -> None:
+        """Switch the prepared QP to the recovery weights: its slack entries, then OSQP's
+        matrix update (a refactorisation)."""
+        self._set_weights(self._recovery_weights)
+        o, lay = self.ocp, self.layout
+        write_slack_weights(self._weights[0], self._weights[1], o.slack_l2, o.terminal_slack_l2, lay.pos_path_s,
+                            lay.pos_term_s, lay.pos_Pslack, self.Ax, self.Px, self._A_factor, self._P_factor,
+                            self.Ax_s, self.Px_s)
+        self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
 
     def _set_weights(self, weights) -> None:
         """L1 weights for the next QP writes; the warm start of the slacks (shat = l1 s) follows."""
@@ -438,7 +482,7 @@ class RTIController:
     def _record(self, info, feedback_ns: int) -> None:
         self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
                             int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1],
-                            self._solved_l1)
+                            self._solved_l1, self._presolve_iterations)
 
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
@@ -476,7 +520,7 @@ class RTIController:
             target = self._recovery_weights if recovering else self._exact_weights
             self._set_weights([min(t, 10.0 ** (it - 1)) for t in target])
             xs_old, us_old = self.xs.copy(), self.us.copy()
-            self.prepare()
+            self._prepare(False)
             grad = self.q[:self.layout.n_traj].copy()
             defect_norm = float(np.abs(self.lin.defects).sum())
             info = self._solve_at(x0)
@@ -551,10 +595,12 @@ class RTIController:
         """The iteration state another implementation needs to continue exactly from here (the C
         export): plan xs (N+1, nx), us (N, nu), scaled duals y (m,), terminal multiplier mu, OSQP's
         current rho, whether a plan exists, whether a shift is pending before the next linearisation,
-        the L1 weights in use (path, terminal) and the scaled slack warm start (N+1,)."""
+        the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), and the last
+        measured state and applied input (the presolve's prediction when a shift is pending)."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
-                "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy()}
+                "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy(),
+                "x_last": self._x_last.copy(), "u_last": self.u_apply.copy()}
 
     @property
     def recovery_weights(self) -> list[float]:

@@ -130,7 +130,7 @@ def test_time_limit(pair):
     c.set_time_limit(1e-9)
     python.reset(STATES[2])
     c.load_plan(python)
-    chunk = 2 * 3  # check_termination = 3 (osqp_solver.REALTIME_SETTINGS)
+    chunk = 2 * 3  # check_termination = 3 (osqp_solver.REALTIME_SETTINGS); 2 * 1 after a solved presolve
     x = STATES[2].copy()
     for _ in range(10):
         u = c.step(x)
@@ -140,7 +140,7 @@ def test_time_limit(pair):
     its = c.records.view("iterations")
     osqp = c.records.view("osqp_status")
     for name, k, s in zip(names, its, osqp):
-        assert (name == "solved" and k <= chunk) or (name == FALLBACK_SHIFTED_PLAN and k == chunk and s == 8)
+        assert (name == "solved" and k <= chunk) or (name == FALLBACK_SHIFTED_PLAN and k in (2, chunk) and s == 8)
     assert FALLBACK_SHIFTED_PLAN in names and np.all(c.records.view("slack_l1") == ocp.slack_l1)
     c.set_time_limit(0.0)
     for bad in (-1.0, float("nan")):

@@ -422,11 +422,11 @@ class FailingSteps:
         c = self.ctrl
         if self.k in self.fail:
             good = c.solver.current_settings(list(self.bad) + ["time_limit"])
-            c.prepare()
-            self.expected[self.k] = np.clip(c.us[0], c.ocp.u_min, c.ocp.u_max)  # the shifted plan's first input
             if self.time_limit is not None:
                 c.solver.set_time_limit(self.time_limit)
             c.solver.update_settings(**self.bad)
+            c.prepare()  # its presolve fails as well, so the feedback solves from the usual warm start
+            self.expected[self.k] = np.clip(c.us[0], c.ocp.u_min, c.ocp.u_max)  # the shifted plan's first input
             u = c.feedback(x)
             c.solver.update_settings(**good)
         else:

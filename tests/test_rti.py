@@ -6,7 +6,7 @@ import pytest
 
 from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
-from rti_qih.osqp_solver import SOLVED
+from rti_qih.osqp_solver import REALTIME_SETTINGS, SOLVED
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
 
@@ -36,16 +36,20 @@ def closed_loops(request):
 
 def test_closed_loop_respects_constraints_and_converges(closed_loops):
     """Every Table 1 state, 10 s: inputs inside U by construction (no fallback; the projection
-    into U moves the QP's input by at most 1e-5 of the bound range: ADMM meets the bound rows to
-    its primal tolerance, eps 1e-3 of OSQP's residual; measured at most 1.1e-4 N, 2.7e-6 of the
-    range, B-paper), the plant's x1 inside its bound on the fine grid up to 1e-3 rad, Omega entered
-    before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every step, start-up converged."""
+    into U moves the QP's input by at most OSQP's absolute primal tolerance in input units,
+    eps_abs / E_in = 1e-3 N m with the input rows' scaling E_in = 1: ADMM meets the bound rows to
+    its primal tolerance; measured at most 4.7e-4, A-paper, where the presolved feedback stops at
+    the first iteration inside the tolerance), the plant's x1 inside its bound on the fine grid up
+    to 1e-3 rad, Omega entered before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every
+    step, start-up converged."""
     controller, ocp, runs = closed_loops
+    ref = RTIController(ocp, None)
+    E_in = ref.scaling.E[ref.layout.row_in:ref.layout.row_path]
     for result, startup, status, projection in runs:
         assert startup.converged
         assert np.all(status == SOLVED)
         assert result.max_input_violation == 0.0
-        assert projection.max() <= 1e-5 * 40.0
+        assert projection.max() <= REALTIME_SETTINGS["eps_abs"] / E_in.min()
         assert np.all(np.isfinite(result.u))
         assert result.max_state_violation <= 1e-3
         assert result.terminal_reached and result.terminal_time < 10.0

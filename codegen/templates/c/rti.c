@@ -35,6 +35,8 @@ static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
 static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or recovery) */
+static double x_last[RTI_NX], x_pred[RTI_NX]; /* last measured state; its prediction (presolve) */
+static int presolved;                       /* the prepared QP was solved at x_pred */
 static double h1[RTI_NH > 0 ? RTI_NH : 1], Jh1[(RTI_NH > 0 ? RTI_NH : 1) * RTI_NW]; /* grid point 1 */
 static int has_plan, shift_pending;
 static rti_info_t info;
@@ -418,6 +420,12 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     return 0;
 }
 
+void rti_set_last(const double *x, const double *u)
+{
+    memcpy(x_last, x, sizeof x_last);
+    memcpy(u_apply, u, sizeof u_apply);
+}
+
 void rti_set_penalty(double path_l1, double term_l1, const double *slacks)
 {
     int i;
@@ -443,9 +451,51 @@ int rti_set_rollout(const double *x0)
     return rti_set_plan(xr, ur, 0, 0.0, rti_rho0, 0, 0); /* the configured rho, as RTIController.reset */
 }
 
+static int finite_state(const double *x)
+{
+    double s = 0.0;
+    int i;
+    for (i = 0; i < RTI_NX; ++i) s += x[i];
+    return isfinite(s);
+}
+
+/* Initial-state rows dx_0 = x - xbar_0 and the primal warm start; returns the violation of the
+ * path bounds one integration step after x, to first order (rti._embed_state). */
+static double embed(const double *x)
+{
+    double violation = 0.0;
+    int i, j;
+    for (i = 0; i < RTI_NX; ++i) {
+        const double d = x[i] - xs[i];
+        l_s[i] = d * rti_E[i];
+        u_s[i] = l_s[i];
+        z_ws[i] = d / rti_D[i];
+    }
+    for (i = 0; i < RTI_NH; ++i) {
+        double v = h1[i];
+        for (j = 0; j < RTI_NX; ++j) v += Jh1[i * RTI_NW + j] * (x[j] - xs[j]);
+        violation = dmax(dmax(violation, v - rti_h_max[i]), rti_h_min[i] - v);
+    }
+    return violation;
+}
+
+static int at_recovery(void) { return w_path == rti_recovery_l1[0] && w_term == rti_recovery_l1[1]; }
+
+/* The prepared QP at the recovery weights: slack entries, then OSQP's update (refactorisation). */
+static void enter_recovery(void)
+{
+    set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
+    write_slack_weights();
+    osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
+    osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
+}
+
+static int solve(void);
+
 int rti_prepare(void)
 {
     double E, nrm = 0.0;
+    const int shifted = shift_pending;
     int k, i, err;
     if (shift_pending) {
         shift_trajectory();
@@ -471,15 +521,26 @@ int rti_prepare(void)
     for (i = 0; i < RTI_NX; ++i) l_s[i] = u_s[i] = 0.0; /* initial-state rows: set by the feedback */
     err = (int)osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
     if (err) return err;
-    return (int)osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
-}
-
-static int finite_state(const double *x)
-{
-    double s = 0.0;
-    int i;
-    for (i = 0; i < RTI_NX; ++i) s += x[i];
-    return isfinite(s);
+    err = (int)osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
+    if (err) return err;
+    presolved = 0;
+    info.presolve_iterations = 0;
+#if RTI_PRESOLVE  /* the QP at the predicted state; the feedback continues from its iterates */
+    if (has_plan) {
+        if (shifted) rti_simulate(x_last, u_apply, rti_h, RTI_M, x_pred);
+        else memcpy(x_pred, xs, sizeof x_pred);
+        if (finite_state(x_pred)) {
+            if (embed(x_pred) > rti_recovery_threshold && !at_recovery()) enter_recovery();
+            osqp_update_data_vec(SOLVER, 0, l_s, u_s);
+            osqp_warm_start(SOLVER, z_ws, y_ws);
+            presolved = solve() == OSQP_SOLVED;
+            info.presolve_iterations = info.iterations;
+        }
+    }
+#else
+    (void)shifted;
+#endif
+    return 0;
 }
 
 /* OSQP's solve, within the time limit when one is set: ADMM in chunks of two termination-check
@@ -544,29 +605,20 @@ int rti_feedback(const double *x, double *u)
         info.status = RTI_BAD_STATE;
         return RTI_BAD_STATE;
     }
-    for (i = 0; i < RTI_NX; ++i) { /* initial-state rows dx_0 = x - xbar_0 */
-        const double d = x[i] - xs[i];
-        l_s[i] = d * rti_E[i];
-        u_s[i] = l_s[i];
-        z_ws[i] = d / rti_D[i];
-    }
-    violation = 0.0; /* path bounds one integration step after x, first order (rti._embed_state) */
-    for (i = 0; i < RTI_NH; ++i) {
-        double v = h1[i];
-        int j;
-        for (j = 0; j < RTI_NX; ++j) v += Jh1[i * RTI_NW + j] * (x[j] - xs[j]);
-        violation = dmax(dmax(violation, v - rti_h_max[i]), rti_h_min[i] - v);
-    }
-    if (violation > rti_recovery_threshold && (w_path != rti_recovery_l1[0] || w_term != rti_recovery_l1[1])) {
-        set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
-        write_slack_weights();
-        osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
-        osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
-    }
+    violation = embed(x);
+    if (violation > rti_recovery_threshold && !at_recovery()) enter_recovery();
     info.slack_l1 = w_path;
     osqp_update_data_vec(SOLVER, 0, l_s, u_s);
-    osqp_warm_start(SOLVER, z_ws, y_ws);
-    status = solve();
+    if (presolved) { /* continue ADMM from the presolve's iterates, a check at every iteration */
+        const OSQPInt interval = SOLVER->settings->check_termination;
+        if (interval > 1) SOLVER->settings->check_termination = 1;
+        status = solve();
+        SOLVER->settings->check_termination = interval;
+    } else {
+        osqp_warm_start(SOLVER, z_ws, y_ws);
+        status = solve();
+    }
+    memcpy(x_last, x, sizeof x_last);
     info.osqp_status = status;
     if (status == OSQP_SOLVED) {
         const double *zhat = SOLVER->solution->x;

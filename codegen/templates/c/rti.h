@@ -36,6 +36,7 @@ typedef struct {
     double level;      /* E at the last node of the linearisation trajectory (last prepare) */
     long steps;        /* feedback calls since the last start */
     double slack_l1;   /* the path rows' L1 weight of the last QP (below rti_slack_l1 while recovering) */
+    int presolve_iterations; /* ADMM iterations of the last prepare's presolve (0: none) */
 } rti_info_t;
 
 /* Load the plan baked in at export time; returns 0, or OSQP's error code. */
@@ -52,6 +53,10 @@ int rti_set_plan(const double *xs, const double *us, const double *y, double mu,
  * zero), e.g. from a start-up that ended in recovery; rti_set_plan resets them to the exact weights
  * and zero. */
 void rti_set_penalty(double path_l1, double term_l1, const double *slacks);
+
+/* The last measured state (RTI_NX) and applied input (RTI_NU): the next prepare's presolve
+ * predicts the state from them when a shift is pending (loaded with a plan from elsewhere). */
+void rti_set_last(const double *x, const double *u);
 
 /* Start without a plan: the terminal law rolled out from x0 and clipped to U (the start-up guess
  * of the Python controller, without its SQP iterations). */
