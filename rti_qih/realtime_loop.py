@@ -8,7 +8,9 @@ Per sample k (the plant is :func:`rti_qih.closed_loop.simulate`, RK4 on its own 
                       preparation, minus a reserve for the feedback phase's work outside OSQP;
                       ``feedback(x_k)``; the deadline decision; the input u_k is sent.
   preparation window  right after sending: bookkeeping, ``prepare()`` for sample k+1 (shift,
-                      linearise, OSQP update), the fallback input of sample k+1.
+                      linearise, OSQP update, and the presolve at the predicted state, whose OSQP
+                      time limit is the budget less the feedback reserve), the fallback input of
+                      sample k+1.
 
 Compute of sample k = its preparation window (run after u_{k-1} was sent) + its feedback window,
 both measured with ``time.perf_counter_ns``.  The sample **misses its deadline** when the compute
@@ -131,10 +133,18 @@ class BudgetedController:
         self._budget_ns = int(round(self.budget_s * 1e9))
         self._u_min, self._u_max = c.ocp.u_min, c.ocp.u_max
         t0 = time.perf_counter_ns()
-        c.prepare()
-        np.clip(c.us[0], self._u_min, self._u_max, out=self._u_fb)
+        self._prepare_within_budget()
         self._prep_ns = time.perf_counter_ns() - t0
         self._release0 = 0
+
+    def _prepare_within_budget(self) -> None:
+        """prepare() with OSQP's time limit (its presolve) at the budget less the feedback
+        reserve, then the fallback input of the next sample."""
+        c = self.ctrl
+        left_ns = self._budget_ns - self._reserve_ns - RESERVE_DEVIATIONS * self._reserve_dev_ns
+        c.solver.set_time_limit(max(left_ns * 1e-9, MIN_TIME_LIMIT_S))
+        c.prepare()
+        np.clip(c.us[0], self._u_min, self._u_max, out=self._u_fb)
 
     def step(self, x) -> np.ndarray:
         """The feedback window of sample k at the measured state x, then the preparation of k+1."""
@@ -171,8 +181,7 @@ class BudgetedController:
         dev = abs(obs - self._reserve_ns)
         self._reserve_ns += 0.1 * (obs - self._reserve_ns)
         self._reserve_dev_ns += 0.1 * (dev - self._reserve_dev_ns)
-        c.prepare()
-        np.clip(c.us[0], self._u_min, self._u_max, out=self._u_fb)
+        self._prepare_within_budget()
         self._prep_ns = time.perf_counter_ns() - t1
         if self.on_step is not None:
             self.on_step(k, self._prep[k] + self._feed[k], self.misses)

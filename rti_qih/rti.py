@@ -4,9 +4,14 @@ Per sample:
   prepare()     before the new state is known: shift the trajectory (the appended interval
                 uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
                 write the QP values in place, scaled with the frozen scaling (one kernel),
-                update OSQP (its refactorisation happens here).
-  feedback(x)   embed the measured state in the initial-state rows, warm-start from the shifted
-                primal/dual solution, solve, apply the full step; returns the first input.
+                update OSQP (its refactorisation happens here); with presolve (the default),
+                solve the QP at the predicted state: the last measured state carried over delta
+                by the model under the applied input (the plan's first node right after a start),
+                warm-started from the shifted primal/dual solution.
+  feedback(x)   embed the measured state in the initial-state rows; after a presolve, continue
+                ADMM from its iterates with a termination check at every iteration (1 iteration
+                at the median on the Table 1 loops), else warm-start from the shifted solution
+                and solve; apply the full step; returns the first input.
   step(x)       both.
 
 Fallback (DESIGN §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
@@ -215,6 +220,8 @@ class RTIController:
     record_capacity: steps kept in :attr:`records`.
     path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
     grid point); see rti_qih.qp.
+    presolve: solve the prepared QP at the predicted state in prepare() (module docstring); False
+    leaves every ADMM iteration to the feedback.
     """
 
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,

@@ -5,11 +5,13 @@ loops run once to warm up (Numba compilation and caches excluded), then ``--repe
 timed; every step's phases are measured with time.perf_counter_ns.  In the same process a
 baseline is measured: a bare warm-started OSQP solve of an identical QP (same matrices, same
 settings, through the same extension calls) repeated from its own solution - the floor that an
-OSQP-based RTI pays for its solver - and the ratios total/baseline are reported.
+OSQP-based RTI pays for its solver - and the ratios total/baseline are reported.  Each
+configuration runs with and without the prepare's presolve (``--presolve both``, the default), one
+after the other in the same process.
 
 Prints one JSON object.  Usage:
     python scripts/bench_rti.py [--configs A-realtime,A-paper,B-paper] [--repeats 3]
-                                [--settings '{"eps_abs": 1e-4}'] [--polytope]
+                                [--settings '{"eps_abs": 1e-4}'] [--polytope] [--presolve on|off|both]
 """
 from __future__ import annotations
 
@@ -88,14 +90,15 @@ def bare_osqp_baseline(ctrl: RTIController, samples: int = 2000) -> dict:
     return {"latency_us": percentiles_us(t), "iterations_p50": float(np.median(iters)), "n": lay.n, "m": lay.m}
 
 
-def run(config: str, repeats: int, settings: dict, polytope: bool, path_on_grid: bool = True) -> dict:
+def run(config: str, repeats: int, settings: dict, polytope: bool, path_on_grid: bool = True,
+        presolve: bool = True) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg, path_on_grid=path_on_grid)
-    ctrl = RTIController(ocp, terminal_polytope(controller) if polytope else None, settings)
+    ctrl = RTIController(ocp, terminal_polytope(controller) if polytope else None, settings, presolve=presolve)
     states = robot_arm_cart.table1_states()
     for x0 in states:  # warm-up: compilation, caches, branch predictors
         simulate(ctrl, ocp, x0, 10.0)
-    prep, fb, iters, costs, status, cpu, startup = [], [], [], [], [], [], []
+    prep, fb, iters, costs, status, cpu, startup, pre_iters = [], [], [], [], [], [], [], []
     for _ in range(repeats):
         for x0 in states:
             r = simulate(ctrl, ocp, x0, 10.0)
@@ -103,17 +106,18 @@ def run(config: str, repeats: int, settings: dict, polytope: bool, path_on_grid:
             prep.append(rec.view("prepare_ns").copy())
             fb.append(rec.view("feedback_ns").copy())
             iters.append(rec.view("iterations").copy())
+            pre_iters.append(rec.view("presolve_iterations").copy())
             status += rec.status_names()
             costs.append(r.cost)
             cpu.append(float((rec.view("prepare_ns").sum() + rec.view("feedback_ns").sum()) / 1e9))
             startup.append(ctrl.startup.time_s)
-    prep, fb, iters = np.concatenate(prep), np.concatenate(fb), np.concatenate(iters)
+    prep, fb, iters, pre_iters = (np.concatenate(a) for a in (prep, fb, iters, pre_iters))
     total = prep + fb
     simulate(ctrl, ocp, states[0], 2.0)
     base = bare_osqp_baseline(ctrl)
     stats = {"prepare": percentiles_us(prep), "feedback": percentiles_us(fb), "total": percentiles_us(total)}
     return {
-        "config": config, "N": ocp.N, "M": ocp.M, "qp": {"n": ctrl.layout.n, "m": ctrl.layout.m,
+        "config": config, "presolve": presolve, "N": ocp.N, "M": ocp.M, "qp": {"n": ctrl.layout.n, "m": ctrl.layout.m,
                                                         "nnz_P": ctrl.solver.nnz_P, "nnz_A": ctrl.solver.nnz_A},
         "terminal": "polytope" if polytope else "linearised ellipsoid",
         "path_constraint": "every integration grid point" if path_on_grid else "shooting nodes",
@@ -121,6 +125,8 @@ def run(config: str, repeats: int, settings: dict, polytope: bool, path_on_grid:
         "latency_us": stats,
         "osqp_iterations": {"p50": float(np.median(iters)), "p90": float(np.percentile(iters, 90)),
                             "max": int(iters.max())},
+        "presolve_iterations": {"p50": float(np.median(pre_iters)), "p90": float(np.percentile(pre_iters, 90)),
+                                "max": int(pre_iters.max())},
         "status_counts": {s: status.count(s) for s in sorted(set(status))},
         "closed_loop_cost": costs[:len(states)],
         "controller_cpu_per_10s_loop_ms": {"p50": 1e3 * float(np.median(cpu)), "max": 1e3 * float(np.max(cpu))},
@@ -138,6 +144,8 @@ def main() -> None:
     parser.add_argument("--settings", default="{}", help="OSQP settings overrides (JSON)")
     parser.add_argument("--polytope", action="store_true", help="polytopic terminal set instead of the ellipsoid row")
     parser.add_argument("--path-on-nodes", action="store_true", help="path constraint at the shooting nodes only")
+    parser.add_argument("--presolve", choices=("on", "off", "both"), default="both",
+                        help="the prepare's presolve at the predicted state (RTIController(presolve=...))")
     args = parser.parse_args()
     settings = json.loads(args.settings)
     import numba
@@ -146,8 +154,9 @@ def main() -> None:
                        "processor": platform.processor(), "numpy": np.__version__, "numba": numba.__version__,
                        "osqp": osqp.__version__},
            "settings_override": settings,
-           "results": [run(c, args.repeats, settings, args.polytope, not args.path_on_nodes)
-                       for c in args.configs.split(",")]}
+           "results": [run(c, args.repeats, settings, args.polytope, not args.path_on_nodes, mode == "on")
+                       for c in args.configs.split(",")
+                       for mode in (("on", "off") if args.presolve == "both" else (args.presolve,))]}
     print(json.dumps(out, indent=1))
 
 
