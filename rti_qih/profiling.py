@@ -15,9 +15,11 @@ Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the me
   qp_data_update           the rest of writing the QP values (terminal cost, write_qp_values) and
                            scaling them (scale_qp_values)
   osqp_update_matrices     OSQP's update of P, A, q, l, u (prepare: its refactorisation)
-  osqp_update_bounds       OSQP's update of l, u and the warm start (feedback)
-  osqp_solve               the solve time as OSQP reports it (``info.solve_time``)
-  osqp_solve_call          wall time of the solve call minus OSQP's own solve time (the extension
+  osqp_update_bounds       OSQP's updates of l, u and the warm starts (the prepare's presolve and
+                           the feedback)
+  osqp_solve               the solve time as OSQP reports it (``info.solve_time``), summed over
+                           the step's solves (presolve and feedback)
+  osqp_solve_call          wall time of the solve calls minus OSQP's own solve time (the extension
                            call and reading its info)
   python_overhead          total minus all the above minus the instrumentation's own cost: the
                            controller's Python code and its small kernels (shift, state embedding,
@@ -119,9 +121,9 @@ class _Timers:
 
     def __init__(self, ctrl: RTIController):
         self.acc = [0] * 6
-        self.solve_own = 0.0
-        self.calls = 0
-        acc, clock = self.acc, time.perf_counter_ns
+        self.calls = [0] * 6
+        self.solve_own = [0.0]  # [ns], OSQP's own solve times of the step's solves
+        acc, calls, own, clock = self.acc, self.calls, self.solve_own, time.perf_counter_ns
         solver, lin = ctrl.solver, ctrl.lin
 
         def wrap(fn, idx):
@@ -129,6 +131,9 @@ class _Timers:
                 t = clock()
                 r = fn(*a)
                 acc[idx] += clock() - t
+                calls[idx] += 1
+                if idx == _SOLVE:
+                    own[0] += r.solve_time_s * 1e9
                 return r
             return timed
 
@@ -142,6 +147,8 @@ class _Timers:
     def clear(self) -> None:
         for i in range(6):
             self.acc[i] = 0
+            self.calls[i] = 0
+        self.solve_own[0] = 0.0
 
 
 def _wrapper_cost_ns(samples: int = 20000) -> tuple[float, float]:
@@ -191,18 +198,17 @@ class _Instrumented:
     def step(self, x):
         self.timers.clear()
         u = self.ctrl.step(x)
-        a, rec = self.timers.acc, self.ctrl.records
+        a, n, rec = self.timers.acc, self.timers.calls, self.ctrl.records
         i = (rec.count - 1) % rec.capacity
         total = float(rec.prepare_ns[i] + rec.feedback_ns[i])
-        own = float(rec.osqp_solve_ns[i])
+        own = self.timers.solve_own[0]
         wt, wi = self.wrap_total, self.wrap_inside
-        lin = a[_EVAL] - wi
-        data = a[_WRITE] - wi - wt - lin  # _linearise holds one wrapped evaluate
-        updm = a[_UPDM] - wi
-        updb = a[_UPDB] + a[_WARM] - 2 * wi
-        call = a[_SOLVE] - wi - own
-        n_wrapped = 6
-        total -= n_wrapped * wt
+        lin = a[_EVAL] - n[_EVAL] * wi
+        data = a[_WRITE] - n[_WRITE] * (wi + wt) - lin  # _linearise holds the wrapped evaluate
+        updm = a[_UPDM] - n[_UPDM] * wi
+        updb = a[_UPDB] + a[_WARM] - (n[_UPDB] + n[_WARM]) * wi
+        call = a[_SOLVE] - n[_SOLVE] * wi - own
+        total -= sum(n) * wt
         python = total - (lin + data + updm + updb + own + call)
         self.rows[self.k] = (lin, data, updm, updb, own, call, python, total)
         self.k += 1
