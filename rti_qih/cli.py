@@ -122,11 +122,13 @@ def _terminal_choice(args) -> tuple[str, int | None]:
         raise CliError("--terminal polytope: the NLP uses the exact terminal ellipsoid; the polytope is an RTI option")
     if args.facets is not None and terminal != "polytope":
         raise CliError("--facets: only with --terminal polytope")
+    if solver == "nlp" and args.presolve:
+        raise CliError("--presolve: an RTI option (the NLP solves once per step)")
     return terminal, args.facets
 
 
 def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
-             duration: float):
+             duration: float, presolve: bool = False):
     """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
     every step of ``duration`` [s].  Every timed closed loop gets a fresh controller, so its result
     equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process."""
@@ -141,7 +143,7 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
 
     poly = terminal_polytope(controller, facets) if terminal == "polytope" else None
     capacity = max(20000, int(duration / ocp.delta) + 2)
-    return ocp, lambda: RTIController(ocp, poly, record_capacity=capacity)
+    return ocp, lambda: RTIController(ocp, poly, record_capacity=capacity, presolve=presolve)
 
 
 def _warm_up(make, ocp, x0) -> float:
@@ -188,7 +190,8 @@ def _cmd_closed_loop(args) -> None:
 
     terminal, facets = _terminal_choice(args)
     x0 = robot_arm_cart.to_deviation(np.array(args.x0))
-    ocp, make = _factory(args.controller, args.config, args.solver, terminal, facets, args.tol, args.duration)
+    ocp, make = _factory(args.controller, args.config, args.solver, terminal, facets, args.tol, args.duration,
+                         args.presolve)
     _warm_up(make, ocp, x0)
     res, prep, feed, counts, startup = _timed_loop(make, ocp, x0, args.duration)
     lat = phase_latency_us(prep, feed)
@@ -280,7 +283,7 @@ def _cmd_demo(args) -> None:
     if plot is not None and not plot.parent.is_dir():
         raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
     states_phys = np.array(robot_arm_cart.TABLE1_STATES)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
     warm = _warm_up(make, ocp, robot_arm_cart.to_deviation(states_phys[0]))
 
     u_max = np.asarray(ocp.u_max)
@@ -393,7 +396,7 @@ def _cmd_loop(args) -> None:
     from rti_qih.realtime_loop import StatusLine, combined_summary, loop_summary, run_loop
 
     terminal, facets = _terminal_choice(args)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
     budget = ocp.delta if args.budget is None else args.budget
     period = (ocp.delta if args.period is None else args.period) if args.paced else None
     if args.period is not None and not args.paced:
@@ -453,7 +456,7 @@ def _cmd_profile(args) -> None:
             if not Path(path).parent.is_dir():
                 raise CliError(f"--{key}: directory {str(Path(path).parent)!r} does not exist")
             plots[key] = path
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
     labels, states = _loop_states(args)
     prof = profile_closed_loops(ocp, make, states, labels, args.duration, args.controller, args.config)
     for key, fig in (("histogram", histogram_figure), ("timeseries", timeseries_figure)):
@@ -476,7 +479,10 @@ def _add_problem(p, controller_help="controller: A (feedback-linearisation termi
                         "horizon 1 s for A, 2 s for B")
 
 
-def _add_terminal(p) -> None:
+def _add_rti_options(p) -> None:
+    p.add_argument("--presolve", action="store_true",
+                   help="RTI: also solve the QP at the predicted state in the preparation, so the feedback is "
+                        "about one ADMM iteration (RTIController(presolve=True))")
     p.add_argument("--terminal", choices=("ellipsoid", "polytope"), default=None,
                    help="RTI terminal set: ellipsoid (one linearised row of x'Px <= alpha, default) or polytope "
                         "(inner polytope H x <= h of the ellipsoid)")
@@ -511,7 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "each: prints cost, constraint margins, time to enter the terminal region, "
                              "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
     _add_problem(demo)
-    _add_terminal(demo)
+    _add_rti_options(demo)
     _add_duration(demo, "simulated time per state")
     demo.add_argument("--plot", default="rti_qih_demo.png", metavar="PATH",
                       help="PNG of the time profiles (default rti_qih_demo.png in the current directory)")
@@ -530,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rti: one QP per sample (default); nlp: the converged reference NLP per sample")
     _add_x0(cl, required=True)
     _add_duration(cl, "simulated time")
-    _add_terminal(cl)
+    _add_rti_options(cl)
     cl.add_argument("--tol", type=_positive_float, default=1e-4,
                     help="NLP optimality tolerance with --solver nlp (default 1e-4, like the paper)")
 
@@ -578,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "inputs_finite, terminal_time, startup_s; paced: release_late_us, overruns], "
                              "note. " + LOOP_NOTE)
     _add_problem(loop)
-    _add_terminal(loop)
+    _add_rti_options(loop)
     loop.add_argument("--budget", type=_duration_s, default=None, metavar="TIME",
                       help="compute budget per sample, e.g. 1ms, 100us, 1us, 0.2s or delta (default delta)")
     loop.add_argument("--paced", action="store_true",
@@ -599,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, "
                              "facets.")
     _add_problem(prof)
-    _add_terminal(prof)
+    _add_rti_options(prof)
     _add_x0(prof, required=False)
     _add_duration(prof, "simulated time per state")
     prof.add_argument("--histogram", default="rti_qih_latency_hist.png", metavar="PATH",

@@ -8,7 +8,7 @@ Per sample k (the plant is :func:`rti_qih.closed_loop.simulate`, RK4 on its own 
                       preparation, minus a reserve for the feedback phase's work outside OSQP;
                       ``feedback(x_k)``; the deadline decision; the input u_k is sent.
   preparation window  right after sending: bookkeeping, ``prepare()`` for sample k+1 (shift,
-                      linearise, OSQP update, and the presolve at the predicted state, whose OSQP
+                      linearise, OSQP update, and with presolve=True the solve at the predicted state, whose OSQP
                       time limit is the budget less the feedback reserve), the fallback input of
                       sample k+1.
 

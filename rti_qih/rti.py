@@ -4,8 +4,9 @@ Per sample:
   prepare()     before the new state is known: shift the trajectory (the appended interval
                 uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
                 write the QP values in place, scaled with the frozen scaling (one kernel),
-                update OSQP (its refactorisation happens here); with presolve (the default),
-                solve the QP at the predicted state: the last measured state carried over delta
+                update OSQP (its refactorisation happens here); with presolve=True (an
+                option; the default is DESIGN §2's one solve per step), solve the QP at the
+                predicted state: the last measured state carried over delta
                 by the model under the applied input (the plan's first node right after a start),
                 warm-started from the shifted primal/dual solution.
   feedback(x)   embed the measured state in the initial-state rows; after a presolve, continue
@@ -220,12 +221,13 @@ class RTIController:
     record_capacity: steps kept in :attr:`records`.
     path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
     grid point); see rti_qih.qp.
-    presolve: solve the prepared QP at the predicted state in prepare() (module docstring); False
+    presolve: solve the prepared QP at the predicted state in prepare() (module docstring): the
+    feedback is then about one ADMM iteration, for a second solve per step; False (the default)
     leaves every ADMM iteration to the feedback.
     """
 
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
-                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = True):
+                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = False):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         if polytope is not None:

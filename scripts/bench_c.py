@@ -1,6 +1,7 @@
 """Latency and footprint of the exported C RTI controller (codegen/c_export.py), JSON.
 
-For each controller/configuration (default A-realtime and B-paper): export, build with the
+For each case (A-realtime and B-paper, each exported from the default controller and from
+RTIController(presolve=True), "+presolve"): export, build with the
 folder's Makefile (-O2), start the four Table 1 closed loops from the Python start-up plans
 (written to a plan file), then
 
@@ -46,7 +47,9 @@ from rti_qih.robot_example import robot_problem  # noqa: E402
 from rti_qih.rti import RTIController  # noqa: E402
 
 NATIVE_OPT = "-O3 -march=native"
-CASES = {"A-realtime": ("A", "realtime"), "B-paper": ("B", "paper")}
+#: case -> (controller, configuration, presolve): the default controller and RTIController(presolve=True)
+CASES = {"A-realtime": ("A", "realtime", False), "A-realtime+presolve": ("A", "realtime", True),
+         "B-paper": ("B", "paper", False), "B-paper+presolve": ("B", "paper", True)}
 
 
 def size_bytes(paths) -> dict:
@@ -78,12 +81,12 @@ def osqp_warning_count(folder: Path) -> int:
 
 
 def run_case(name: str, duration: float, workdir: Path) -> dict:
-    controller, config = CASES[name]
+    controller, config, presolve = CASES[name]
     ocp = robot_problem(controller, config)
     steps = int(round(duration / ocp.delta))
     states = robot_arm_cart.table1_states()
-    python = RTIController(ocp, None)
-    c = CController(RTIController(ocp, None), workdir / name)
+    python = RTIController(ocp, None, presolve=presolve)
+    c = CController(RTIController(ocp, None, presolve=presolve), workdir / name)
     build(c.folder, targets=("all",))
     # start-up plans (Python SQP) for the timing main
     plan_file = workdir / f"{name}_plans.txt"
@@ -122,7 +125,7 @@ def run_case(name: str, duration: float, workdir: Path) -> dict:
     py = phase_latency_us(np.concatenate(prep_p), np.concatenate(fb_p))
     ratios = {phase: {k: py[phase][k] / c_main[phase][k] for k in ("p50", "p99")} for phase in py}
     it = np.concatenate(iters)
-    return {"N": ocp.N, "M": ocp.M, "qp": {"variables": c.reference.layout.n, "rows": c.reference.layout.m},
+    return {"presolve": presolve, "N": ocp.N, "M": ocp.M, "qp": {"variables": c.reference.layout.n, "rows": c.reference.layout.m},
             "steps": int(main["steps"]), "latency_us": {"c_main": c_main, "c_main_native": c_native, "harness": harness, "python": py},
             "native_build": {"opt": NATIVE_OPT, "identical_statuses_iterations_final_states": native_same},
             "ratios_python_over_c": ratios,
@@ -134,7 +137,7 @@ def run_case(name: str, duration: float, workdir: Path) -> dict:
             "targets_A_realtime": {build_name: {"total_p50_le_20us": lat["total"]["p50"] <= 20.0,
                                                 "feedback_p50_le_8us": lat["feedback"]["p50"] <= 8.0}
                                    for build_name, lat in (("O2", c_main), ("native", c_native))}
-            if name == "A-realtime" else None}
+            if name.startswith("A-realtime") else None}
 
 
 def main(argv=None) -> int:

@@ -19,11 +19,11 @@ STATES = robot_arm_cart.table1_states()
 TOL = 1e-6  # inputs, relative to the bound range
 
 
-def _pair(controller, config, polytope=None, settings=None):
+def _pair(controller, config, polytope=None, settings=None, presolve=False):
     ocp = robot_problem(controller, config)
     poly = terminal_polytope(controller) if polytope else None
-    python = RTIController(ocp, poly, settings=settings)
-    c = CController(RTIController(ocp, poly, settings=settings))
+    python = RTIController(ocp, poly, settings=settings, presolve=presolve)
+    c = CController(RTIController(ocp, poly, settings=settings, presolve=presolve))
     return ocp, python, c
 
 
@@ -47,6 +47,20 @@ def test_table1_closed_loops_match_the_python_controller(pair):
         xs_c, us_c = c.plan
         np.testing.assert_allclose(us_c, us_py, rtol=0, atol=1e-9 * 40.0)
         np.testing.assert_allclose(xs_c, xs_py, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("controller, config", [("A", "realtime"), ("B", "paper")])
+def test_presolve_matches(controller, config):
+    """Exported from RTIController(presolve=True): the four Table 1 closed loops (4 s) give the same
+    inputs (bit for bit), statuses, feedback and presolve iteration counts as the Python controller."""
+    ocp, python, c = _pair(controller, config, presolve=True)
+    for x0 in STATES:
+        run = lockstep(python, c, x0, 4.0)
+        assert run["max_rel_input_error"] == 0.0
+        np.testing.assert_array_equal(run["status_c"], run["status_py"])
+        np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+        np.testing.assert_array_equal(c.records.view("presolve_iterations"), python.records.view("presolve_iterations"))
+        assert run["iter_py"].max() <= 10 and np.all(python.records.view("presolve_iterations") > 0)
 
 
 def test_simulate_runs_the_c_controller(pair):

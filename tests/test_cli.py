@@ -266,6 +266,7 @@ CL = ["closed-loop", "--x0"]
     (CL + ["0,0,0.3,0", "--duration", "0.3"], "duration: expected a positive multiple of delta=0.2"),
     (CL + ["0,0,0.3,0", "--solver", "nlp", "--terminal", "polytope"], "--terminal polytope"),
     (CL + ["0,0,0.3,0", "--facets", "8"], "--facets: only with --terminal polytope"),
+    (CL + ["0,0,0.3,0", "--solver", "nlp", "--presolve"], "--presolve: an RTI option"),
     (["terminal", "--facets", "0"], "--facets: expected a positive integer"),
     (["terminal", "--facets", "2"], "facets"),
     (["terminal", "--controller", "Z"], "--controller: invalid choice"),
@@ -373,3 +374,15 @@ def test_table1_json_has_the_documented_keys():
     d = json.loads(stdout)
     assert {"rows", "totals", "min_horizon_s"} <= set(d)
     assert len(d["rows"]) == 4 and len(d["min_horizon_s"]["A"]) == 4 and len(d["min_horizon_s"]["B"]) == 4
+
+
+def test_presolve_flag_gives_the_same_closed_loop(capsys):
+    """closed-loop --presolve (RTIController(presolve=True)): every step solved and the closed-loop
+    cost of the default controller to 1e-3 relative: the same QPs, each solved to OSQP's relative
+    tolerance 1e-3 from another starting point (measured 1.3e-4 here)."""
+    runs = []
+    for extra in ([], ["--presolve"]):
+        assert cli.main(["closed-loop", "--x0", "240,1,1,1", "--duration", "4", "--json", *extra]) == 0
+        runs.append(json.loads(capsys.readouterr().out))
+    assert runs[1]["qp_status_counts"] == {"solved": 20}
+    assert abs(runs[1]["cost"] - runs[0]["cost"]) <= 1e-3 * runs[0]["cost"]

@@ -175,3 +175,20 @@ def test_startup_retries_a_qp_that_adaptive_rho_does_not_solve():
     assert reference.reset(STATES[0]).converged
     np.testing.assert_allclose(ctrl.plan[1], reference.plan[1], rtol=0, atol=1e-5 * 40.0)
     assert ctrl.solver.current_settings(["adaptive_rho"])["adaptive_rho"] == 1  # restored after the retry
+
+
+def test_presolve_feedback_takes_a_few_iterations_and_the_same_closed_loop():
+    """presolve=True (A-realtime, the four Table 1 states, 10 s): every step solved, a presolve in
+    every prepare, the feedback at most 3 ADMM iterations (it continues from the presolve's
+    iterates, a check at every iteration), and the closed-loop cost of the default controller to
+    1e-3 relative (OSQP's tolerance)."""
+    ocp = robot_problem("A", "realtime")
+    for x0 in STATES:
+        ref = simulate(RTIController(ocp), ocp, x0, 10.0)
+        ctrl = RTIController(ocp, presolve=True)
+        res = simulate(ctrl, ocp, x0, 10.0)
+        assert np.all(ctrl.records.view("status") == SOLVED)
+        assert np.all(ctrl.records.view("presolve_iterations") > 0)
+        assert ctrl.records.view("iterations").max() <= 3
+        assert abs(res.cost - ref.cost) <= 1e-3 * ref.cost
+        assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3

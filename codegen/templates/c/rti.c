@@ -35,7 +35,10 @@ static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
 static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or recovery) */
-static double x_last[RTI_NX], x_pred[RTI_NX]; /* last measured state; its prediction (presolve) */
+static double x_last[RTI_NX];               /* last measured state (the presolve's prediction) */
+#if RTI_PRESOLVE
+static double x_pred[RTI_NX];               /* the state predicted for the next sample */
+#endif
 static int presolved;                       /* the prepared QP was solved at x_pred */
 static double h1[RTI_NH > 0 ? RTI_NH : 1], Jh1[(RTI_NH > 0 ? RTI_NH : 1) * RTI_NW]; /* grid point 1 */
 static int has_plan, shift_pending;
