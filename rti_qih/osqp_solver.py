@@ -118,19 +118,20 @@ class QPSolver:
         self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
 
     def set_time_limit(self, seconds: float) -> None:
-        """OSQP's time limit for the next solves [s] (the hot-path form of update_settings: 0.7 us
-        instead of 7 us through the wrapper's keyword handling)."""
-        settings = self._problem.settings
-        settings.time_limit = seconds
-        self._solver.update_settings(settings)
-        self.settings["time_limit"] = seconds
+        """OSQP's time limit for the next solves [s] (hot path, :meth:`_set_one`)."""
+        self._set_one("time_limit", seconds)
 
     def set_check_termination(self, interval: int) -> None:
-        """OSQP's termination-check interval for the next solves (hot path, as set_time_limit)."""
+        """OSQP's termination-check interval for the next solves (hot path, :meth:`_set_one`)."""
+        self._set_one("check_termination", interval)
+
+    def _set_one(self, key: str, value) -> None:
+        """One setting, unchecked: the hot-path form of update_settings (0.7 us instead of 7 us
+        through the wrapper's keyword handling)."""
         settings = self._problem.settings
-        settings.check_termination = interval
+        setattr(settings, key, value)
         self._solver.update_settings(settings)
-        self.settings["check_termination"] = interval
+        self.settings[key] = value
 
     @property
     def rho(self) -> float:

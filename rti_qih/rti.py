@@ -90,7 +90,7 @@ def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws, h1, Jh1, h_min, h_max):
     Returns the largest violation of the path bounds one integration step after x with the
     planned input, to first order: h1 + Jh1[:, :nx] (x - xbar_0) with h1 (nh,), Jh1 (nh, nw) the
     path functions and their Jacobian at grid point 1 of the linearisation (a violation the input
-    cannot prevent: rti.RTIController, "Recovery")."""
+    cannot prevent: the module docstring, "Recovery")."""
     nx = x.shape[0]
     for i in range(nx):
         d = x[i] - x0bar[i]
@@ -328,7 +328,7 @@ class RTIController:
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
-        presolve, solve the QP at the predicted state (see the class docstring)."""
+        presolve, solve the QP at the predicted state (see the module docstring)."""
         self._prepare(self.presolve)
 
     def _prepare(self, presolve: bool) -> None:
@@ -392,7 +392,7 @@ class RTIController:
     def _solve_at(self, x, recover: bool = False):
         """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo.
 
-        recover: adapt the L1 weights (the real-time steps; see the class docstring, "Recovery")."""
+        recover: adapt the L1 weights (the real-time steps; see the module docstring, "Recovery")."""
         self._violation = self._embed(x)
         if recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery:
             self._enter_recovery()  # now: the prepared QP would need a slack at weight 1e4
