@@ -307,9 +307,11 @@ def main(argv=None) -> int:
     parser.add_argument("--config", choices=("paper", "realtime"), default="realtime")
     parser.add_argument("--polytope", action="store_true", help="polytopic terminal set (default: linearised ellipsoid)")
     parser.add_argument("--x0", default=None, help="start-up state PHI_DEG,DPHI,R,DR (default: Table 1 state 1)")
+    parser.add_argument("--presolve", action="store_true",
+                        help="export RTIController(presolve=True): the feedback continues from a presolve")
     args = parser.parse_args(argv)
     ocp = robot_problem(args.controller, args.config)
-    ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None)
+    ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None, presolve=args.presolve)
     phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else [float(v) for v in args.x0.split(",")]
     ctrl.reset(robot_arm_cart.to_deviation(phys))
     print(export_c(ctrl, args.folder))

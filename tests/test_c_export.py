@@ -243,3 +243,18 @@ def test_static_workspace_and_bench_main(pair):
     result = json.loads(out.stdout)
     assert result["steps"] == 10 and all(s == 1 for s in result["status"])
     assert all(t > 0 for t in result["feedback_ns"])
+
+
+def test_export_command_line(tmp_path):
+    """python -m codegen.c_export ... --presolve OUT writes a folder that builds, with the presolve
+    compiled in; bad arguments exit with status 2."""
+    from codegen import c_export
+
+    out = tmp_path / "A_realtime"
+    assert c_export.main(["--controller", "A", "--config", "realtime", "--presolve", str(out)]) == 0
+    assert "#define RTI_PRESOLVE 1" in (out / "rti_data.h").read_text()
+    build(out)
+    assert (out / "librti.so").exists()
+    with pytest.raises(SystemExit) as exc:
+        c_export.main(["--controller", "Z", str(out)])
+    assert exc.value.code == 2
