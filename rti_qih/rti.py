@@ -373,7 +373,8 @@ class RTIController:
                 and math.isfinite(x.sum())):
             x = as_finite_array(x, "x", (self.model.nx,))  # the slow path names what is wrong
         info = self._solve_at(x, recover=True)
-        self._x_last[:] = x
+        if self.presolve:  # the next prediction starts here
+            self._x_last[:] = x
         self._shift_pending = True
         elapsed = time.perf_counter_ns() - t0
         self._record(info, elapsed)
