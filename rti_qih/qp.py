@@ -297,15 +297,23 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
                 acc += H_poly[f, j] * xbarN[j]
             l[row_term + f] = -1e30
             u[row_term + f] = h_poly[f] - acc
-    for f in range(pos_term_s.shape[0]):
-        Ax[pos_term_s[f]] = -inv_l1_term
-    for s in range(N):
-        Px[pos_Pslack[s]] = path_l2 * inv_l1 * inv_l1
-    Px[pos_Pslack[N]] = term_l2 * inv_l1_term * inv_l1_term
+    _slack_entries(inv_l1, inv_l1_term, path_l2, term_l2, pos_term_s, pos_Pslack, Ax, Px)
     for s in range(col_s0, q.shape[0]):
         q[s] = 1.0
     scale_qp_values(Px, Ax, q, l, u, P_factor, A_factor, q_factor, E_row, Px_s, Ax_s, q_s, l_s, u_s)
     return nrm
+
+
+@nb.njit(cache=True, inline='always')
+def _slack_entries(inv_l1, inv_l1_term, path_l2, term_l2, pos_term_s, pos_Pslack, Ax, Px):
+    """The terminal slack's entries of A and every slack's quadratic entry of P (unscaled), for the
+    L1 weights 1 / inv_l1 (path) and 1 / inv_l1_term (terminal)."""
+    for f in range(pos_term_s.shape[0]):
+        Ax[pos_term_s[f]] = -inv_l1_term
+    N = pos_Pslack.shape[0] - 1
+    for s in range(N):
+        Px[pos_Pslack[s]] = path_l2 * inv_l1 * inv_l1
+    Px[pos_Pslack[N]] = term_l2 * inv_l1_term * inv_l1_term
 
 
 @nb.njit(cache=True)
@@ -314,17 +322,13 @@ def write_slack_weights(path_l1, term_l1, path_l2, term_l2, pos_path_s, pos_term
     """Change the L1 weights of a written QP in place: the slack entries of A (the path rows keep
     their softened side, the sign) and of P, unscaled and scaled; the rest of the QP is unchanged."""
     inv_l1 = 1.0 / path_l1
-    inv_l1_term = 1.0 / term_l1
     for p in pos_path_s.ravel():
         Ax[p] = inv_l1 if Ax[p] > 0.0 else -inv_l1
         Ax_s[p] = Ax[p] * A_factor[p]
+    _slack_entries(inv_l1, 1.0 / term_l1, path_l2, term_l2, pos_term_s, pos_Pslack, Ax, Px)
     for p in pos_term_s:
-        Ax[p] = -inv_l1_term
         Ax_s[p] = Ax[p] * A_factor[p]
-    N = pos_Pslack.shape[0] - 1
-    for s in range(N + 1):
-        p = pos_Pslack[s]
-        Px[p] = path_l2 * inv_l1 * inv_l1 if s < N else term_l2 * inv_l1_term * inv_l1_term
+    for p in pos_Pslack:
         Px_s[p] = Px[p] * P_factor[p]
 
 

@@ -138,11 +138,12 @@ class BudgetedController:
         self._release0 = 0
 
     def _prepare_within_budget(self) -> None:
-        """prepare() with OSQP's time limit (its presolve) at the budget less the feedback
-        reserve, then the fallback input of the next sample."""
+        """prepare() (with presolve: OSQP's time limit for its solve at the budget less the
+        feedback reserve), then the fallback input of the next sample."""
         c = self.ctrl
-        left_ns = self._budget_ns - self._reserve_ns - RESERVE_DEVIATIONS * self._reserve_dev_ns
-        c.solver.set_time_limit(max(left_ns * 1e-9, MIN_TIME_LIMIT_S))
+        if c.presolve:  # the only solve in the preparation
+            left_ns = self._budget_ns - self._reserve_ns - RESERVE_DEVIATIONS * self._reserve_dev_ns
+            c.solver.set_time_limit(max(left_ns * 1e-9, MIN_TIME_LIMIT_S))
         c.prepare()
         np.clip(c.us[0], self._u_min, self._u_max, out=self._u_fb)
 

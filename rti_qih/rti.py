@@ -473,15 +473,21 @@ class RTIController:
         re-initialised with the terminal law rolled out from x (the start-up's initial guess)."""
         o = self.ocp
         if restart or not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
-            self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
-                                                    self.xs, self.us)
-            self._reset_duals()
-            self.z_ws[:] = 0.0
-            self._has_plan = False
+            self._start_plan(x)
         u = self.ocp.terminal.law(self.model, x)
         if not np.all(np.isfinite(u)):
             u = np.zeros(self.model.nu)
         np.clip(u, o.u_min, o.u_max, out=self.u_apply)
+
+    def _start_plan(self, x) -> None:
+        """The start-up's initial guess at x: the terminal law rolled out and clipped to U, the
+        duals of unused slacks (in the scaling in use), a zero primal warm start, no plan yet."""
+        o = self.ocp
+        self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
+                                                self.xs, self.us)
+        self._reset_duals()
+        self.z_ws[:] = 0.0
+        self._has_plan = False
 
     def _reset_duals(self) -> None:
         """Duals consistent with unused slacks and no active row (OSQP's convention
@@ -504,15 +510,10 @@ class RTIController:
         x0 = as_finite_array(x0, "x0", (self.model.nx,))
         t0 = time.perf_counter()
         o = self.ocp
-        self.model.kernels.rollout_terminal_law(self.kind, x0, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
-                                                self.xs, self.us)
-        self.xs[0] = x0
         sc = self.scaling
         self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
-        self._reset_duals()
-        self.z_ws[:] = 0.0
+        self._start_plan(x0)
         self._mu = 0.0
-        self._has_plan = False
         self._shift_pending = False
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
         startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}

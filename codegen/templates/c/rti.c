@@ -261,10 +261,27 @@ static double terminal_cost(const double *x)
     return E;
 }
 
+/* The terminal slack's entries of A and every slack's entry of P at the weights in use
+ * (qp._slack_entries, scaled). */
+static void write_slack_entries(void)
+{
+    const double inv_l1 = 1.0 / w_path, inv_l1_term = 1.0 / w_term;
+    int i, p;
+    for (i = 0; i < RTI_NF; ++i) {
+        p = rti_pos_term_s[i];
+        Ax_s[p] = -inv_l1_term * rti_A_factor[p];
+    }
+    for (i = 0; i < RTI_N; ++i) {
+        p = rti_pos_Pslack[i];
+        Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
+    }
+    p = rti_pos_Pslack[RTI_N];
+    Px_s[p] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[p];
+}
+
 /* Terminal rows and blocks, slack entries (the rest of write_qp_values). */
 static void write_terminal(double E)
 {
-    const double inv_l1 = 1.0 / w_path, inv_l1_term = 1.0 / w_term;
     const int c0 = RTI_N * RTI_NW;
     const double curvature = RTI_LINEARISED_ELLIPSOID ? 1.0 + mu : 1.0;
     int a, b, f, s;
@@ -298,37 +315,20 @@ static void write_terminal(double E)
         u_s[RTI_ROW_TERM + f] = scale_u(rti_h_poly[f] - acc, RTI_ROW_TERM + f);
     }
 #endif
-    for (f = 0; f < RTI_NF; ++f) {
-        int p = rti_pos_term_s[f];
-        Ax_s[p] = -inv_l1_term * rti_A_factor[p];
-    }
-    for (s = 0; s < RTI_N; ++s) {
-        int p = rti_pos_Pslack[s];
-        Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
-    }
-    Px_s[rti_pos_Pslack[RTI_N]] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[rti_pos_Pslack[RTI_N]];
+    write_slack_entries();
     for (s = RTI_COL_S0; s < RTI_NV; ++s) q_s[s] = 1.0 * rti_q_factor[s];
 }
 
 /* Change the L1 weights of the written QP (qp.write_slack_weights): the slack entries only. */
 static void write_slack_weights(void)
 {
-    const double inv_l1 = 1.0 / w_path, inv_l1_term = 1.0 / w_term;
-    int i, p;
+    const double inv_l1 = 1.0 / w_path;
+    int i;
     for (i = 0; i < RTI_N * RTI_G * RTI_NH; ++i) {
-        p = rti_pos_path_s[i];
+        const int p = rti_pos_path_s[i];
         Ax_s[p] = (Ax_s[p] > 0.0 ? inv_l1 : -inv_l1) * rti_A_factor[p];
     }
-    for (i = 0; i < RTI_NF; ++i) {
-        p = rti_pos_term_s[i];
-        Ax_s[p] = -inv_l1_term * rti_A_factor[p];
-    }
-    for (i = 0; i < RTI_N; ++i) {
-        p = rti_pos_Pslack[i];
-        Px_s[p] = rti_slack_l2 * inv_l1 * inv_l1 * rti_P_factor[p];
-    }
-    p = rti_pos_Pslack[RTI_N];
-    Px_s[p] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[p];
+    write_slack_entries();
 }
 
 /* L1 weights for the next QP writes; the slack warm start (shat = l1 s) follows. */
@@ -444,13 +444,18 @@ int rti_init(void)
     return err;
 }
 
+/* The terminal law clipped to U rolled out from x0: nodes xo (RTI_N+1)*RTI_NX, inputs uo. */
+static void rollout(const double *x0, double *xo, double *uo)
+{
+    int k;
+    memcpy(xo, x0, sizeof(double) * RTI_NX);
+    for (k = 0; k < RTI_N; ++k) law_interval(xo + k * RTI_NX, uo + k * RTI_NU, xo + (k + 1) * RTI_NX);
+}
+
 int rti_set_rollout(const double *x0)
 {
     static double xr[(RTI_N + 1) * RTI_NX], ur[RTI_N * RTI_NU];
-    int k;
-    memcpy(xr, x0, sizeof(double) * RTI_NX);
-    for (k = 0; k < RTI_N; ++k) law_interval(xr + k * RTI_NX, ur + k * RTI_NU, xr + (k + 1) * RTI_NX);
-    memcpy(xr, x0, sizeof(double) * RTI_NX);
+    rollout(x0, xr, ur);
     return rti_set_plan(xr, ur, 0, 0.0, rti_rho0, 0, 0); /* the configured rho, as RTIController.reset */
 }
 
@@ -657,9 +662,7 @@ int rti_feedback(const double *x, double *u)
         info.projection = 0.0;
         if (status != OSQP_TIME_LIMIT_REACHED) set_weights(rti_recovery_l1[0], rti_recovery_l1[1]);
         if (restart) { /* the terminal law rolled out from x (the start-up's guess), duals reset */
-            int k;
-            memcpy(xs, x, sizeof(double) * RTI_NX);
-            for (k = 0; k < RTI_N; ++k) law_interval(xs + k * RTI_NX, us + k * RTI_NU, xs + (k + 1) * RTI_NX);
+            rollout(x, xs, us);
             reset_duals();
             memset(z_ws, 0, sizeof z_ws);
             has_plan = 0;
