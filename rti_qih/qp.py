@@ -22,7 +22,9 @@ Rows of A (l <= A z <= u), in this order:
              bound, hence every grid point does (it is the worst one): the same constraint (6c) at
              every grid point, with N instead of N M rows (OSQP's cost per iteration and per
              factorisation grows with the rows).
-    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d)), or
+    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d): a fixed one,
+             or the K facets of the fine polytope carried at this linearisation, rows rewritten
+             in place by rti_qih.fine_polytope.select_facets), or
              (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
     slack    s >= 0
 Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
@@ -49,6 +51,8 @@ import scipy.sparse as sp
 
 from rti_qih.ocp import OCP
 
+from rti_qih.fine_polytope import FinePolytope
+
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
 
@@ -58,11 +62,12 @@ OSQP_INFTY = 1e30
 class QPLayout:
     """Index maps and CSC patterns of the RTI QP for an :class:`OCP` and its terminal set.
 
-    polytope: the inner polytope of the terminal ellipsoid, or None for the one-row linearised
+    polytope: a fixed inner polytope of the terminal ellipsoid (its rows), a FinePolytope (its
+    ``carried`` rows, values written per linearisation), or None for the one-row linearised
     ellipsoid (the terminal constraint then holds exactly only at convergence of the SQP).
     """
 
-    def __init__(self, ocp: OCP, polytope: "Polytope | None", path_rows: str = "critical"):
+    def __init__(self, ocp: OCP, polytope: "Polytope | FinePolytope | None", path_rows: str = "critical"):
         if path_rows not in ("critical", "all"):
             raise ValueError(f"path_rows: expected 'critical' or 'all', got {path_rows!r}")
         self.ocp, self.polytope = ocp, polytope
@@ -73,7 +78,14 @@ class QPLayout:
         self.nx, self.nu, self.nw, self.nh, self.N = nx, nu, nw, nh, N
         self.grid = np.arange(1, ocp.M + 1) if ocp.path_on_grid else np.array([ocp.M])
         self.G = 1 if self.critical_path_rows else len(self.grid)  # path rows per interval and function
-        nf = 1 if polytope is None else polytope.H.shape[0]
+        self.fine_polytope = isinstance(polytope, FinePolytope)
+        if polytope is None:
+            nf, self._term_rows = 1, np.ones((1, nx))
+        elif self.fine_polytope:  # structural entries; the values follow the selection
+            nf = polytope.carried
+            self._term_rows = np.full((nf, nx), 1.0 / math.sqrt(nx))
+        else:
+            nf, self._term_rows = polytope.H.shape[0], polytope.H
         self.nf = nf
         # variables
         self.n_traj = N * nw + nx
@@ -133,7 +145,7 @@ class QPLayout:
                     for a in range(nw):
                         path[k, gi, i, a] = add(r, self.col_x(k) + a, 0.0)
                     path_s[k, gi, i] = add(r, self.col_s0 + k, 1.0 / self.ocp.slack_l1)
-        Hp = np.ones((1, nx)) if self.polytope is None else self.polytope.H
+        Hp = self._term_rows
         term = np.empty((self.nf, nx), dtype=np.int64)
         term_s = np.empty(self.nf, dtype=np.int64)
         for f in range(self.nf):
@@ -230,7 +242,11 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
     (H_poly, h_poly unused) and the terminal Hessian block is (1 + mu) HE, the Gauss-Newton
     Hessian of the Lagrangian with mu >= 0 the multiplier estimate of E <= alpha (its curvature is
     what keeps the SQP from oscillating around the ellipsoid); else the polytope rows
-    H dx_N <= h - H xbar_N (linear: no curvature term) and mu is ignored.
+    H dx_N <= h - H xbar_N with H = H_poly (K, nx), h = h_poly (K,) (the fine polytope's carried
+    rows, selected at xbar_N before this call), and the terminal block is again (1 + mu) HE: mu = 0
+    for a fixed polytope; for the fine polytope the rows' summed multiplier over |dE| stands for the
+    multiplier of the curved boundary they approximate (the curvature keeps each step inside the
+    carried cap instead of sliding along the flat facets; the fixed points do not depend on it).
     """
     N, M1, nx, nw = Ssub.shape
     M = M1 - 1
@@ -275,7 +291,7 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
             for b in range(a, nw):
                 Px[pos_Pblk[k, a, b]] = H[k, a, b]
     c0 = N * nw
-    curvature = 1.0 + mu if linearised_ellipsoid else 1.0
+    curvature = 1.0 + mu
     for a in range(nx):
         q[c0 + a] = dE[a]
         for b in range(a, nx):
@@ -294,6 +310,7 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
         for f in range(H_poly.shape[0]):
             acc = 0.0
             for j in range(nx):
+                Ax[pos_term[f, j]] = H_poly[f, j]
                 acc += H_poly[f, j] * xbarN[j]
             l[row_term + f] = -1e30
             u[row_term + f] = h_poly[f] - acc

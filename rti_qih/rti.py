@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
+from rti_qih.fine_polytope import FinePolytope, fine_polytope, select_facets
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver
@@ -81,6 +82,16 @@ def _shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
         y_ws[r] = y[src[r]] * ratio[r]
     for c in range(col_s0, z_ws.shape[0] - 2):
         z_ws[c] = z_ws[c + 1]
+
+
+@nb.njit(cache=True)
+def _facet_multiplier(y, E_row, row_term, nf, c):
+    """Sum of the positive (unscaled) multipliers of the nf terminal rows from row_term: the scaled
+    duals y (m,) times E_row / c (qp.QPScaling)."""
+    total = 0.0
+    for f in range(nf):
+        total += max(y[row_term + f] * E_row[row_term + f] / c, 0.0)
+    return total
 
 
 @nb.njit(cache=True)
@@ -212,11 +223,37 @@ class StartupReport:
     qp_iterations: int
 
 
+def _terminal_set(ocp: OCP, terminal):
+    """The terminal set argument of RTIController as a FinePolytope, a fixed Polytope or None (the
+    linearised ellipsoid); TypeError/ValueError naming ``terminal`` otherwise."""
+    if terminal is None or (isinstance(terminal, str) and terminal == "ellipsoid"):
+        return None
+    if isinstance(terminal, str):
+        if terminal != "polytope":
+            raise ValueError(f"terminal: expected 'polytope', 'ellipsoid', a FinePolytope or a Polytope, "
+                             f"got {terminal!r}")
+        return fine_polytope(ocp.terminal.P, ocp.terminal.alpha)
+    if isinstance(terminal, FinePolytope):
+        if terminal.n != ocp.model.nx:
+            raise ValueError(f"terminal: a FinePolytope of dimension {terminal.n} for a model with nx={ocp.model.nx}")
+        return terminal
+    if not isinstance(getattr(terminal, "H", None), np.ndarray) or not isinstance(getattr(terminal, "h", None),
+                                                                                  np.ndarray):
+        raise TypeError(f"terminal: expected 'polytope', 'ellipsoid', a FinePolytope or a Polytope (H x <= h), "
+                        f"got {type(terminal).__name__}")
+    return terminal
+
+
 class RTIController:
     """Real-time-iteration NMPC of an :class:`OCP`.
 
-    polytope: None for the one-row linearised terminal ellipsoid (exact at convergence), or a
-    Polytope inside the terminal ellipsoid (respected by every prediction, smaller region).
+    terminal: the terminal set of the QP (6d):
+      "polytope" (default): the fine polytope inside the terminal ellipsoid,
+        rti_qih.fine_polytope.fine_polytope(P, alpha) (level 0.999 alpha in every direction, 8 facets
+        carried per QP, chosen at each linearisation); or a FinePolytope built with other options;
+      "ellipsoid" (or None): one linearised row of E(x_N) <= alpha (an outer approximation away
+        from convergence, exact at a fixed point);
+      a fixed Polytope (rti_qih.polytope.inner_polytope) inside the ellipsoid (every row in every QP).
     settings: OSQP settings overriding ``osqp_solver.REALTIME_SETTINGS``.
     record_capacity: steps kept in :attr:`records`.
     path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
@@ -226,17 +263,19 @@ class RTIController:
     leaves every ADMM iteration to the feedback.
     """
 
-    def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
-                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = False):
+    def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
+                 settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
+                 presolve: bool = False):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
-        if polytope is not None:
+        polytope = _terminal_set(ocp, terminal)
+        if polytope is not None and not isinstance(polytope, FinePolytope):
             H = getattr(polytope, "H", None)
             h = getattr(polytope, "h", None)
             if not isinstance(H, np.ndarray) or not isinstance(h, np.ndarray):
-                raise TypeError(f"polytope: expected None or a Polytope (H x <= h), got {type(polytope).__name__}")
+                raise TypeError(f"terminal: expected a Polytope (H x <= h), got {type(polytope).__name__}")
             if H.ndim != 2 or H.shape[1] != ocp.model.nx or h.shape != (H.shape[0],):
-                raise ValueError(f"polytope: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
+                raise ValueError(f"terminal: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
                                  f"got {H.shape} and {h.shape}")
         record_capacity = positive_int(record_capacity, "record_capacity")
         if not isinstance(presolve, (bool, np.bool_)):
@@ -260,8 +299,25 @@ class RTIController:
         self.l[lay.row_term:lay.row_term + lay.nf] = -OSQP_INFTY
         self.l[lay.row_slack:] = 0.0
         self.u[lay.row_slack:] = OSQP_INFTY
-        self.H_poly = np.zeros((1, nx)) if polytope is None else np.ascontiguousarray(polytope.H, dtype=float)
-        self.h_poly = np.zeros(1) if polytope is None else np.ascontiguousarray(polytope.h, dtype=float)
+        self.fine = polytope if lay.fine_polytope else None
+        if polytope is None:
+            self.H_poly, self.h_poly = np.zeros((1, nx)), np.zeros(1)
+        elif self.fine is not None:  # written by select_facets at every linearisation
+            self.H_poly, self.h_poly = np.zeros((lay.nf, nx)), np.zeros(lay.nf)
+        else:
+            self.H_poly = np.ascontiguousarray(polytope.H, dtype=float)
+            self.h_poly = np.ascontiguousarray(polytope.h, dtype=float)
+        # the fine polytope's carried facets: ids (nf,), those of the QP the duals y come from, and
+        # the terminal output at xbar_N with its Jacobian, work arrays of the selection
+        self.facet_ids = np.zeros(lay.nf, dtype=np.int64)
+        self._y_facet_ids = -np.ones(lay.nf, dtype=np.int64)
+        self._yN, self._JN = np.zeros(nx), np.zeros((nx, nx))
+        self._sel_w, self._sel_score, self._sel_ytmp = np.zeros(nx), np.zeros(lay.nf), np.zeros(lay.nf)
+        self._sel_base, self._sel_cell = np.zeros(nx, dtype=np.int64), np.zeros(nx, dtype=np.int64)
+        # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
+        self.z_ws = np.zeros(lay.n)
+        self.y = np.zeros(lay.m)
+        self.y_ws = np.zeros(lay.m)
         self.u_apply = np.zeros(nu)
         self.records = StepRecords(record_capacity, nx)
         self.startup: StartupReport | None = None
@@ -297,16 +353,12 @@ class RTIController:
                             lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u, self._P_factor, self._A_factor,
                             self._q_factor, self._E_row, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
         self._linearise()
-        if lay.linearised_ellipsoid:  # a unit normal represents the (normalised) terminal row
-            self.Ax[lay.pos_term[0]] = 1.0 / math.sqrt(nx)
+        if lay.linearised_ellipsoid or lay.fine_polytope:  # a unit normal represents the (normalised) rows
+            self.Ax[lay.pos_term] = 1.0 / math.sqrt(nx)
         self.scaling = sc = QPScaling(lay, self.Px, self.Ax, self.q)
         self._P_factor[:], self._A_factor[:] = sc.P_factor, sc.A_factor
         self._q_factor[:], self._E_row[:] = sc.q_factor, sc.E
         self._linearise()
-        # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
-        self.z_ws = np.zeros(lay.n)
-        self.y = np.zeros(lay.m)
-        self.y_ws = np.zeros(lay.m)
         self.dual_shift_ratio = sc.E[lay.dual_shift] / sc.E
         self.E_x0 = sc.E[:nx].copy()
         self.D_x0 = sc.D[:nx].copy()
@@ -323,8 +375,21 @@ class RTIController:
         lin.evaluate(self.xs, self.us, o.h)
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
-        self._term_norm = write_qp_values(self._last_level, self._mu, self._weights[0], self._weights[1],
+        mu = self._mu
+        if self.fine is not None and self._select_facets() == self.layout.nf:
+            mu = 0.0  # the same facets as the last solved QP: their own (flat) geometry, no curvature
+        self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
+
+    def _select_facets(self) -> int:
+        """The fine polytope's facets carried at the linearisation point (rows H_poly, h_poly and
+        the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets); returns how many
+        of them the QP of the duals y carried."""
+        fp, xN = self.fine, self.xs[self.ocp.N]
+        self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
+        return select_facets(self._yN, self._JN, xN, fp.S, fp.edges, fp.centres, fp.offset, fp.reach, fp.edge_ratio,
+                      self._y_facet_ids, self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
+                      self._sel_w, self._sel_base, self._sel_cell, self._sel_score, self._sel_ytmp)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
@@ -448,8 +513,11 @@ class RTIController:
             zhat, y = self.solver.solution()
             if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
                 self.y = y
+                self._y_facet_ids[:] = self.facet_ids
                 if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
                     self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
+                elif self.fine is not None:  # the carried facets' multipliers summed (unit normals, like the row)
+                    self._mu = _facet_multiplier(y, self._E_row, lay.row_term, lay.nf, sc.c) / self._term_norm
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
                                                             1.0 / self._weights[1], self.z_ws)
@@ -597,6 +665,10 @@ class RTIController:
         path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
         if lay.linearised_ellipsoid:
             term = max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
+        elif self.fine is not None:  # the whole of P_fine (its most violated facet), not only the rows carried
+            y, J = np.empty(self.model.nx), np.empty((self.model.nx, self.model.nx))
+            self.model.kernels.terminal_output_jac(self.kind, xs[o.N], self.model.p, y, J)
+            term = self.fine.violation(y, J, xs[o.N])
         else:
             term = max(float(np.max(self.H_poly @ xs[o.N] - self.h_poly)), 0.0)
         violation = self._weights[0] * path + self._weights[1] * term

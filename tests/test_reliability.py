@@ -193,8 +193,8 @@ def test_rti_controller_rejects_a_bad_record_capacity(ocp, capacity):
 
 @pytest.mark.parametrize("make", [lambda: "abc", lambda: inner_polytope(np.eye(3), 1.0, facets=8, mc_samples=100)])
 def test_rti_controller_rejects_a_bad_polytope(ocp, make):
-    with pytest.raises((ValueError, TypeError), match="polytope"):
-        RTIController(ocp, polytope=make())
+    with pytest.raises((ValueError, TypeError), match="terminal"):
+        RTIController(ocp, terminal=make())
 
 
 def test_rti_controller_rejects_an_invalid_osqp_setting(ocp):

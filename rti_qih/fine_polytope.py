@@ -1,0 +1,396 @@
+"""A fine polytope P_fine inside the terminal ellipsoid, held implicitly, and the per-step choice of its facets.
+
+In the whitened coordinates w = P^(1/2) y / sqrt(alpha) of the terminal output y = Phi(x) (22b) the
+terminal region (7) {y' P y <= alpha} is the unit ball.  P_fine is the intersection of the half-spaces
+
+    d' w <= c        for every direction d of a cube-sphere grid,
+
+d = v / |v| with v on a face of the cube [-1, 1]^n: v_a = +-1 on the face's axis a and, on each of
+the other m = n - 1 axes, the centre t_j of one of G cells of an equiangular grid (cell j spans
+[tan(phi_j), tan(phi_(j+1))], phi_j = -pi/4 + j pi / (2 G)).  That is 2 n G^m facets (8 million for
+n = 4, G = 100), never stored: a facet is its integer id, face * G^m + sum_k j_k G^k.
+
+Why P_fine lies in the ball, and reaches c^2 alpha in every direction (the covering argument).
+Every unit vector w^ lies on the cone of one cell: the face of its largest |w_a|, the cell holding
+its gnomonic point p = w^ / |w^_a|.  The image of a spherical cap on the gnomonic plane is an
+ellipse, a convex set, so the largest angle between a cell's centre and any point of the cell is
+attained at one of its 2^m corners; :func:`covering_cosine` takes the smallest cos of that angle
+over all cells (exactly, by enumerating the cells up to a permutation of the axes; for large n a
+rigorous bound instead).  With c at most that cosine, each w has a grid direction d with
+d' w^ >= c, so a w in P_fine has |w| c <= d' w <= c, hence |w| <= 1: P_fine is inside the ball.
+And d' w <= |w| for unit d, so the ball of radius c is inside P_fine: P_fine reaches the level
+c^2 alpha in every direction.
+
+Which facets a QP carries.  For any w, max_d d' w = |w| max_d d' w^ is attained at the direction
+nearest to w^: w satisfies every facet of P_fine iff it satisfies the facet with the largest d' w.
+Each real-time iteration therefore carries the K facets with the largest d' w at the linearisation
+point's terminal output (:func:`select_facets`): the candidates are the (2 r + 1)^m cells around
+the cell of w^ on its face, and around its projection on every other face within r + 1 cells of
+the edge (a direction near an edge or a corner has its neighbours on several faces).  These always
+include the cell of w^ itself, so the carried facet with the largest d' w has d' w^ >= c.  At a
+fixed point of the iteration (the solution's terminal state is the linearisation point) that
+facet holds, so the terminal state lies in the ellipsoid: the fixed point is in Omega.  A facet
+violated by the linearisation point has d' w > c >= the score of every facet it satisfies, so the
+violated facets come first: every violated facet is carried (up to K, the most violated ones).
+Between fixed points the K rows keep the terminal state inside the local piece of P_fine, a cap
+of about r cells around the linearisation point's direction.
+
+The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
+for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
+the Jacobian of Phi, each normalised to a unit normal in x, so the frozen row scaling of the QP
+(rti_qih.qp.QPScaling) stays valid.  See docs/polytope.md for the measured trade-offs.
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from rti_qih.validation import positive_float, positive_int, symmetric_matrix
+
+#: The level reached in every direction, as a fraction of alpha (c^2 >= this).
+DEFAULT_LEVEL = 0.999
+#: Facets carried by each QP.
+DEFAULT_CARRIED = 8
+#: The cosine used is the certified one times (1 - this): covers the round-off of the selection's
+#: gnomonic projection and of the certificate's own arithmetic (both ~1e-16).
+COVERING_MARGIN = 1e-12
+#: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
+_EXACT_CERTIFICATE_LIMIT = 4_000_000
+_MAX_CELLS = 4096
+
+
+@dataclass(frozen=True)
+class FinePolytope:
+    """The implicit polytope P_fine = {x : d' S Phi(x) <= offset for every grid direction d} (module docstring).
+
+    S (n, n): P^(1/2) / sqrt(alpha) (symmetric), so {Phi' P Phi <= alpha} = {|S Phi| <= 1}.
+    cells: G, the grid cells per face axis; edges (G + 1,) the cell boundaries tan(phi_j) on a face,
+    centres (G,) the cell centres tan(phi_j + pi / (4 G)).  offset: c, the certified covering cosine
+    (times 1 - COVERING_MARGIN); level = c^2, the fraction of alpha reached in every direction.
+    carried: K, the facets each QP carries; reach: r, the candidate block half-width in cells;
+    edge_ratio: a face other than the main one is searched when |w_b| >= edge_ratio |w_a|.
+    facets: 2 n G^(n-1), the number of facets of P_fine.
+    """
+
+    S: np.ndarray
+    alpha: float
+    cells: int
+    edges: np.ndarray
+    centres: np.ndarray
+    offset: float
+    carried: int
+    reach: int
+    edge_ratio: float
+
+    @property
+    def n(self) -> int:
+        return int(self.S.shape[0])
+
+    @property
+    def level(self) -> float:
+        """c^2: P_fine contains {Phi' P Phi <= level alpha} and lies inside {Phi' P Phi <= alpha}."""
+        return self.offset * self.offset
+
+    @property
+    def facets(self) -> int:
+        return 2 * self.n * self.cells ** (self.n - 1)
+
+    def directions(self, ids) -> np.ndarray:
+        """Unit directions d (..., n) of the facets with the given ids (...,), whitened coordinates."""
+        ids = np.asarray(ids, dtype=np.int64)
+        n, G = self.n, self.cells
+        out = np.zeros(ids.shape + (n,))
+        face, rest = np.divmod(ids, G ** (n - 1))
+        axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+        others = np.array([[o for o in range(n) if o != a] for a in range(n)])
+        np.put_along_axis(out, axis[..., None], sign[..., None], axis=-1)
+        for k in range(n - 1):
+            j = (rest // G ** k) % G
+            np.put_along_axis(out, others[axis][..., k:k + 1], self.centres[j][..., None], axis=-1)
+        return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+    def own_cell(self, w) -> np.ndarray:
+        """Id (...,) of the cell holding the direction of w (..., n) (whitened; the certificate's cell)."""
+        w = np.asarray(w, dtype=float)
+        n, G = self.n, self.cells
+        axis = np.argmax(np.abs(w), axis=-1)
+        wa = np.take_along_axis(w, axis[..., None], axis=-1)[..., 0]
+        ids = (2 * axis + (wa < 0)) * G ** (n - 1)
+        others = np.array([[o for o in range(n) if o != a] for a in range(n)])
+        for k in range(n - 1):
+            p = np.take_along_axis(w, others[axis][..., k:k + 1], axis=-1)[..., 0] / np.abs(wa)
+            j = np.clip(np.searchsorted(self.edges, p, side="right") - 1, 0, G - 1)
+            ids = ids + j * G ** k
+        return ids
+
+    def violation(self, y, J, x) -> float:
+        """Largest violation of P_fine's rows (unit normals in x) at the terminal output y (n,) with
+        Jacobian J (n, nx) at the state x (nx,): max(0, d' S y - c) / |d' S J| for the facet with the
+        largest d' S y (the most violated one).  Allocates; for the start-up's line search."""
+        n, nx = self.n, np.shape(x)[0]
+        ids, H, h = np.zeros(1, np.int64), np.zeros((1, nx)), np.zeros(1)
+        select_facets(np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(J, dtype=float),
+                      np.ascontiguousarray(x, dtype=float), self.S, self.edges, self.centres, self.offset,
+                      self.reach, self.edge_ratio, -np.ones(1, np.int64), ids, H, h, np.zeros(1), 0, np.zeros(n),
+                      np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(1), np.zeros(1))
+        return max(float(H[0] @ x - h[0]), 0.0)
+
+    def whiten(self, y) -> np.ndarray:
+        """w = S y (..., n) for terminal outputs y (..., n)."""
+        return np.asarray(y, dtype=float) @ self.S
+
+
+def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int = DEFAULT_CARRIED,
+                  cells: int | None = None) -> FinePolytope:
+    """P_fine inside {y' P y <= alpha} reaching ``level`` alpha in every direction (module docstring).
+
+    P (n, n) symmetric positive definite, n >= 2; alpha > 0.  level in (0, 1): the certified fraction
+    of alpha reached in every direction (default 0.999); the grid is the coarsest that certifies it
+    (``cells`` fixes G instead, and level is then what that grid certifies).  carried: facets per QP
+    (K >= n).  Deterministic: the same inputs give the same polytope.
+    """
+    try:
+        P = np.asarray(P, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"P: expected a numeric (n, n) matrix, got {P!r}") from None
+    if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] < 2:
+        raise ValueError(f"P: expected a square (n, n) matrix with n >= 2, got shape {np.shape(P)}")
+    P = symmetric_matrix(P, "P", P.shape[0], "definite")
+    alpha = positive_float(alpha, "alpha")
+    n = P.shape[0]
+    m = n - 1
+    carried = positive_int(carried, "carried")
+    if carried < n:
+        raise ValueError(f"carried: expected at least n = {n} facets (a vertex of P_fine has n), got {carried}")
+    reach = 1
+    while (reach + 1) ** m < carried:  # the main face's quadrant of the block holds at least K cells
+        reach += 1
+    if cells is None:
+        level = positive_float(level, "level")
+        if level >= 1.0:
+            raise ValueError(f"level: expected a fraction of alpha in (0, 1), got {level!r}")
+        target = math.sqrt(level)
+        G = max(2 * reach + 2, int(math.ceil(math.sqrt(m) * math.pi / (4.0 * math.acos(target)))))
+        while covering_cosine(G, m) * (1.0 - COVERING_MARGIN) < target:
+            G += 1
+            if G > _MAX_CELLS:
+                raise ValueError(f"level: {level!r} needs more than {_MAX_CELLS} cells per face axis")
+    else:
+        G = positive_int(cells, "cells")
+        if G < 2 * reach + 2:
+            raise ValueError(f"cells: expected at least {2 * reach + 2} for carried={carried}, got {G}")
+    if 2 * n * float(G) ** m >= 2.0 ** 62:
+        raise ValueError(f"cells: {G} cells per axis in {n} dimensions give more facets than int64 ids hold")
+    edges, centres = _grid(G)
+    w, V = np.linalg.eigh(P)
+    S = (V * np.sqrt(w / alpha)) @ V.T
+    S = 0.5 * (S + S.T)
+    offset = covering_cosine(G, m) * (1.0 - COVERING_MARGIN)
+    for arr in (S, edges, centres):
+        arr.setflags(write=False)
+    return FinePolytope(S=S, alpha=alpha, cells=G, edges=edges, centres=centres, offset=offset, carried=carried,
+                        reach=reach, edge_ratio=float(edges[G - 1 - reach]))
+
+
+@functools.lru_cache(maxsize=64)
+def _grid_cached(G: int) -> tuple[np.ndarray, np.ndarray]:
+    phi = -0.25 * math.pi + 0.5 * math.pi * np.arange(G + 1) / G
+    edges = np.tan(phi)
+    edges[0], edges[-1] = -1.0, 1.0
+    centres = np.tan(-0.25 * math.pi + 0.5 * math.pi * (np.arange(G) + 0.5) / G)
+    return edges, centres
+
+
+def _grid(G: int) -> tuple[np.ndarray, np.ndarray]:
+    """(edges (G + 1,), centres (G,)) of the equiangular cell grid on a face axis."""
+    edges, centres = _grid_cached(G)
+    return edges.copy(), centres.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def covering_cosine(G: int, m: int) -> float:
+    """The smallest cos(angle) between a cell centre and a point of its cell, over all cells of a face
+    of the cube-sphere grid with G cells per axis in m = n - 1 face dimensions (module docstring).
+
+    Exact (up to round-off): the minimum over every cell (up to a permutation of the axes, which
+    leaves the angle unchanged) of the minimum over its 2^m corners of
+    cos = (1 + q'c) / sqrt((1 + |q|^2)(1 + |c|^2)) for corner q and centre c.  When that enumeration
+    would exceed _EXACT_CERTIFICATE_LIMIT corner evaluations, the rigorous bound angle <= sum over the
+    axes of |atan(q_k) - atan(c_k)| (the speed of the gnomonic map along one axis is at most
+    1 / (1 + p_k^2) on a face) is used instead: cos(m * the largest half-cell angle).
+    """
+    edges, centres = _grid(G)
+    if math.comb(G + m - 1, m) * 2 ** m > _EXACT_CERTIFICATE_LIMIT:
+        half = np.maximum(np.arctan(centres) - np.arctan(edges[:-1]), np.arctan(edges[1:]) - np.arctan(centres))
+        angle = m * float(np.max(half))
+        if angle >= 0.5 * math.pi:
+            return 0.0
+        return math.cos(angle)
+    cells = np.array(list(itertools.combinations_with_replacement(range(G), m)), dtype=np.int64)  # (nc, m)
+    c = centres[cells]  # (nc, m)
+    c2 = 1.0 + np.einsum("ij,ij->i", c, c)
+    worst = np.inf
+    for corner in itertools.product((0, 1), repeat=m):
+        q = edges[cells + np.array(corner)]
+        cos = (1.0 + np.einsum("ij,ij->i", q, c)) / np.sqrt((1.0 + np.einsum("ij,ij->i", q, q)) * c2)
+        worst = min(worst, float(np.min(cos)))
+    return worst
+
+
+@nb.njit(cache=True)
+def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, ids, H, h, y_ws, row_term,
+                  w, base, cell, score, ytmp):
+    """The K facets of P_fine carried by the QP at a linearisation point, written in place.
+
+    y (n,): terminal output Phi(xbar_N); J (n, nx): its Jacobian; x (nx,): xbar_N.  S, edges,
+    centres, offset, reach, edge_ratio: the :class:`FinePolytope`.  Writes ids (K,) the facet ids
+    (largest d' S y first, ties by smaller id), H (K, nx) the unit row normals in x and h (K,) the
+    offsets of the linearised facets H x <= h, and carries the scaled dual warm start of the
+    terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals
+    these are (ids y_ids) keeps its dual, a new one starts at 0.  Work arrays: w (n,), base, cell
+    (n,) int64, score (K,), ytmp (K,).  No allocation.  Returns how many of the K facets that QP
+    carried too.
+    """
+    n = S.shape[0]
+    nx = x.shape[0]
+    K = ids.shape[0]
+    G = centres.shape[0]
+    m = n - 1
+    Gm = 1
+    for _ in range(m):
+        Gm *= G
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += S[i, j] * y[j]
+        w[i] = acc
+    a = 0
+    wa = abs(w[0])
+    for i in range(1, n):
+        if abs(w[i]) > wa:
+            a, wa = i, abs(w[i])
+    if not wa > 0.0:  # the origin (or NaN): any direction serves; take +e_0
+        for i in range(n):
+            w[i] = 0.0
+        w[0] = 1.0
+        a, wa = 0, 1.0
+    count = 0
+    for b in range(n):
+        wb = abs(w[b])
+        if b != a and not wb >= edge_ratio * wa:
+            continue
+        sgn = 1.0 if w[b] >= 0.0 else -1.0
+        face = 2 * b + (0 if w[b] >= 0.0 else 1)
+        k = 0
+        for o in range(n):
+            if o == b:
+                continue
+            p = w[o] / wb
+            lo, hi = 0, G  # edges[lo] <= p < edges[hi], clipped to the face
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if edges[mid] <= p:
+                    lo = mid
+                else:
+                    hi = mid
+            base[k] = lo
+            cell[k] = -reach
+            k += 1
+        done = False
+        while not done:
+            inside = True
+            num = sgn * w[b]
+            den = 1.0
+            fid = face * Gm
+            stride = 1
+            k = 0
+            for o in range(n):
+                if o == b:
+                    continue
+                j = base[k] + cell[k]
+                if j < 0 or j >= G:
+                    inside = False
+                    break
+                t = centres[j]
+                num += t * w[o]
+                den += t * t
+                fid += j * stride
+                stride *= G
+                k += 1
+            if inside:
+                s = num / math.sqrt(den)
+                if count < K or s > score[K - 1] or (s == score[K - 1] and fid < ids[K - 1]):
+                    pos = count if count < K else K - 1
+                    while pos > 0 and (s > score[pos - 1] or (s == score[pos - 1] and fid < ids[pos - 1])):
+                        score[pos] = score[pos - 1]
+                        ids[pos] = ids[pos - 1]
+                        pos -= 1
+                    score[pos] = s
+                    ids[pos] = fid
+                    if count < K:
+                        count += 1
+            k = 0  # next offset of the block (odometer over m axes)
+            while True:
+                if k == m:
+                    done = True
+                    break
+                cell[k] += 1
+                if cell[k] <= reach:
+                    break
+                cell[k] = -reach
+                k += 1
+    for f in range(K):  # rows: the linearised facet d' S (y + J (x - xbar)) <= c, unit normal
+        fid = ids[f]
+        face = fid // Gm
+        rest = fid - face * Gm
+        b = face // 2
+        sgn = 1.0 if face % 2 == 0 else -1.0
+        den = 1.0
+        for o in range(n):
+            if o == b:
+                continue
+            j = rest % G
+            rest //= G
+            base[o] = j
+            den += centres[j] * centres[j]
+        nv = math.sqrt(den)
+        for i in range(n):  # w <- S d (S symmetric)
+            acc = 0.0
+            for o in range(n):
+                d = sgn / nv if o == b else centres[base[o]] / nv
+                acc += S[i, o] * d
+            w[i] = acc
+        nrm = 0.0
+        for c in range(nx):
+            acc = 0.0
+            for i in range(n):
+                acc += w[i] * J[i, c]
+            H[f, c] = acc
+            nrm += acc * acc
+        nrm = max(math.sqrt(nrm), 1e-300)
+        rhs = offset
+        for i in range(n):
+            lin = y[i]
+            for c in range(nx):
+                lin -= J[i, c] * x[c]
+            rhs -= w[i] * lin
+        for c in range(nx):
+            H[f, c] /= nrm
+        h[f] = rhs / nrm
+    for f in range(K):
+        ytmp[f] = y_ws[row_term + f]
+    kept = 0
+    for f in range(K):
+        v = 0.0
+        for g in range(K):
+            if y_ids[g] == ids[f]:
+                v = ytmp[g]
+                kept += 1
+                break
+        y_ws[row_term + f] = v
+    return kept
