@@ -53,12 +53,17 @@ import numpy as np
 from rti_qih.validation import positive_float, positive_int, symmetric_matrix
 
 #: The level reached in every direction, as a fraction of alpha (c^2 >= this).
-DEFAULT_LEVEL = 0.999
+DEFAULT_LEVEL = 0.9999
 #: Facets carried by each QP.
 DEFAULT_CARRIED = 8
 #: The cosine used is the certified one times (1 - this): covers the round-off of the selection's
 #: gnomonic projection and of the certificate's own arithmetic (both ~1e-16).
 COVERING_MARGIN = 1e-12
+#: A plan's terminal node with E / alpha above 1 + LEVEL_TOL is outside P_fine's certified ball.
+LEVEL_TOL = 1e-9
+#: Up to E / alpha = 1 + this, a terminal node outside P_fine is ADMM's tolerance on the carried rows and
+#: is projected (:func:`project_step`); beyond it the solution has left the carried cap (re-selection).
+PROJECTION_LEVEL_TOL = 1e-2
 #: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
 _EXACT_CERTIFICATE_LIMIT = 4_000_000
 _MAX_CELLS = 4096
@@ -253,8 +258,8 @@ def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, 
     offsets of the linearised facets H x <= h, and carries the scaled dual warm start of the
     terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals
     these are (ids y_ids) keeps its dual, a new one starts at 0.  Work arrays: w (n,), base, cell
-    (n,) int64, score (K,), ytmp (K,).  No allocation.  Returns how many of the K facets that QP
-    carried too.
+    (n,) int64, score (K,), ytmp (K,).  No allocation.  Returns how many facets with a nonzero
+    dual in that QP are no longer carried (0: the active set is carried over).
     """
     n = S.shape[0]
     nx = x.shape[0]
@@ -384,13 +389,67 @@ def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, 
         h[f] = rhs / nrm
     for f in range(K):
         ytmp[f] = y_ws[row_term + f]
-    kept = 0
     for f in range(K):
         v = 0.0
         for g in range(K):
             if y_ids[g] == ids[f]:
                 v = ytmp[g]
-                kept += 1
                 break
         y_ws[row_term + f] = v
-    return kept
+    lost = 0  # facets with a nonzero dual in that QP that are no longer carried
+    for g in range(K):
+        if ytmp[g] != 0.0:
+            found = False
+            for f in range(K):
+                if ids[f] == y_ids[g]:
+                    found = True
+                    break
+            if not found:
+                lost += 1
+    return lost
+
+
+@nb.njit(cache=True)
+def linearised_level(x, xbar, ybar, J, S, ylin) -> float:
+    """|S ylin|^2 for the linearised terminal output ylin = ybar + J (x - xbar) (written): E / alpha."""
+    n, nx = ybar.shape[0], x.shape[0]
+    for i in range(n):
+        acc = ybar[i]
+        for j in range(nx):
+            acc += J[i, j] * (x[j] - xbar[j])
+        ylin[i] = acc
+    level = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += S[i, j] * ylin[j]
+        level += acc * acc
+    return level
+
+
+@nb.njit(cache=True)
+def project_step(x, y, J, S, edges, centres, offset, reach, edge_ratio, w, base, cell, top_id, top_H, top_h, top_score,
+                 top_ytmp, top_yws) -> bool:
+    """One projection of a terminal node x (nx,) with output y = Phi(x) (n,), Jacobian J (n, nx) onto
+    the most violated facet of P_fine, in place: x -= (H x - h) H with the facet's unit row H x <= h
+    linearised at x.  Only when 1 + LEVEL_TOL < E / alpha = |S y|^2 <= 1 + PROJECTION_LEVEL_TOL (ADMM's
+    tolerance on the carried rows; a larger excess is left to the re-selection).  Returns True when x moved."""
+    level = 0.0
+    n, nx = y.shape[0], x.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += S[i, j] * y[j]
+        level += acc * acc
+    if not (level > 1.0 + LEVEL_TOL and level <= 1.0 + PROJECTION_LEVEL_TOL):
+        return False
+    select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, top_id, top_id, top_H, top_h, top_yws, 0, w,
+                  base, cell, top_score, top_ytmp)
+    r = -top_h[0]
+    for j in range(nx):
+        r += top_H[0, j] * x[j]
+    if not r > 0.0:
+        return False
+    for j in range(nx):
+        x[j] -= r * top_H[0, j]
+    return True

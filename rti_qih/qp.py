@@ -321,6 +321,22 @@ def write_qp_values(E, mu, path_l1, term_l1, Ssub, g, H, hsub, Jhsub, defects, u
     return nrm
 
 
+@nb.njit(cache=True)
+def write_terminal_rows(H_poly, h_poly, xbarN, pos_term, row_term, Ax, u, A_factor, E_row, Ax_s, u_s):
+    """Rewrite the polytope rows H dx_N <= h - H xbar_N of a written QP in place (unscaled and
+    scaled): the fine polytope's rows after a new selection within a step (rti_qih.rti, "Terminal set")."""
+    for f in range(H_poly.shape[0]):
+        acc = 0.0
+        for j in range(H_poly.shape[1]):
+            p = pos_term[f, j]
+            Ax[p] = H_poly[f, j]
+            Ax_s[p] = Ax[p] * A_factor[p]
+            acc += H_poly[f, j] * xbarN[j]
+        r = row_term + f
+        u[r] = h_poly[f] - acc
+        u_s[r] = u[r] * E_row[r]
+
+
 @nb.njit(cache=True, inline='always')
 def _slack_entries(inv_l1, inv_l1_term, path_l2, term_l2, pos_term_s, pos_Pslack, Ax, Px):
     """The terminal slack's entries of A and every slack's quadratic entry of P (unscaled), for the

@@ -52,15 +52,31 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
-from rti_qih.fine_polytope import FinePolytope, fine_polytope, select_facets
+from rti_qih.fine_polytope import (PROJECTION_LEVEL_TOL, FinePolytope, fine_polytope, linearised_level, project_step,
+                                   select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
-from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver
-from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights
+from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
+from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights, write_terminal_rows
 from rti_qih.validation import as_finite_array, positive_int
 
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
+
+#: The curvature (1 + mu) HE of the fine polytope's rows shrinks by this factor per linearisation
+#: that still carries every facet with a nonzero dual in the last solved QP (their own geometry is
+#: flat; qp.write_qp_values).
+FLAT_DECAY = 0.1
+#: The start-up SQP with the fine polytope has converged once its step is below this [input units] with
+#: the active facets carried over FINE_STARTUP_SETTLED times in a row: a vertex of P_fine is the meeting
+#: point of n nearly parallel facets, which ADMM (and its polish) solves only to about 1e-6 in the
+#: inputs, so the SQP's step stalls there instead of reaching the ellipsoid's 1e-8.
+FINE_STARTUP_TOL = 1e-5
+FINE_STARTUP_SETTLED = 3
+#: Within a step, the fine polytope's facets are re-selected at the solution at most this often.
+MAX_RESELECTIONS = 3
+#: Projections of a plan's terminal node onto P_fine per step (each onto its most violated facet).
+PROJECTION_STEPS = 4
 
 #: Per-step status codes beyond OSQP's: the step used the fallback input.
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
@@ -92,6 +108,31 @@ def _facet_multiplier(y, E_row, row_term, nf, c):
     for f in range(nf):
         total += max(y[row_term + f] * E_row[row_term + f] / c, 0.0)
     return total
+
+
+@nb.njit(cache=True)
+def _escaped_cap(zhat, D, c0, xbarN, yN, JN, S, edges, centres, offset, reach, edge_ratio, ids, x, ylin, w, base,
+                 cell, top_id, top_H, top_h, top_score, top_ytmp, top_yws):
+    """Whether a solution's terminal state left the cap of the carried facets (rti_qih.fine_polytope).
+
+    zhat: the scaled solution (terminal node at c0, unscaled by D); xbarN, yN = Phi(xbarN), JN: the
+    linearisation point, its terminal output and Jacobian.  At x = xbarN + dx_N (written) the
+    linearised output ylin = yN + JN dx_N (written) has the level E / alpha = |S ylin|^2; True when
+    that level exceeds 1 + PROJECTION_LEVEL_TOL and the most violated facet of P_fine (top_id, top_H,
+    top_h) is not among the carried ids (a violation within ADMM's tolerance is projected away
+    after the step instead, :func:`rti_qih.fine_polytope.project_into`)."""
+    nx = xbarN.shape[0]
+    for i in range(nx):
+        x[i] = xbarN[i] + zhat[c0 + i] * D[c0 + i]
+    level = linearised_level(x, xbarN, yN, JN, S, ylin)
+    if not level > 1.0 + PROJECTION_LEVEL_TOL:
+        return False
+    select_facets(ylin, JN, x, S, edges, centres, offset, reach, edge_ratio, top_id, top_id, top_H, top_h, top_yws, 0,
+                  w, base, cell, top_score, top_ytmp)
+    for f in range(ids.shape[0]):
+        if ids[f] == top_id[0]:
+            return False
+    return True
 
 
 @nb.njit(cache=True)
@@ -314,6 +355,12 @@ class RTIController:
         self._yN, self._JN = np.zeros(nx), np.zeros((nx, nx))
         self._sel_w, self._sel_score, self._sel_ytmp = np.zeros(nx), np.zeros(lay.nf), np.zeros(lay.nf)
         self._sel_base, self._sel_cell = np.zeros(nx, dtype=np.int64), np.zeros(nx, dtype=np.int64)
+        self._sel_x, self._sel_y, self._sel_ids = np.zeros(nx), np.zeros(nx), np.zeros(lay.nf, dtype=np.int64)
+        self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
+        self._top_score, self._top_ytmp, self._top_yws = np.zeros(1), np.zeros(1), np.zeros(1)
+        self._JN_proj = np.zeros((nx, nx))
+        self._same_facets = 0  # consecutive linearisations carrying the facets of the last solved QP
+        self._reselections = 0  # within-step reselections of the fine polytope's facets (cumulative)
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
         self.y = np.zeros(lay.m)
@@ -376,15 +423,19 @@ class RTIController:
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
         mu = self._mu
-        if self.fine is not None and self._select_facets() == self.layout.nf:
-            mu = 0.0  # the same facets as the last solved QP: their own (flat) geometry, no curvature
+        if self.fine is not None:
+            if self._select_facets() == 0:
+                self._same_facets += 1
+            else:
+                self._same_facets = 0
+            mu *= FLAT_DECAY ** self._same_facets
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 
     def _select_facets(self) -> int:
         """The fine polytope's facets carried at the linearisation point (rows H_poly, h_poly and
         the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets); returns how many
-        of them the QP of the duals y carried."""
+        facets with a nonzero dual in the QP of the duals y are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
         return select_facets(self._yN, self._JN, xN, fp.S, fp.edges, fp.centres, fp.offset, fp.reach, fp.edge_ratio,
@@ -475,6 +526,8 @@ class RTIController:
         else:
             self.solver.warm_start(self.z_ws, self.y_ws)
             info = self.solver.solve()
+        if recover and self.fine is not None and info.status_val == SOLVED:
+            info = self._carry_violated_facets(info)
         solved = self._use_solution(info, x, recover)
         if recover:
             if solved:
@@ -483,6 +536,49 @@ class RTIController:
             elif info.status_val != TIME_LIMIT_REACHED:
                 self._set_weights(self._recovery_weights)
         return info
+
+    def _carry_violated_facets(self, info):
+        """While the solution's terminal state has left the cap of the carried facets (its most
+        violated facet of P_fine not carried, E / alpha > 1 + PROJECTION_LEVEL_TOL), carry the K
+        facets nearest to it instead and solve again from the solution, duals carried over by facet
+        (at most MAX_RESELECTIONS times per QP).  Returns the SolveInfo of the last solve with the
+        iterations and solve times summed."""
+        lay, fp, N = self.layout, self.fine, self.ocp.N
+        iterations, solve_time = info.iterations, info.solve_time_s
+        for _ in range(MAX_RESELECTIONS):
+            zhat, y = self.solver.solution()
+            if not _escaped_cap(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.S, fp.edges,
+                                fp.centres, fp.offset, fp.reach, fp.edge_ratio, self.facet_ids, self._sel_x,
+                                self._sel_y, self._sel_w, self._sel_base, self._sel_cell, self._top_id, self._top_H,
+                                self._top_h, self._top_score, self._top_ytmp, self._top_yws):
+                break
+            self._sel_ids[:] = self.facet_ids
+            select_facets(self._sel_y, self._JN, self._sel_x, fp.S, fp.edges, fp.centres, fp.offset, fp.reach,
+                          fp.edge_ratio, self._sel_ids, self.facet_ids, self.H_poly, self.h_poly, y, lay.row_term,
+                          self._sel_w, self._sel_base, self._sel_cell, self._sel_score, self._sel_ytmp)
+            write_terminal_rows(self.H_poly, self.h_poly, self.xs[N], lay.pos_term, lay.row_term, self.Ax, self.u,
+                                self._A_factor, self._E_row, self.Ax_s, self.u_s)
+            self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+            self.solver.warm_start(zhat, y)
+            info = self.solver.solve()
+            iterations += info.iterations
+            solve_time += info.solve_time_s
+            self._reselections += 1
+            if info.status_val != SOLVED:
+                break
+        return SolveInfo(info.status_val, iterations, solve_time)
+
+    def _project_terminal_node(self) -> None:
+        """ADMM meets the terminal rows to its tolerance: a plan's terminal node up to
+        PROJECTION_LEVEL_TOL outside the ellipsoid is projected onto its most violated facet of
+        P_fine, repeatedly (at most PROJECTION_STEPS times; rti_qih.fine_polytope.project_step)."""
+        fp, xN = self.fine, self.xs[self.ocp.N]
+        for _ in range(PROJECTION_STEPS):
+            self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._sel_y, self._JN_proj)
+            if not project_step(xN, self._sel_y, self._JN_proj, fp.S, fp.edges, fp.centres, fp.offset, fp.reach,
+                                fp.edge_ratio, self._sel_w, self._sel_base, self._sel_cell, self._top_id, self._top_H,
+                                self._top_h, self._top_score, self._top_ytmp, self._top_yws):
+                break
 
     def _enter_recovery(self) -> None:
         """Switch the prepared QP to the recovery weights: its slack entries, then OSQP's
@@ -521,6 +617,8 @@ class RTIController:
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
                                                             1.0 / self._weights[1], self.z_ws)
+                if recover and self.fine is not None:
+                    self._project_terminal_node()
                 self._has_plan = True
                 self._status = info.status_val
                 return True
@@ -620,7 +718,8 @@ class RTIController:
                 recovering = True
                 break
             step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
-            if step_norm < tol and self._weights == self._exact_weights:
+            if self._weights == self._exact_weights and (step_norm < tol or (
+                    self.fine is not None and step_norm < FINE_STARTUP_TOL and self._same_facets >= FINE_STARTUP_SETTLED)):
                 converged = True
                 break
         self._set_weights(self._recovery_weights if recovering else self._exact_weights)
