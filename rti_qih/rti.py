@@ -474,6 +474,8 @@ class RTIController:
                 self.solver.update_bounds(self.l_s, self.u_s)
                 self.solver.warm_start(self.z_ws, self.y_ws)
                 info = self.solver.solve()
+                if self.fine is not None and info.status_val == SOLVED:  # the cap follows the predicted state
+                    info = self._carry_violated_facets(info)
                 self._presolve_iterations = info.iterations
                 self._presolved = info.status_val == SOLVED
         self._prepare_ns = time.perf_counter_ns() - t0

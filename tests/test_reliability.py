@@ -518,7 +518,7 @@ def test_constraint_tightening_restores_the_state_bound_under_mismatch():
     plant = robot_arm_cart.model(m=1.1, J=1.1 * J)
 
     def violation(ocp):
-        ctrl = RTIController(ocp)
+        ctrl = RTIController(ocp, "ellipsoid")  # the study's figures are the linearised ellipsoid's
         res = simulate(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
         check_loop(ctrl, res, ocp)
         assert res.terminal_reached

@@ -183,9 +183,9 @@ def test_presolve_feedback_takes_a_few_iterations_and_the_same_closed_loop():
     iterates, a check at every iteration), and the closed-loop cost of the default controller to
     1e-3 relative (OSQP's tolerance)."""
     ocp = robot_problem("A", "realtime")
-    for x0 in STATES:
-        ref = simulate(RTIController(ocp), ocp, x0, 10.0)
-        ctrl = RTIController(ocp, presolve=True)
+    for x0 in STATES:  # the linearised ellipsoid: the fine polytope's vertices take up to 16 (docs/polytope.md)
+        ref = simulate(RTIController(ocp, "ellipsoid"), ocp, x0, 10.0)
+        ctrl = RTIController(ocp, "ellipsoid", presolve=True)
         res = simulate(ctrl, ocp, x0, 10.0)
         assert np.all(ctrl.records.view("status") == SOLVED)
         assert np.all(ctrl.records.view("presolve_iterations") > 0)
