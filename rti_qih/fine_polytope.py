@@ -62,8 +62,10 @@ COVERING_MARGIN = 1e-12
 #: A plan's terminal node with E / alpha above 1 + LEVEL_TOL is outside P_fine's certified ball.
 LEVEL_TOL = 1e-9
 #: Up to E / alpha = 1 + this, a terminal node outside P_fine is ADMM's tolerance on the carried rows and
-#: is projected (:func:`project_step`); beyond it the solution has left the carried cap (re-selection).
+#: is projected (:func:`check_solution`); beyond it the solution has left the carried cap (re-selection).
 PROJECTION_LEVEL_TOL = 1e-2
+#: Projections of a terminal node onto its most violated facet per solution.
+PROJECTION_STEPS = 4
 #: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
 _EXACT_CERTIFICATE_LIMIT = 4_000_000
 _MAX_CELLS = 4096
@@ -91,6 +93,24 @@ class FinePolytope:
     carried: int
     reach: int
     edge_ratio: float
+
+    @property
+    def geometry(self) -> np.ndarray:
+        """[offset, edge_ratio, S (n * n, row-major), edges (G + 1), centres (G)]: the kernels' argument."""
+        return self._packed[0]
+
+    @property
+    def igeometry(self) -> np.ndarray:
+        """[n, G, reach] (int64): the kernels' argument."""
+        return self._packed[1]
+
+    @functools.cached_property
+    def _packed(self) -> tuple[np.ndarray, np.ndarray]:
+        g = np.concatenate([[self.offset, self.edge_ratio], self.S.ravel(), self.edges, self.centres])
+        ig = np.array([self.n, self.cells, self.reach], dtype=np.int64)
+        g.setflags(write=False)
+        ig.setflags(write=False)
+        return g, ig
 
     @property
     def n(self) -> int:
@@ -140,9 +160,8 @@ class FinePolytope:
         n, nx = self.n, np.shape(x)[0]
         ids, H, h = np.zeros(1, np.int64), np.zeros((1, nx)), np.zeros(1)
         select_facets(np.ascontiguousarray(y, dtype=float), np.ascontiguousarray(J, dtype=float),
-                      np.ascontiguousarray(x, dtype=float), self.S, self.edges, self.centres, self.offset,
-                      self.reach, self.edge_ratio, -np.ones(1, np.int64), ids, H, h, np.zeros(1), 0, np.zeros(n),
-                      np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(1), np.zeros(1))
+                      np.ascontiguousarray(x, dtype=float), self.geometry, self.igeometry, -np.ones(1, np.int64),
+                      ids, H, h, np.zeros(1), 0, np.zeros(n + 2), np.zeros(2 * n, np.int64))
         return max(float(H[0] @ x - h[0]), 0.0)
 
     def whiten(self, y) -> np.ndarray:
@@ -248,23 +267,28 @@ def covering_cosine(G: int, m: int) -> float:
 
 
 @nb.njit(cache=True)
-def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, ids, H, h, y_ws, row_term,
-                  w, base, cell, score, ytmp):
+def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, work, iwork):
     """The K facets of P_fine carried by the QP at a linearisation point, written in place.
 
-    y (n,): terminal output Phi(xbar_N); J (n, nx): its Jacobian; x (nx,): xbar_N.  S, edges,
-    centres, offset, reach, edge_ratio: the :class:`FinePolytope`.  Writes ids (K,) the facet ids
-    (largest d' S y first, ties by smaller id), H (K, nx) the unit row normals in x and h (K,) the
-    offsets of the linearised facets H x <= h, and carries the scaled dual warm start of the
-    terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals
-    these are (ids y_ids) keeps its dual, a new one starts at 0.  Work arrays: w (n,), base, cell
-    (n,) int64, score (K,), ytmp (K,).  No allocation.  Returns how many facets with a nonzero
+    y (n,): terminal output Phi(xbar_N); J (n, nx): its Jacobian; x (nx,): xbar_N.  geometry,
+    igeometry: :attr:`FinePolytope.geometry` / ``igeometry``.  Writes ids (K,) the facet ids (largest
+    d' S y first, ties by smaller id), H (K, nx) the unit row normals in x and h (K,) the offsets of
+    the linearised facets H x <= h, and carries the scaled dual warm start of the terminal rows
+    y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals these are (ids
+    y_ids) keeps its dual, a new one starts at 0, and the duals of the facets no longer carried are
+    added to the nearest facet's (their sum, the multiplier of the boundary, stays).  Work arrays:
+    work (n + 2 K,), iwork (2 n,) int64.  No allocation.  Returns how many facets with a nonzero
     dual in that QP are no longer carried (0: the active set is carried over).
     """
-    n = S.shape[0]
+    n, G, reach = igeometry[0], igeometry[1], igeometry[2]
+    offset, edge_ratio = geometry[0], geometry[1]
+    S = geometry[2:2 + n * n].reshape((n, n))
+    edges = geometry[2 + n * n:3 + n * n + G]
+    centres = geometry[3 + n * n + G:3 + n * n + 2 * G]
     nx = x.shape[0]
     K = ids.shape[0]
-    G = centres.shape[0]
+    w, score, ytmp = work[:n], work[n:n + K], work[n + K:n + 2 * K]
+    base, cell = iwork[:n], iwork[n:2 * n]
     m = n - 1
     Gm = 1
     for _ in range(m):
@@ -396,7 +420,8 @@ def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, 
                 v = ytmp[g]
                 break
         y_ws[row_term + f] = v
-    lost = 0  # facets with a nonzero dual in that QP that are no longer carried
+    lost = 0
+    mass = 0.0
     for g in range(K):
         if ytmp[g] != 0.0:
             found = False
@@ -406,50 +431,61 @@ def select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, y_ids, 
                     break
             if not found:
                 lost += 1
+                mass += ytmp[g]
+    y_ws[row_term] += mass
     return lost
 
 
 @nb.njit(cache=True)
-def linearised_level(x, xbar, ybar, J, S, ylin) -> float:
-    """|S ylin|^2 for the linearised terminal output ylin = ybar + J (x - xbar) (written): E / alpha."""
-    n, nx = ybar.shape[0], x.shape[0]
-    for i in range(n):
-        acc = ybar[i]
+def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin, top_H, top_h, top_id, work, iwork):
+    """A QP solution's terminal node against P_fine (rti_qih.rti, "Terminal set"); in place.
+
+    zhat: the scaled solution (terminal node dx_N at c0, unscaled by D); xbar, ybar = Phi(xbar), J:
+    the linearisation point, its terminal output and Jacobian; ids (K,): the carried facets.  The
+    node x = xbar + dx_N (written to x) has the linearised output ylin = ybar + J dx_N (written) and
+    the level E / alpha = |S ylin|^2.  Returns 1 when that level exceeds 1 + PROJECTION_LEVEL_TOL and
+    its most violated facet (top_id, top_H, top_h) is not carried: the solution left the carried
+    cap, x and ylin stay at the solution for a new selection.  Else returns 0, after projecting a
+    node with 1 + LEVEL_TOL < level <= 1 + PROJECTION_LEVEL_TOL (ADMM's tolerance on the carried
+    rows) onto its most violated facet, x -= (top_H x - top_h) top_H, up to PROJECTION_STEPS times,
+    and writing the projected node back into zhat.  Work arrays: work (n + 3,), iwork (2 n,) int64.
+    """
+    n = ybar.shape[0]
+    nx = xbar.shape[0]
+    S = geometry[2:2 + n * n].reshape((n, n))
+    for i in range(nx):
+        x[i] = xbar[i] + zhat[c0 + i] * D[c0 + i]
+    moved = False
+    for step in range(PROJECTION_STEPS):
+        for i in range(n):
+            acc = ybar[i]
+            for j in range(nx):
+                acc += J[i, j] * (x[j] - xbar[j])
+            ylin[i] = acc
+        level = 0.0
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += S[i, j] * ylin[j]
+            level += acc * acc
+        if not level > 1.0 + LEVEL_TOL:
+            break
+        select_facets(ylin, J, x, geometry, igeometry, top_id, top_id, top_H, top_h, work[n + 2:n + 3], 0, work[:n + 2],
+                      iwork)
+        if not level <= 1.0 + PROJECTION_LEVEL_TOL:
+            for f in range(ids.shape[0]):
+                if ids[f] == top_id[0]:
+                    return 0  # carried and violated by more than ADMM's tolerance: the slack's doing
+            return 1
+        r = -top_h[0]
         for j in range(nx):
-            acc += J[i, j] * (x[j] - xbar[j])
-        ylin[i] = acc
-    level = 0.0
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += S[i, j] * ylin[j]
-        level += acc * acc
-    return level
-
-
-@nb.njit(cache=True)
-def project_step(x, y, J, S, edges, centres, offset, reach, edge_ratio, w, base, cell, top_id, top_H, top_h, top_score,
-                 top_ytmp, top_yws) -> bool:
-    """One projection of a terminal node x (nx,) with output y = Phi(x) (n,), Jacobian J (n, nx) onto
-    the most violated facet of P_fine, in place: x -= (H x - h) H with the facet's unit row H x <= h
-    linearised at x.  Only when 1 + LEVEL_TOL < E / alpha = |S y|^2 <= 1 + PROJECTION_LEVEL_TOL (ADMM's
-    tolerance on the carried rows; a larger excess is left to the re-selection).  Returns True when x moved."""
-    level = 0.0
-    n, nx = y.shape[0], x.shape[0]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += S[i, j] * y[j]
-        level += acc * acc
-    if not (level > 1.0 + LEVEL_TOL and level <= 1.0 + PROJECTION_LEVEL_TOL):
-        return False
-    select_facets(y, J, x, S, edges, centres, offset, reach, edge_ratio, top_id, top_id, top_H, top_h, top_yws, 0, w,
-                  base, cell, top_score, top_ytmp)
-    r = -top_h[0]
-    for j in range(nx):
-        r += top_H[0, j] * x[j]
-    if not r > 0.0:
-        return False
-    for j in range(nx):
-        x[j] -= r * top_H[0, j]
-    return True
+            r += top_H[0, j] * x[j]
+        if not r > 0.0:
+            break
+        for j in range(nx):
+            x[j] -= r * top_H[0, j]
+        moved = True
+    if moved:
+        for i in range(nx):
+            zhat[c0 + i] = (x[i] - xbar[i]) / D[c0 + i]
+    return 0

@@ -52,8 +52,7 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
-from rti_qih.fine_polytope import (PROJECTION_LEVEL_TOL, FinePolytope, fine_polytope, linearised_level, project_step,
-                                   select_facets)
+from rti_qih.fine_polytope import FinePolytope, check_solution, fine_polytope, select_facets
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -75,8 +74,6 @@ FINE_STARTUP_TOL = 1e-5
 FINE_STARTUP_SETTLED = 3
 #: Within a step, the fine polytope's facets are re-selected at the solution at most this often.
 MAX_RESELECTIONS = 3
-#: Projections of a plan's terminal node onto P_fine per step (each onto its most violated facet).
-PROJECTION_STEPS = 4
 
 #: Per-step status codes beyond OSQP's: the step used the fallback input.
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
@@ -108,31 +105,6 @@ def _facet_multiplier(y, E_row, row_term, nf, c):
     for f in range(nf):
         total += max(y[row_term + f] * E_row[row_term + f] / c, 0.0)
     return total
-
-
-@nb.njit(cache=True)
-def _escaped_cap(zhat, D, c0, xbarN, yN, JN, S, edges, centres, offset, reach, edge_ratio, ids, x, ylin, w, base,
-                 cell, top_id, top_H, top_h, top_score, top_ytmp, top_yws):
-    """Whether a solution's terminal state left the cap of the carried facets (rti_qih.fine_polytope).
-
-    zhat: the scaled solution (terminal node at c0, unscaled by D); xbarN, yN = Phi(xbarN), JN: the
-    linearisation point, its terminal output and Jacobian.  At x = xbarN + dx_N (written) the
-    linearised output ylin = yN + JN dx_N (written) has the level E / alpha = |S ylin|^2; True when
-    that level exceeds 1 + PROJECTION_LEVEL_TOL and the most violated facet of P_fine (top_id, top_H,
-    top_h) is not among the carried ids (a violation within ADMM's tolerance is projected away
-    after the step instead, :func:`rti_qih.fine_polytope.project_into`)."""
-    nx = xbarN.shape[0]
-    for i in range(nx):
-        x[i] = xbarN[i] + zhat[c0 + i] * D[c0 + i]
-    level = linearised_level(x, xbarN, yN, JN, S, ylin)
-    if not level > 1.0 + PROJECTION_LEVEL_TOL:
-        return False
-    select_facets(ylin, JN, x, S, edges, centres, offset, reach, edge_ratio, top_id, top_id, top_H, top_h, top_yws, 0,
-                  w, base, cell, top_score, top_ytmp)
-    for f in range(ids.shape[0]):
-        if ids[f] == top_id[0]:
-            return False
-    return True
 
 
 @nb.njit(cache=True)
@@ -353,12 +325,11 @@ class RTIController:
         self.facet_ids = np.zeros(lay.nf, dtype=np.int64)
         self._y_facet_ids = -np.ones(lay.nf, dtype=np.int64)
         self._yN, self._JN = np.zeros(nx), np.zeros((nx, nx))
-        self._sel_w, self._sel_score, self._sel_ytmp = np.zeros(nx), np.zeros(lay.nf), np.zeros(lay.nf)
-        self._sel_base, self._sel_cell = np.zeros(nx, dtype=np.int64), np.zeros(nx, dtype=np.int64)
+        self._sel_work = np.zeros(nx + 2 * lay.nf)
+        self._sel_iwork = np.zeros(2 * nx, dtype=np.int64)
         self._sel_x, self._sel_y, self._sel_ids = np.zeros(nx), np.zeros(nx), np.zeros(lay.nf, dtype=np.int64)
         self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
-        self._top_score, self._top_ytmp, self._top_yws = np.zeros(1), np.zeros(1), np.zeros(1)
-        self._JN_proj = np.zeros((nx, nx))
+        self._check_work = np.zeros(nx + 3)
         self._same_facets = 0  # consecutive linearisations carrying the facets of the last solved QP
         self._reselections = 0  # within-step reselections of the fine polytope's facets (cumulative)
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
@@ -438,9 +409,8 @@ class RTIController:
         facets with a nonzero dual in the QP of the duals y are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
-        return select_facets(self._yN, self._JN, xN, fp.S, fp.edges, fp.centres, fp.offset, fp.reach, fp.edge_ratio,
-                      self._y_facet_ids, self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
-                      self._sel_w, self._sel_base, self._sel_cell, self._sel_score, self._sel_ytmp)
+        return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids,
+                             self.H_poly, self.h_poly, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
@@ -475,7 +445,7 @@ class RTIController:
                 self.solver.warm_start(self.z_ws, self.y_ws)
                 info = self.solver.solve()
                 if self.fine is not None and info.status_val == SOLVED:  # the cap follows the predicted state
-                    info = self._carry_violated_facets(info)
+                    info = self._check_terminal(info)[0]
                 self._presolve_iterations = info.iterations
                 self._presolved = info.status_val == SOLVED
         self._prepare_ns = time.perf_counter_ns() - t0
@@ -528,9 +498,10 @@ class RTIController:
         else:
             self.solver.warm_start(self.z_ws, self.y_ws)
             info = self.solver.solve()
+        solution = None
         if recover and self.fine is not None and info.status_val == SOLVED:
-            info = self._carry_violated_facets(info)
-        solved = self._use_solution(info, x, recover)
+            info, solution = self._check_terminal(info)
+        solved = self._use_solution(info, x, recover, solution)
         if recover:
             if solved:
                 if not self._at_exact and self._violation <= self.ocp.recovery_threshold:
@@ -539,25 +510,24 @@ class RTIController:
                 self._set_weights(self._recovery_weights)
         return info
 
-    def _carry_violated_facets(self, info):
-        """While the solution's terminal state has left the cap of the carried facets (its most
-        violated facet of P_fine not carried, E / alpha > 1 + PROJECTION_LEVEL_TOL), carry the K
-        facets nearest to it instead and solve again from the solution, duals carried over by facet
-        (at most MAX_RESELECTIONS times per QP).  Returns the SolveInfo of the last solve with the
-        iterations and solve times summed."""
+    def _check_terminal(self, info):
+        """The solution's terminal node against P_fine (rti_qih.fine_polytope.check_solution): while
+        it has left the cap of the carried facets (its most violated facet not carried, E / alpha >
+        1 + PROJECTION_LEVEL_TOL), carry the K facets nearest to it instead and solve again from the
+        solution, duals carried over by facet (at most MAX_RESELECTIONS times per QP); a node within
+        ADMM's tolerance outside P_fine is projected onto it.  Returns (SolveInfo of the last solve with
+        the iterations and solve times summed, its solution (zhat, y) with the projected node)."""
         lay, fp, N = self.layout, self.fine, self.ocp.N
         iterations, solve_time = info.iterations, info.solve_time_s
-        for _ in range(MAX_RESELECTIONS):
+        for attempt in range(MAX_RESELECTIONS + 1):
             zhat, y = self.solver.solution()
-            if not _escaped_cap(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.S, fp.edges,
-                                fp.centres, fp.offset, fp.reach, fp.edge_ratio, self.facet_ids, self._sel_x,
-                                self._sel_y, self._sel_w, self._sel_base, self._sel_cell, self._top_id, self._top_H,
-                                self._top_h, self._top_score, self._top_ytmp, self._top_yws):
+            if not check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
+                                  fp.igeometry, self.facet_ids, self._sel_x, self._sel_y, self._top_H, self._top_h,
+                                  self._top_id, self._check_work, self._sel_iwork) or attempt == MAX_RESELECTIONS:
                 break
             self._sel_ids[:] = self.facet_ids
-            select_facets(self._sel_y, self._JN, self._sel_x, fp.S, fp.edges, fp.centres, fp.offset, fp.reach,
-                          fp.edge_ratio, self._sel_ids, self.facet_ids, self.H_poly, self.h_poly, y, lay.row_term,
-                          self._sel_w, self._sel_base, self._sel_cell, self._sel_score, self._sel_ytmp)
+            select_facets(self._sel_y, self._JN, self._sel_x, fp.geometry, fp.igeometry, self._sel_ids, self.facet_ids,
+                          self.H_poly, self.h_poly, y, lay.row_term, self._sel_work, self._sel_iwork)
             write_terminal_rows(self.H_poly, self.h_poly, self.xs[N], lay.pos_term, lay.row_term, self.Ax, self.u,
                                 self._A_factor, self._E_row, self.Ax_s, self.u_s)
             self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
@@ -568,19 +538,7 @@ class RTIController:
             self._reselections += 1
             if info.status_val != SOLVED:
                 break
-        return SolveInfo(info.status_val, iterations, solve_time)
-
-    def _project_terminal_node(self) -> None:
-        """ADMM meets the terminal rows to its tolerance: a plan's terminal node up to
-        PROJECTION_LEVEL_TOL outside the ellipsoid is projected onto its most violated facet of
-        P_fine, repeatedly (at most PROJECTION_STEPS times; rti_qih.fine_polytope.project_step)."""
-        fp, xN = self.fine, self.xs[self.ocp.N]
-        for _ in range(PROJECTION_STEPS):
-            self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._sel_y, self._JN_proj)
-            if not project_step(xN, self._sel_y, self._JN_proj, fp.S, fp.edges, fp.centres, fp.offset, fp.reach,
-                                fp.edge_ratio, self._sel_w, self._sel_base, self._sel_cell, self._top_id, self._top_H,
-                                self._top_h, self._top_score, self._top_ytmp, self._top_yws):
-                break
+        return SolveInfo(info.status_val, iterations, solve_time), (zhat, y)
 
     def _enter_recovery(self) -> None:
         """Switch the prepared QP to the recovery weights: its slack entries, then OSQP's
@@ -601,14 +559,15 @@ class RTIController:
         self._at_exact = self._weights == self._exact_weights
         self._at_recovery = self._weights == self._recovery_weights
 
-    def _use_solution(self, info, x, recover: bool) -> bool:
+    def _use_solution(self, info, x, recover: bool, solution=None) -> bool:
         """Apply a solved QP's step, else the fallback (sets ``u_apply``); True when solved.
+        solution: (zhat, y) to use instead of the solver's (the terminal node projected, _check_terminal).
 
         recover: a failure at a state beyond a path bound restarts the plan from x (the shifted
         plan does not start where the state is: its linearisation is what failed)."""
         lay, sc = self.layout, self.scaling
         if info.status_val == SOLVED:
-            zhat, y = self.solver.solution()
+            zhat, y = self.solver.solution() if solution is None else solution
             if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
                 self.y = y
                 self._y_facet_ids[:] = self.facet_ids
@@ -619,8 +578,6 @@ class RTIController:
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
                                                             1.0 / self._weights[1], self.z_ws)
-                if recover and self.fine is not None:
-                    self._project_terminal_node()
                 self._has_plan = True
                 self._status = info.status_val
                 return True
