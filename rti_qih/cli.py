@@ -115,11 +115,15 @@ def _fmt_counts(counts: dict) -> str:
 
 # -- building blocks -------------------------------------------------------------------------
 def _terminal_choice(args) -> tuple[str, int | None]:
-    """(terminal set name, facets) of the RTI; CliError for contradictory options."""
+    """(terminal set name, facets carried per QP) of the RTI; CliError for contradictory options.
+    The NLP always uses the exact ellipsoid ("ellipsoid")."""
     solver = getattr(args, "solver", "rti")
-    terminal = args.terminal or "ellipsoid"
-    if solver == "nlp" and terminal == "polytope":
-        raise CliError("--terminal polytope: the NLP uses the exact terminal ellipsoid; the polytope is an RTI option")
+    if solver == "nlp" and args.terminal is not None:
+        raise CliError(f"--terminal {args.terminal}: the NLP uses the exact terminal ellipsoid; the terminal set "
+                       "is an RTI option")
+    if solver == "nlp" and args.facets is not None:
+        raise CliError("--facets: an RTI option (the NLP uses the exact terminal ellipsoid)")
+    terminal = "ellipsoid" if solver == "nlp" else args.terminal or "polytope"
     if args.facets is not None and terminal != "polytope":
         raise CliError("--facets: only with --terminal polytope")
     if solver == "nlp" and args.presolve:
@@ -132,18 +136,38 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
     """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
     every step of ``duration`` [s].  Every timed closed loop gets a fresh controller, so its result
     equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process."""
-    from rti_qih.robot_example import robot_problem, terminal_polytope
+    from rti_qih.robot_example import robot_problem, terminal_set
 
     ocp = robot_problem(controller, config)
     if solver == "nlp":
-        from rti_qih.nlp import NLPController
-
-        return ocp, lambda: NLPController(ocp, tol)
+        return ocp, lambda: _LevelRecordingNLP(ocp, tol)
     from rti_qih.rti import RTIController
 
-    poly = terminal_polytope(controller, facets) if terminal == "polytope" else None
+    term = terminal_set(controller, terminal, facets)
     capacity = max(20000, int(duration / ocp.delta) + 2)
-    return ocp, lambda: RTIController(ocp, poly, record_capacity=capacity, presolve=presolve)
+    return ocp, lambda: RTIController(ocp, term, record_capacity=capacity, presolve=presolve)
+
+
+def _LevelRecordingNLP(ocp, tol):
+    """An NLPController that also keeps E(x_N) of every step's plan (``terminal_levels()``, NaN for a
+    step without a plan), like the RTI's records."""
+    from rti_qih.nlp import NLPController
+
+    class LevelRecordingNLP(NLPController):
+        def reset(self, x0=None) -> None:
+            super().reset(x0)
+            self.levels = []
+
+        def step(self, x) -> np.ndarray:
+            u = super().step(x)
+            end = self._x_end if self._plan is not None else None
+            self.levels.append(math.nan if end is None else float(self.ocp.terminal.level(self.ocp.model, end)))
+            return u
+
+        def terminal_levels(self) -> np.ndarray:
+            return np.array(self.levels)
+
+    return LevelRecordingNLP(ocp, tol)
 
 
 def _warm_up(make, ocp, x0) -> float:
@@ -176,12 +200,19 @@ def _step_stats(ctrl) -> tuple[np.ndarray, np.ndarray, dict, dict | None]:
 
 
 def _timed_loop(make, ocp, x0, duration: float) -> tuple:
-    """The timed closed loop of a fresh controller: (ClosedLoopResult, prepare_ns, feedback_ns, counts, startup)."""
+    """The timed closed loop of a fresh controller: (ClosedLoopResult, prepare_ns, feedback_ns, counts,
+    startup, terminal levels E(x_N) of every step's plan after the step)."""
     from rti_qih.closed_loop import simulate
 
     ctrl = make()
     res = simulate(ctrl, ocp, x0, duration)
-    return (res, *_step_stats(ctrl))
+    return (res, *_step_stats(ctrl), ctrl.terminal_levels())
+
+
+def _max_level_ratio(levels: np.ndarray, alpha: float) -> float | None:
+    """The largest E(x_N) / alpha over the steps with a plan (None without one)."""
+    finite = levels[np.isfinite(levels)]
+    return float(finite.max() / alpha) if finite.size else None
 
 
 # -- verbs -----------------------------------------------------------------------------------
@@ -193,8 +224,9 @@ def _cmd_closed_loop(args) -> None:
     ocp, make = _factory(args.controller, args.config, args.solver, terminal, facets, args.tol, args.duration,
                          args.presolve)
     _warm_up(make, ocp, x0)
-    res, prep, feed, counts, startup = _timed_loop(make, ocp, x0, args.duration)
+    res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, args.duration)
     lat = phase_latency_us(prep, feed)
+    alpha = float(ocp.terminal.alpha)
     payload = {
         "t": res.t, "x": res.x, "u": res.u, "cost": res.cost,
         "max_input_violation": res.max_input_violation, "max_state_violation": res.max_state_violation,
@@ -202,8 +234,10 @@ def _cmd_closed_loop(args) -> None:
         "cpu_time_s": res.cpu_time_s,
         "controller": args.controller, "config": args.config, "solver": args.solver, "terminal": terminal,
         "facets": facets, "terminal_time": res.terminal_time, "startup": startup,
+        "terminal_levels": levels, "alpha": alpha,
     }
     phys = robot_arm_cart.to_physical(res.x[-1])
+    top = _max_level_ratio(levels, alpha)
     term = "never" if res.terminal_time is None else f"at t = {res.terminal_time:g} s"
     lines = [
         f"closed loop: controller {args.controller}, {args.config} configuration, solver {args.solver}, "
@@ -213,6 +247,8 @@ def _cmd_closed_loop(args) -> None:
         f"  max input violation {res.max_input_violation:.3g}, max state violation {res.max_state_violation:.3g} rad",
         f"  entered the terminal region {term}; final state (phi deg, phi', r, r') = "
         + ", ".join(f"{v:.4g}" for v in phys),
+        "  largest predicted terminal level E(x_N) / alpha over the steps' plans: "
+        + ("none (no plan)" if top is None else f"{top:.7f}") + f" (alpha {alpha:.6f})",
         f"  step status: {_fmt_counts(counts)}",
         f"  cpu time {res.cpu_time_s:.3f} s" + ("" if startup is None else
                                                  f" (start-up SQP {startup['iterations']} iterations, "
@@ -291,7 +327,7 @@ def _cmd_demo(args) -> None:
     entries, runs, all_prep, all_feed, total_counts = [], [], [], [], Counter()
     for phys0 in states_phys:
         x0 = robot_arm_cart.to_deviation(phys0)
-        res, prep, feed, counts, startup = _timed_loop(make, ocp, x0, args.duration)
+        res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, args.duration)
         all_prep.append(prep)
         all_feed.append(feed)
         total_counts.update(counts)
@@ -306,7 +342,7 @@ def _cmd_demo(args) -> None:
             "terminal_reached": res.terminal_reached, "terminal_time": res.terminal_time,
             "final_state_norm": float(np.linalg.norm(res.x[-1])),
             "qp_status_counts": counts, "latency_us": phase_latency_us(prep, feed), "startup": startup,
-            "cpu_time_s": res.cpu_time_s,
+            "cpu_time_s": res.cpu_time_s, "max_terminal_level_over_alpha": _max_level_ratio(levels, ocp.terminal.alpha),
         })
         label = "(" + ", ".join(f"{v:g}" for v in phys0) + ")"
         runs.append((label, res, "-"))
@@ -333,7 +369,8 @@ def _cmd_demo(args) -> None:
 def _demo_summary(args, ocp, terminal, facets, entries, lat, counts, plot, wall) -> str:
     state_col = "initial state (phi deg, phi', r, r')"
     head = (f"{state_col:<36}{'cost':>9}{'max|x1| deg (margin)':>22}{'max|T1|':>9}"
-            f"{'max|T2|':>9}{'t in Omega':>12}{'p50 us':>9}{'p99 us':>9}  {'step status':<14}start-up SQP")
+            f"{'max|T2|':>9}{'t in Omega':>12}{'max E/a':>11}{'p50 us':>9}{'p99 us':>9}  {'step status':<14}"
+            "start-up SQP")
     lines = [
         f"rti-qih demo: controller {args.controller}, {args.config} configuration (delta = {ocp.delta:g} s, "
         f"h = {ocp.h:g} s, N = {ocp.N}), RTI with terminal set {terminal}"
@@ -343,16 +380,19 @@ def _demo_summary(args, ocp, terminal, facets, entries, lat, counts, plot, wall)
     for e in entries:
         label = "(" + ", ".join(f"{v:g}" for v in e["x0_physical"]) + ")"
         t_in = "never" if e["terminal_time"] is None else f"{e['terminal_time']:.2f} s"
+        top = e["max_terminal_level_over_alpha"]
+        top = "-" if top is None else f"{top:.7f}"
         su = e["startup"]
         lines.append(
             f"{label:<36}{e['cost']:>9.4f}{e['max_abs_x1_deg']:>13.2f} ({e['x1_margin_deg']:5.2f}){e['max_abs_T1']:>9.3f}"
-            f"{e['max_abs_T2']:>9.3f}{t_in:>12}{e['latency_us']['total']['p50']:>9.1f}"
+            f"{e['max_abs_T2']:>9.3f}{t_in:>12}{top:>11}{e['latency_us']['total']['p50']:>9.1f}"
             f"{e['latency_us']['total']['p99']:>9.1f}  {_fmt_counts(e['qp_status_counts']):<14}"
             f"{su['iterations']} it, {su['time_s'] * 1e3:.1f} ms")
     lines += [
         "",
         f"bounds: |x1| <= {math.degrees(float(ocp.h_max[0])):g} deg (0 <= phi <= 270 deg), |T1| <= {ocp.u_max[0]:g} Nm, "
-        f"|T2| <= {ocp.u_max[1]:g} N; margins are bound minus the largest value (0: on the bound)",
+        f"|T2| <= {ocp.u_max[1]:g} N; margins are bound minus the largest value (0: on the bound); max E/a: the "
+        f"largest predicted terminal level E(x_N) / alpha of any step's plan (alpha = {ocp.terminal.alpha:.6f})",
         f"step status over all {sum(counts.values())} steps: {_fmt_counts(dict(counts))}",
         LATENCY_NOTE,
         "latency over all four closed loops:",
@@ -467,7 +507,9 @@ def _cmd_profile(args) -> None:
                 raise CliError(f"--{key}: cannot write {plots[key]!r}: {exc.strerror or exc}") from None
     js = prof.to_json(plots)
     js["terminal"], js["facets"] = terminal, facets
-    _emit(args, js, format_profile(js))
+    js["terminal_rows"] = make().layout.nf  # the QP's terminal rows (facets carried, or the one ellipsoid row)
+    _emit(args, js, format_profile(js) + f"\nterminal set: {terminal}, {js['terminal_rows']} terminal row"
+          + ("s carried per QP" if js["terminal_rows"] > 1 else " per QP"))
 
 
 # -- parser ----------------------------------------------------------------------------------
@@ -483,11 +525,12 @@ def _add_rti_options(p) -> None:
     p.add_argument("--presolve", action="store_true",
                    help="RTI: also solve the QP at the predicted state in the preparation, so the feedback is "
                         "about one ADMM iteration (RTIController(presolve=True))")
-    p.add_argument("--terminal", choices=("ellipsoid", "polytope"), default=None,
-                   help="RTI terminal set: ellipsoid (one linearised row of x'Px <= alpha, default) or polytope "
-                        "(inner polytope H x <= h of the ellipsoid)")
+    p.add_argument("--terminal", choices=("polytope", "ellipsoid"), default=None,
+                   help="RTI terminal set: polytope (default: the fine polytope inside x'Px <= alpha, reaching "
+                        "0.9999 alpha in every direction, the facets nearest the predicted terminal state carried "
+                        "per QP; docs/polytope.md) or ellipsoid (one linearised row of x'Px <= alpha)")
     p.add_argument("--facets", type=_positive_int, default=None,
-                   help="facets of the terminal polytope (with --terminal polytope; default: the library's)")
+                   help="facets of the polytope carried per QP (with --terminal polytope; default: the library's, 8)")
 
 
 def _verb(sub, run, name: str, **kwargs) -> argparse.ArgumentParser:
@@ -514,7 +557,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = _verb(sub, _cmd_demo, "demo", help="closed loops of the four Table 1 states: cost, margins, latency, PNG",
                  description="Controller A, realtime configuration, RTI, all four Table 1 states, 10 s "
-                             "each: prints cost, constraint margins, time to enter the terminal region, "
+                             "each: prints cost, constraint margins, time to enter the terminal region, the largest "
+                             "predicted terminal level E(x_N) / alpha, "
                              "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
     _add_problem(demo)
     _add_rti_options(demo)
@@ -528,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "per sample). JSON keys: t, x, u, cost, max_input_violation, "
                            "max_state_violation, terminal_reached, qp_status_counts, latency_us "
                            "{prepare, feedback, total} x {p50, p90, p99, max}, cpu_time_s, and controller, "
-                           "config, solver, terminal, facets, terminal_time, startup. " + LATENCY_NOTE +
+                           "config, solver, terminal, facets, terminal_time, startup, terminal_levels (E(x_N) of every "
+                           "step's plan after the step), alpha. " + LATENCY_NOTE +
                            ". With --solver nlp: prepare 0, feedback = total = the NLP solve time, "
                            "qp_status_counts holds the NLP statuses, startup is null.")
     _add_problem(cl)
@@ -553,10 +598,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="relative optimality tolerance (default 1e-8, the validation tolerance)")
 
     term = _verb(sub, _cmd_terminal, "terminal", help="terminal ingredients P, K, alpha and the terminal polytope",
-                 description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio}, "
+                 description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio, level, "
+                             "carried, cells}, "
                              "binding_constraint, alpha_seconds.")
     term.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help="A or B (default A)")
-    term.add_argument("--facets", type=_positive_int, default=None, help="facets of the terminal polytope")
+    term.add_argument("--facets", type=_positive_int, default=None, help="facets of the polytope carried per QP")
 
     t1 = _verb(sub, _cmd_table1, "table1", help="the paper's Table 1: CPU time of 10 s closed loops, A and B, NLP and RTI",
                description="Table 1 reproduced: controller CPU time of a 10 s closed loop per Table 1 "
@@ -602,7 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
                              "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
                              "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
-                             "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, "
+                             "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, terminal_rows, "
                              "facets.")
     _add_problem(prof)
     _add_rti_options(prof)

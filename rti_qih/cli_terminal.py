@@ -1,7 +1,7 @@
 """The `rti-qih terminal` verb: terminal ingredients of the robot example (DESIGN §1, §3) as a report.
 
 Controller A: design_A with Q, R of (25); controller B: design_B with kappa = KAPPA_B.  Both levels
-are computed (Step 4 / reference [6]); the terminal polytope comes from `rti_qih.polytope`.
+are computed (Step 4 / reference [6]); the terminal polytope is the fine one of `rti_qih.fine_polytope`.
 """
 from __future__ import annotations
 
@@ -17,9 +17,12 @@ KAPPA_B = 0.48
 def terminal_report(controller: str, facets: int | None = None) -> dict:
     """The DESIGN §3 report of the robot's terminal ingredients for controller "A" or "B".
 
-    facets: number of rows of the inner polytope (None: the polytope module's default).
+    facets: the fine polytope's facets carried per QP (None: the default, 8).
     Returns {"controller", "P" (4x4 list), "K" (2x4 list), "alpha", "kappa" (None for A),
-    "polytope": {"facets", "volume_ratio"}, "binding_constraint", "alpha_seconds" [s]}.
+    "polytope": {"facets" (of P_fine, 2 n G^(n-1)), "volume_ratio" (its certified lower bound c^n:
+    P_fine contains the ball of radius c in whitened coordinates), "level" (c^2: the fraction of alpha
+    reached in every direction), "carried" (facets per QP), "cells" (G)}, "binding_constraint",
+    "alpha_seconds" [s]}.
     """
     if not isinstance(controller, str) or controller.upper() not in ("A", "B"):
         raise ValueError(f"controller: expected 'A' or 'B', got {controller!r}")
@@ -29,16 +32,17 @@ def terminal_report(controller: str, facets: int | None = None) -> dict:
         design = design_A(model, robot_arm_cart.Q, robot_arm_cart.R)
     else:
         design = design_B(model, robot_arm_cart.Q, robot_arm_cart.R, KAPPA_B)
-    from rti_qih.polytope import inner_polytope  # lazily: only this verb needs it
+    from rti_qih.fine_polytope import DEFAULT_CARRIED, fine_polytope
 
-    poly = inner_polytope(design.P, design.alpha, facets=facets)
+    poly = fine_polytope(design.P, design.alpha, carried=DEFAULT_CARRIED if facets is None else facets)
     return {
         "controller": controller,
         "P": np.asarray(design.P).tolist(),
         "K": np.asarray(design.K).tolist(),
         "alpha": float(design.alpha),
         "kappa": None if design.kappa is None else float(design.kappa),
-        "polytope": {"facets": int(poly.facets), "volume_ratio": float(poly.volume_ratio)},
+        "polytope": {"facets": int(poly.facets), "volume_ratio": float(poly.offset ** poly.n),
+                     "level": float(poly.level), "carried": int(poly.carried), "cells": int(poly.cells)},
         "binding_constraint": design.binding_constraint,
         "alpha_seconds": float(design.alpha_seconds),
     }
@@ -55,6 +59,7 @@ def format_terminal_report(d: dict) -> str:
         f"  alpha = {d['alpha']:.6f}  (binding: {d['binding_constraint']}; computed in {d['alpha_seconds']:.2f} s)",
         "  P =", rows(d["P"]),
         "  K =", rows(d["K"]),
-        f"  terminal polytope: {d['polytope']['facets']} facets, "
-        f"volume ratio {d['polytope']['volume_ratio']:.3f} of the ellipsoid",
+        f"  terminal polytope: {d['polytope']['facets']} facets ({d['polytope']['cells']} cells per face axis), "
+        f"{d['polytope']['carried']} carried per QP; reaches {d['polytope']['level']:.6f} alpha in every direction, "
+        f"volume ratio >= {d['polytope']['volume_ratio']:.6f} of the ellipsoid",
     ])

@@ -1,14 +1,16 @@
 """The paper's example assembled: robot model, controller A or B, configuration, terminal set.
 
-``robot_problem("A", "realtime")`` gives the OCP of DESIGN §1 (weights (25), kappa = 0.48 for B,
-horizons 1 s for A and 2 s for B); ``terminal_polytope("A")`` the default inner polytope of its
-terminal ellipsoid (for an RTI controller with a polytopic terminal set).
+``robot_problem("A", "realtime")`` gives the OCP of the paper's example (weights (25), kappa = 0.48
+for B, horizons 1 s for A and 2 s for B); ``terminal_set("A", "polytope")`` the RTI's default
+terminal set, the fine polytope inside its terminal ellipsoid (rti_qih.fine_polytope);
+``terminal_polytope("A")`` a fixed inner polytope of it (rti_qih.polytope, every row in every QP).
 """
 from __future__ import annotations
 
 import math
 from functools import lru_cache
 
+from rti_qih.fine_polytope import DEFAULT_CARRIED, FinePolytope, fine_polytope
 from rti_qih.ocp import OCP, configuration, make_ocp
 from rti_qih.polytope import Polytope, inner_polytope
 from rti_qih.models import robot_arm_cart
@@ -35,9 +37,29 @@ def terminal_design(controller: str) -> TerminalDesign:
 
 @lru_cache(maxsize=None)
 def terminal_polytope(controller: str, facets: int | None = None) -> Polytope:
-    """The default inner polytope of the terminal ellipsoid {x'Px <= alpha}."""
+    """A fixed inner polytope of the terminal ellipsoid {x'Px <= alpha} (rti_qih.polytope.inner_polytope)."""
     d = terminal_design(controller)
     return inner_polytope(d.P, d.alpha, facets=facets)
+
+
+@lru_cache(maxsize=None)
+def fine_terminal_polytope(controller: str, carried: int | None = None) -> FinePolytope:
+    """The fine polytope inside the terminal ellipsoid (the RTI's default terminal set), ``carried``
+    facets per QP (default DEFAULT_CARRIED)."""
+    d = terminal_design(controller)
+    return fine_polytope(d.P, d.alpha, carried=DEFAULT_CARRIED if carried is None else carried)
+
+
+def terminal_set(controller: str, terminal: str = "polytope", facets: int | None = None):
+    """The RTIController ``terminal`` argument for the robot: "polytope" (the fine polytope,
+    ``facets`` carried per QP) or "ellipsoid" (the linearised row; facets must be None)."""
+    if terminal == "ellipsoid":
+        if facets is not None:
+            raise ValueError("facets: only with terminal='polytope'")
+        return "ellipsoid"
+    if terminal != "polytope":
+        raise ValueError(f"terminal: expected 'polytope' or 'ellipsoid', got {terminal!r}")
+    return fine_terminal_polytope(controller, facets)
 
 
 def robot_problem(controller: str = "A", config: str = "realtime", *, horizon: float | None = None,

@@ -31,7 +31,8 @@ X1_MAX = robot_arm_cart.X1_MAX
 
 CLOSED_LOOP_DESIGN_KEYS = {"t", "x", "u", "cost", "max_input_violation", "max_state_violation", "terminal_reached",
                            "qp_status_counts", "latency_us", "cpu_time_s"}
-CLOSED_LOOP_EXTRA_KEYS = {"controller", "config", "solver", "terminal", "facets", "terminal_time", "startup"}
+CLOSED_LOOP_EXTRA_KEYS = {"controller", "config", "solver", "terminal", "facets", "terminal_time", "startup",
+                          "terminal_levels", "alpha"}
 NLP_DESIGN_KEYS = {"feasible", "cost", "u", "x", "solve_time_s"}
 NLP_EXTRA_KEYS = {"status", "iterations", "terminal_level", "alpha", "max_violation", "violated_constraint",
                   "controller", "config"}
@@ -40,7 +41,8 @@ DEMO_KEYS = {"controller", "config", "solver", "terminal", "facets", "duration_s
              "latency_us", "qp_status_counts", "steps", "warmup_s", "wall_time_s", "plot", "latency_note"}
 DEMO_STATE_KEYS = {"x0_physical", "x0", "cost", "max_abs_x1_deg", "x1_margin_deg", "max_abs_T1", "max_abs_T2",
                    "T1_margin", "T2_margin", "max_input_violation", "max_state_violation", "terminal_reached",
-                   "terminal_time", "final_state_norm", "qp_status_counts", "latency_us", "startup", "cpu_time_s"}
+                   "terminal_time", "final_state_norm", "qp_status_counts", "latency_us", "startup", "cpu_time_s",
+                   "max_terminal_level_over_alpha"}
 STARTUP_KEYS = {"iterations", "qp_iterations", "time_s", "converged"}
 
 
@@ -130,15 +132,21 @@ def test_closed_loop_rti_json_keys_and_conventions(closed_loop_rti):
     assert set(d["startup"]) == STARTUP_KEYS and d["startup"]["converged"] is True
     assert d["cpu_time_s"] > d["startup"]["time_s"] > 0.0
     assert (d["controller"], d["config"], d["solver"], d["terminal"], d["facets"]) == ("A", "realtime", "rti",
-                                                                                          "ellipsoid", None)
+                                                                                          "polytope", None)
+    # every plan's terminal node inside the exact ellipsoid (the default terminal set is inner)
+    levels = np.array(d["terminal_levels"])
+    assert levels.shape == (50,) and d["alpha"] == robot_problem("A", "realtime").terminal.alpha
+    assert np.all(levels <= d["alpha"] * (1 + 1e-6)) and levels.max() > 0.99 * d["alpha"]
 
 
 def test_closed_loop_cost_is_the_library_closed_loop_cost(closed_loop_rti):
     """The CLI reports what simulate() computes with a fresh controller (the warm-up runs on a
     throw-away one, so nothing that ran before in the process changes the result)."""
     ocp = robot_problem("A", "realtime")
-    res = simulate(RTIController(ocp, None), ocp, robot_arm_cart.to_deviation([240, 1.0, 1.0, 1.0]), 10.0)
+    ctrl = RTIController(ocp)
+    res = simulate(ctrl, ocp, robot_arm_cart.to_deviation([240, 1.0, 1.0, 1.0]), 10.0)
     assert closed_loop_rti["cost"] == pytest.approx(res.cost, rel=1e-12)
+    np.testing.assert_allclose(closed_loop_rti["terminal_levels"], ctrl.terminal_levels(), rtol=1e-12, atol=0)
     np.testing.assert_allclose(closed_loop_rti["u"], res.u, rtol=0, atol=1e-12)
 
 
@@ -149,7 +157,9 @@ def test_closed_loop_nlp_json(capsys):
     assert np.array(d["u"]).shape == (10, 2) and np.all(np.abs(d["u"]) <= U_MAX + 1e-12)
     assert d["qp_status_counts"] == {"optimal": 10}  # the NLP's statuses
     check_latency(d["latency_us"], zero_prepare=True)
-    assert d["startup"] is None and d["solver"] == "nlp"
+    assert d["startup"] is None and d["solver"] == "nlp" and d["terminal"] == "ellipsoid"
+    levels = np.array(d["terminal_levels"])  # the exact NMPC's plans meet E(x_N) <= alpha to SLSQP's tolerance
+    assert levels.shape == (10,) and np.all(levels <= d["alpha"] * (1 + 1e-4)) and levels.max() > 0.99 * d["alpha"]
 
 
 def test_closed_loop_polytope_and_human_summary(capsys):
@@ -187,7 +197,10 @@ def test_terminal_json_keys(capsys):
     assert cli.main(["terminal", "--controller", "a", "--facets", "16", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert set(d) == TERMINAL_KEYS
-    assert d["controller"] == "A" and d["kappa"] is None and d["polytope"]["facets"] == 16
+    assert d["controller"] == "A" and d["kappa"] is None and d["polytope"]["carried"] == 16
+    poly = d["polytope"]  # the fine polytope: 2 n G^3 facets, level c^2, volume ratio >= c^4
+    assert poly["facets"] == 8 * poly["cells"] ** 3 and poly["level"] >= 0.9999
+    assert poly["volume_ratio"] == pytest.approx(poly["level"] ** 2, rel=1e-12)
     assert np.array(d["P"]).shape == (4, 4) and np.array(d["K"]).shape == (2, 4)
     assert 2.9 < d["alpha"] < 3.0
 
@@ -209,7 +222,7 @@ def test_demo_subprocess_json_png(tmp_path):
     d = json.loads(proc.stdout)
     assert set(d) == DEMO_KEYS
     assert (d["controller"], d["config"], d["solver"], d["terminal"], d["N"]) == ("A", "realtime", "rti",
-                                                                                   "ellipsoid", 5)
+                                                                                   "polytope", 5)
     assert d["steps"] == 200 and d["qp_status_counts"] == {"solved": 200}
     assert "excludes Numba compilation" in d["latency_note"]
     check_latency(d["latency_us"])
@@ -228,6 +241,7 @@ def test_demo_subprocess_json_png(tmp_path):
         assert e["final_state_norm"] < 5e-2
         assert e["qp_status_counts"] == {"solved": 50}
         assert set(e["startup"]) == STARTUP_KEYS and e["startup"]["converged"]
+        assert 0.99 < e["max_terminal_level_over_alpha"] <= 1 + 1e-6
         check_latency(e["latency_us"])
     png = tmp_path / "rti_qih_demo.png"
     assert d["plot"] == "rti_qih_demo.png" and png.stat().st_size > 10_000
@@ -236,8 +250,9 @@ def test_demo_subprocess_json_png(tmp_path):
 
 def test_demo_human_table(capsys, tmp_path):
     plot = tmp_path / "demo.png"
-    assert cli.main(["demo", "--duration", "2", "--terminal", "polytope", "--plot", str(plot)]) == 0
+    assert cli.main(["demo", "--duration", "2", "--terminal", "ellipsoid", "--plot", str(plot)]) == 0
     out = capsys.readouterr().out
+    assert "terminal set ellipsoid" in out and "max E/a" in out
     for phys in ("(0, 0, 0.3, 0)", "(270, 0, 1, 0)", "(240, 1, 1, 1)", "(23, -1, 0.27, -1)"):
         assert phys in out
     assert "max|x1| deg (margin)" in out and "t in Omega" in out and "p99 us" in out
@@ -265,7 +280,8 @@ CL = ["closed-loop", "--x0"]
     (CL + ["0,0,0.3,0", "--duration", "-1"], "--duration: expected a positive"),
     (CL + ["0,0,0.3,0", "--duration", "0.3"], "duration: expected a positive multiple of delta=0.2"),
     (CL + ["0,0,0.3,0", "--solver", "nlp", "--terminal", "polytope"], "--terminal polytope"),
-    (CL + ["0,0,0.3,0", "--facets", "8"], "--facets: only with --terminal polytope"),
+    (CL + ["0,0,0.3,0", "--terminal", "ellipsoid", "--facets", "8"], "--facets: only with --terminal polytope"),
+    (CL + ["0,0,0.3,0", "--solver", "nlp", "--facets", "8"], "--facets: an RTI option"),
     (CL + ["0,0,0.3,0", "--solver", "nlp", "--presolve"], "--presolve: an RTI option"),
     (["terminal", "--facets", "0"], "--facets: expected a positive integer"),
     (["terminal", "--facets", "2"], "facets"),
