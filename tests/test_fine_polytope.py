@@ -1,0 +1,291 @@
+"""The fine terminal polytope: P_fine inside the ellipsoid (certified), the facets carried per QP, and
+the closed-loop and start-up targets against the reference NLP with the exact ellipsoid.
+
+References are independent of the code under test: Qhull's vertex enumeration and brute-force scans
+over every facet of a coarse P_fine, the covering angle recomputed on random directions, and the
+reference NLP (rti_qih.nlp, exact terminal ellipsoid) for the costs.
+"""
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import HalfspaceIntersection
+
+from rti_qih import terminal as T
+from rti_qih.closed_loop import simulate
+from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope, check_solution, covering_cosine,
+                                   fine_polytope, select_facets)
+from rti_qih.models import cart_pendulum, robot_arm_cart
+from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
+from rti_qih.ocp import make_ocp
+from rti_qih.osqp_solver import SOLVED
+from rti_qih.robot_example import robot_problem, terminal_design
+from rti_qih.rti import RTIController
+
+STATES = robot_arm_cart.table1_states()
+CL_NLP_TOL = 1e-6  # the reference closed loops' optimality tolerance (docs/validation.md)
+LEVEL_TARGET = 1 + 1e-6  # the largest E(x_N) / alpha of any plan
+COST_TARGET = 0.01  # closed-loop and start-up cost within 1 % of the exact NMPC
+
+
+def all_facets(fp: FinePolytope) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, unit directions (F, n)) of every facet of a coarse P_fine, enumerated here from the grid."""
+    ids = np.arange(fp.facets)
+    n, G = fp.n, fp.cells
+    D = np.zeros((fp.facets, n))
+    face, rest = np.divmod(ids, G ** (n - 1))
+    for f in range(2 * n):
+        rows = face == f
+        axis = f // 2
+        D[rows, axis] = 1.0 if f % 2 == 0 else -1.0
+        others = [o for o in range(n) if o != axis]
+        for k, o in enumerate(others):
+            D[rows, o] = fp.centres[(rest[rows] // G ** k) % G]
+    return ids, D / np.linalg.norm(D, axis=1, keepdims=True)
+
+
+def carried_at(fp: FinePolytope, x: np.ndarray, prev=None) -> np.ndarray:
+    """The facet ids select_facets carries at x (nx,) with Phi(x) = x, J = I."""
+    n, K = fp.n, fp.carried
+    ids, H, h = np.zeros(K, np.int64), np.zeros((K, n)), np.zeros(K)
+    select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry,
+                  -np.ones(K, np.int64) if prev is None else prev, ids, H, h, np.zeros(K), 0, np.zeros(n + 2 * K),
+                  np.zeros(2 * n, np.int64))
+    return ids, H, h
+
+
+# -- the certificate ----------------------------------------------------------------------------
+@pytest.mark.parametrize("n,G", [(3, 6), (4, 4)])
+def test_vertices_of_a_coarse_P_fine_lie_in_the_ball_and_the_ball_of_radius_c_inside(n, G):
+    """Every facet of P_fine (2 n G^(n-1) of them) enumerated and its vertices computed by Qhull: the
+    farthest lies inside the unit ball and within a few percent of it (the covering cosine is the
+    exact worst cell, not a loose bound); with the offset raised to the cosine of a 20 % smaller
+    angle, a vertex lies outside (the certificate is what keeps P_fine inside)."""
+    fp = fine_polytope(np.eye(n), 1.0, carried=n, cells=G)
+    _, D = all_facets(fp)
+    assert D.shape == (2 * n * G ** (n - 1), n)
+    V = HalfspaceIntersection(np.hstack([D, -fp.offset * np.ones((len(D), 1))]), np.zeros(n)).intersections
+    radius = np.linalg.norm(V, axis=1).max()
+    assert radius <= 1.0 + 1e-12 and radius > 1.0 - 0.02
+    loose = math.cos(0.8 * math.acos(fp.offset))
+    V = HalfspaceIntersection(np.hstack([D, -loose * np.ones((len(D), 1))]), np.zeros(n)).intersections
+    assert np.linalg.norm(V, axis=1).max() > 1.0 + 1e-6
+    # the ball of radius c: every unit direction d has d'w <= |w| <= c on it
+    assert np.all(np.abs(D).sum(axis=1) > 0) and fp.level == pytest.approx(fp.offset ** 2)
+
+
+def test_covering_of_the_default_polytope_on_dense_samples():
+    """P_A's default P_fine: 200 000 random directions each have their own cell's direction within
+    the certified angle (d' w^ >= c) - the covering argument that puts P_fine inside the ellipsoid;
+    it reaches the default level in every direction; the worst sample is close to the bound."""
+    d = terminal_design("A")
+    fp = fine_polytope(d.P, d.alpha)
+    assert fp.level >= DEFAULT_LEVEL and fp.carried == DEFAULT_CARRIED
+    assert fp.facets == 8 * fp.cells ** 3 > 10 ** 6
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal((200_000, 4))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    cos = np.einsum("ij,ij->i", fp.directions(fp.own_cell(w)), w)
+    assert cos.min() >= fp.offset
+    assert cos.min() < fp.offset + 0.2 * (1 - fp.offset)
+    # whitening: the ellipsoid is the unit ball of w = S y
+    x = rng.standard_normal((1000, 4))
+    np.testing.assert_allclose(np.sum(fp.whiten(x) ** 2, axis=1), d.level(robot_arm_cart.model(), x) / d.alpha,
+                               rtol=1e-12)
+
+
+def test_covering_cosine_exact_matches_the_l1_bound_ordering():
+    """The exact enumeration is tighter than the rigorous per-axis bound cos(m * half-cell angle),
+    and both grow towards 1 with the cells."""
+    for G in (8, 16, 32):
+        exact = covering_cosine(G, 3)
+        bound = math.cos(3 * math.pi / (4 * G))
+        assert bound < exact < 1.0
+    assert covering_cosine(16, 3) < covering_cosine(32, 3)
+
+
+# -- the selection ------------------------------------------------------------------------------
+def test_selection_carries_the_nearest_facet_and_every_violated_one():
+    """Coarse P_fine (13 824 facets) against a brute-force scan of all of them: at 2000 random points
+    the first carried facet is the one with the largest d'w (the nearest direction, the most violated);
+    for points just outside the ball (|w| in (1, 1 + (1/c - 1) / 2)) every violated facet is carried
+    when there are at most K (further out a violated facet can lie beyond the candidate block: at
+    |w| = 1.0025, c = 0.9936 one 2 cells away outranks the block's diagonal corners)."""
+    fp = fine_polytope(np.eye(4), 1.0, cells=12, carried=8)
+    ids_all, D = all_facets(fp)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for k in range(2000):
+        w = rng.standard_normal(4)
+        w *= (1.0 + rng.uniform(0.0, 0.5 * (1.0 / fp.offset - 1.0))) / np.linalg.norm(w) if k % 2 else 1.0
+        ids, H, h = carried_at(fp, w)
+        score = D @ w
+        assert ids[0] == ids_all[np.argmax(score)]
+        violated = np.flatnonzero(score > fp.offset)
+        if 0 < violated.size <= fp.carried:
+            assert set(violated) <= set(ids.tolist())
+            checked += 1
+        np.testing.assert_allclose(np.linalg.norm(H, axis=1), 1.0, rtol=1e-12)  # unit rows: the QP scaling holds
+        np.testing.assert_allclose(H @ w - h, (score[ids] - fp.offset) / np.linalg.norm(D[ids], axis=1)
+                                   * np.ones(fp.carried), atol=1e-12)
+    assert checked > 200
+
+
+def test_selection_is_deterministic():
+    """Same inputs, same rows, bit for bit (two calls, and a fresh polytope built from the same P)."""
+    d = terminal_design("A")
+    x = np.array([0.7, -0.3, 0.9, 0.2])
+    a = carried_at(fine_polytope(d.P, d.alpha), x)
+    b = carried_at(fine_polytope(d.P, d.alpha), x)
+    for u, v in zip(a, b):
+        assert np.array_equal(u, v)
+
+
+def test_a_violated_facet_is_carried_by_the_next_qp():
+    """The controller (A-paper, a coarse P_fine so every facet can be scanned): after the start-up its
+    plan's terminal node is moved to a point outside the ellipsoid in another direction, violating
+    facets the QP did not carry; the next QP (prepare at that plan) carries every one of them, and its
+    row values are the facets' own (H x_N - h = the violation)."""
+    ocp = robot_problem("A", "paper")
+    d = ocp.terminal
+    fp = fine_polytope(d.P, d.alpha, cells=12, carried=8)
+    ctrl = RTIController(ocp, fp)
+    ctrl.reset(STATES[0])
+    ids_all, D = all_facets(fp)
+    w = -fp.whiten(ctrl.xs[-1])
+    w *= 1.0005 / np.linalg.norm(w)
+    xN = np.linalg.solve(fp.S, w)
+    violated = np.flatnonzero(D @ w > fp.offset)
+    assert 0 < violated.size <= fp.carried and not set(violated) & set(ctrl.facet_ids.tolist())
+    ctrl.xs[-1] = xN
+    ctrl.prepare()
+    assert set(violated) <= set(ctrl.facet_ids.tolist())
+    lay = ctrl.layout
+    rows = ctrl.H_poly @ xN - ctrl.h_poly
+    expected = (D[ctrl.facet_ids] @ w - fp.offset) / np.linalg.norm(D[ctrl.facet_ids] @ fp.S, axis=1)
+    np.testing.assert_allclose(rows, expected, atol=1e-12)
+    np.testing.assert_array_equal(ctrl.Ax[lay.pos_term], ctrl.H_poly)
+
+
+def test_check_solution_reselects_far_and_projects_near():
+    """check_solution on a crafted solution: a terminal node far outside in a direction no carried facet
+    covers asks for a new selection (1); one just outside (ADMM's tolerance) is projected onto P_fine
+    (0, the node written back inside the ellipsoid)."""
+    d = terminal_design("A")
+    fp = fine_polytope(d.P, d.alpha)
+    n = 4
+    xbar = np.linalg.solve(fp.S, np.array([0.6, 0.8, 0.0, 0.0]))
+    ids, H, h = carried_at(fp, xbar)
+    args = (np.eye(n), fp.geometry, fp.igeometry, ids, np.zeros(n), np.zeros(n), np.zeros((1, n)), np.zeros(1),
+            np.zeros(1, np.int64), np.zeros(n + 3), np.zeros(2 * n, np.int64))
+
+    def check(w):
+        zhat = np.zeros(n)
+        zhat[:] = np.linalg.solve(fp.S, w) - xbar
+        code = check_solution(zhat, np.ones(n), 0, xbar, xbar.copy(), *args)
+        return code, xbar + zhat
+
+    code, _ = check(1.05 * np.array([0.0, 0.0, 0.6, 0.8]))
+    assert code == 1
+    code, x = check(1.0004 * np.array([0.6, 0.8, 0.0, 0.0]))
+    assert code == 0 and np.sum(fp.whiten(x) ** 2) <= 1 + 1e-9
+    code, x = check(0.5 * np.array([0.6, 0.8, 0.0, 0.0]))  # inside: untouched
+    assert code == 0 and np.allclose(fp.whiten(x), 0.5 * np.array([0.6, 0.8, 0.0, 0.0]), atol=1e-15)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="carried"):
+        fine_polytope(np.eye(4), 1.0, carried=3)
+    with pytest.raises(ValueError, match="level"):
+        fine_polytope(np.eye(4), 1.0, level=1.0)
+    with pytest.raises(ValueError, match="P"):
+        fine_polytope(np.ones((4, 4)), 1.0)
+    with pytest.raises(ValueError, match="alpha"):
+        fine_polytope(np.eye(4), -1.0)
+    with pytest.raises(ValueError, match="terminal"):
+        RTIController(robot_problem("A", "realtime"), "circle")
+    with pytest.raises(ValueError, match="terminal"):
+        RTIController(robot_problem("A", "realtime"), fine_polytope(np.eye(3), 1.0))
+
+
+# -- closed-loop and start-up targets -------------------------------------------------------------
+def closed_loop_targets(controller, config, index, **rti_options):
+    """One closed loop (10 s) of the default RTI and of the reference NLP: the RTI's every QP solved,
+    every plan's terminal node inside the ellipsoid, cost within 1 % of the NLP's."""
+    ocp = robot_problem(controller, config)
+    ctrl = RTIController(ocp, **rti_options)
+    res = simulate(ctrl, ocp, STATES[index], 10.0)
+    ref = simulate(NLPController(ocp, tol=CL_NLP_TOL), ocp, STATES[index], 10.0)
+    assert np.all(ctrl.records.view("status") == SOLVED)
+    levels = ctrl.terminal_levels() / ocp.terminal.alpha
+    gap = res.cost / ref.cost - 1.0
+    print(f"\n[closed loop] {controller}-{config} state {index + 1}: RTI {res.cost:.6f} NLP {ref.cost:.6f} "
+          f"gap {100 * gap:+.3f} % max E/alpha {levels.max():.8f}")
+    assert levels.max() <= LEVEL_TARGET
+    assert abs(gap) <= COST_TARGET
+    assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
+
+
+@pytest.mark.parametrize("index", [2, 3])
+def test_closed_loop_A_realtime(index):
+    """The states where the terminal constraint binds longest (3 and 4): measured gaps -0.3 %, +0.1 %
+    (the fixed 32-facet polytope: +0.6 %, +4.4 %)."""
+    closed_loop_targets("A", "realtime", index)
+
+
+def test_closed_loop_B_paper_state_3():
+    closed_loop_targets("B", "paper", 2)
+
+
+def test_closed_loop_with_presolve():
+    closed_loop_targets("A", "paper", 3, presolve=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", range(4))
+@pytest.mark.parametrize("case", ["A-realtime", "A-paper", "B-paper"])
+def test_closed_loop_matrix(case, index):
+    closed_loop_targets(*case.split("-"), index)
+
+
+@pytest.mark.parametrize("config", ["paper", "realtime"])
+def test_startup_plan_within_one_percent_of_the_ellipsoid_optimum(config):
+    """Controller A at T_p = 1 s, all four Table 1 states (state 4 needs 99.3 % of alpha in its
+    direction): the converged start-up plan, its inputs rolled out by RK4, costs within 1 % of the NLP
+    optimum with the exact ellipsoid (tol 1e-10); no slack; its terminal node inside the ellipsoid.
+    Measured: +0.01 % .. +0.04 %."""
+    ocp = robot_problem("A", config)
+    for i, x0 in enumerate(STATES):
+        ctrl = RTIController(ocp)
+        rep = ctrl.reset(x0)
+        assert rep.converged
+        ref = solve_nlp(ocp, x0, tol=1e-10)
+        prob = ShootingProblem(ocp, x0)
+        prob.evaluate(ctrl.us)
+        gap = prob.cost / ref.cost - 1.0
+        print(f"\n[start-up] A-{config} state {i + 1}: RTI {prob.cost:.6f} NLP {ref.cost:.6f} gap {100 * gap:+.4f} %")
+        assert 0.0 <= gap <= COST_TARGET  # inner: the polytope's optimum can only cost more (up to the NLP's tol)
+        assert ctrl._slack <= 1e-6
+        assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) <= ocp.terminal.alpha * LEVEL_TARGET
+
+
+def test_another_model_pendulum_controller_B():
+    """The same default on the cart-pendulum with controller B (design_B, kappa half the LQR's slowest
+    rate, delta 0.1 s, N = 10) from a state far outside Omega: every QP solved, every plan inside the
+    ellipsoid, the start-up plan within 1 % of the exact-ellipsoid optimum."""
+    m = cart_pendulum.model()
+    A, B = m.jacobians(np.zeros(4), np.zeros(1))
+    K, _ = T.lqr_gain(A, B, np.eye(4), np.eye(1))
+    design = T.design_B(m, np.eye(4), np.eye(1), -0.5 * np.max(np.linalg.eigvals(A + B @ K).real))
+    ocp = make_ocp(m, design, 0.1, 0.01, 10)
+    x0 = np.array([0.5, 0.3, 0.0, 0.0])
+    ctrl = RTIController(ocp)
+    assert ctrl.layout.nf == DEFAULT_CARRIED
+    ctrl.reset(x0)
+    prob = ShootingProblem(ocp, x0)
+    prob.evaluate(ctrl.us)
+    ref = solve_nlp(ocp, x0, tol=1e-10)
+    assert abs(prob.cost / ref.cost - 1.0) <= COST_TARGET
+    simulate(ctrl, ocp, x0, 5.0)
+    assert np.all(ctrl.records.view("status") == SOLVED)
+    assert np.max(ctrl.terminal_levels()) <= design.alpha * LEVEL_TARGET
