@@ -1,4 +1,4 @@
-"""The `rti-qih terminal` verb: terminal ingredients of the robot example (DESIGN §1, §3) as a report.
+"""The `rti-qih terminal` verb: terminal ingredients of the robot example (docs/design.md §1, §3) as a report.
 
 Controller A: design_A with Q, R of (25); controller B: design_B with kappa = KAPPA_B.  Both levels
 are computed (Step 4 / reference [6]); the terminal polytope comes from `rti_qih.polytope`.
@@ -10,12 +10,12 @@ import numpy as np
 from rti_qih.models import robot_arm_cart
 from rti_qih.terminal import design_A, design_B
 
-#: kappa of controller B (DESIGN §1, the paper's reference [6] procedure).
+#: kappa of controller B (docs/design.md §1, the paper's reference [6] procedure).
 KAPPA_B = 0.48
 
 
 def terminal_report(controller: str, facets: int | None = None) -> dict:
-    """The DESIGN §3 report of the robot's terminal ingredients for controller "A" or "B".
+    """The docs/design.md §3 report of the robot's terminal ingredients for controller "A" or "B".
 
     facets: number of rows of the inner polytope (None: the polytope module's default).
     Returns {"controller", "P" (4x4 list), "K" (2x4 list), "alpha", "kappa" (None for A),

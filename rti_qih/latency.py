@@ -1,6 +1,6 @@
 """Latency statistics of per-step timings: percentiles in microseconds from nanosecond samples.
 
-One definition for the CLI and the benchmarks (DESIGN §4): p50, p90, p99 by NumPy's default
+One definition for the CLI and the benchmarks (docs/design.md §4): p50, p90, p99 by NumPy's default
 (linear-interpolation) percentile, and the maximum, of the samples in microseconds.  The caller
 decides which steps enter (e.g. after a warm-up that excludes Numba compilation).
 """

@@ -1,6 +1,6 @@
 """Reference full-NLP solver of the discretised Problem 1 (3), (5)-(7), independent of the QP/OSQP path.
 
-The problem (DESIGN §1): inputs piecewise constant on the sampling grid delta, N intervals, M RK4
+The problem (docs/design.md §1): inputs piecewise constant on the sampling grid delta, N intervals, M RK4
 steps of size h per interval; the objective (3) is the RK4-integrated stage cost F = y' W y plus the
 terminal cost E(x_N) = y_N(x_N)' P y_N(x_N) (22b); input bounds (6b); the path constraints (6c)
 ``h_min <= h(x) <= h_max`` at every integration grid point (or only at the shooting nodes when

@@ -15,7 +15,7 @@ from rti_qih.model import Model
 from rti_qih.terminal import TerminalDesign
 from rti_qih.validation import as_finite_array, positive_float, positive_int, substeps
 
-#: The paper's two configurations (DESIGN §1): sampling time delta [s], RK4 step h [s], and the
+#: The paper's two configurations (docs/design.md §1): sampling time delta [s], RK4 step h [s], and the
 #: horizon T_p [s] per controller.
 CONFIGURATIONS = {
     "paper": {"delta": 0.1, "h": 0.005, "horizon": {"A": 1.0, "B": 2.0}},
@@ -112,7 +112,7 @@ def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: 
 
 
 def configuration(name: str) -> dict:
-    """The named configuration of DESIGN §1 ('paper' or 'realtime')."""
+    """The named configuration of docs/design.md §1 ('paper' or 'realtime')."""
     if name not in CONFIGURATIONS:
         raise ValueError(f"config: expected one of {sorted(CONFIGURATIONS)}, got {name!r}")
     return CONFIGURATIONS[name]

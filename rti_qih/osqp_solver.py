@@ -7,7 +7,7 @@ update (preparation phase: re-scaling and refactorisation happen here), one vect
 The per-step calls go to the solver object of the ``osqp`` extension that ``osqp.OSQP.setup``
 creates (``OSQP._solver``, OSQP 1.x): the documented Python methods wrap the same calls but
 add array clamping, result namespaces and derivative caches on every call (tens of
-microseconds at this problem size, DESIGN §6).  Bounds are passed already clamped to
+microseconds at this problem size, docs/design.md §6).  Bounds are passed already clamped to
 ``OSQP_INFTY`` by the QP assembly; shapes are fixed at setup.
 
 Real-time settings (each overridable):
@@ -22,7 +22,7 @@ Real-time settings (each overridable):
   adaptive_rho=True     with the default interval; a rho update refactorises, rare when warm.
   scaling=0             the QP arrives equilibrated (qp.QPScaling, frozen); OSQP's own Ruiz
                         pass would re-run at every matrix update (about 25 us).
-  max_iter=4000         not capped to buy latency (DESIGN §6); use time_limit for a budget.
+  max_iter=4000         not capped to buy latency (docs/design.md §6); use time_limit for a budget.
 """
 from __future__ import annotations
 

@@ -35,7 +35,7 @@ from rti_qih.validation import as_finite_array, positive_float, positive_int, sy
 
 METHODS = ("tangent", "hull", "product")
 DEFAULT_METHOD = "tangent"
-DEFAULT_FACETS = 32  # DESIGN §6: QP latency is flat up to about 32 facets and grows steeply beyond
+DEFAULT_FACETS = 32  # docs/design.md §6: QP latency is flat up to about 32 facets and grows steeply beyond
 DEFAULT_MC_SAMPLES = 200_000  # standard error of the volume ratio <= 0.0012
 CONTAINMENT_RTOL = 1e-12
 

@@ -1,6 +1,6 @@
 """The paper's example assembled: robot model, controller A or B, configuration, terminal set.
 
-``robot_problem("A", "realtime")`` gives the OCP of DESIGN §1 (weights (25), kappa = 0.48 for B,
+``robot_problem("A", "realtime")`` gives the OCP of docs/design.md §1 (weights (25), kappa = 0.48 for B,
 horizons 1 s for A and 2 s for B); ``terminal_polytope("A")`` the default inner polytope of its
 terminal ellipsoid (for an RTI controller with a polytopic terminal set).
 """

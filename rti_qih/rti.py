@@ -5,7 +5,7 @@ Per sample:
                 uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
                 write the QP values in place, scaled with the frozen scaling (one kernel),
                 update OSQP (its refactorisation happens here); with presolve=True (an
-                option; the default is DESIGN §2's one solve per step), solve the QP at the
+                option; the default is docs/design.md §2's one solve per step), solve the QP at the
                 predicted state: the last measured state carried over delta
                 by the model under the applied input (the plan's first node right after a start),
                 warm-started from the shifted primal/dual solution.
@@ -15,7 +15,7 @@ Per sample:
                 and solve; apply the full step; returns the first input.
   step(x)       both.
 
-Fallback (DESIGN §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
+Fallback (docs/design.md §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
 infeasible, non-convex) or its solution is not finite, the applied input is the first input of
 the shifted previous plan, clipped to U, or the terminal law clipped to U when there is no
 (finite) previous plan; the trajectory is not updated by the unusable step (a non-finite one is

@@ -1,7 +1,7 @@
 """Benchmark of the terminal polytope: construction time and volume ratio per method and facet count.
 
 Prints one JSON object on stdout (also written to --out if given).  For each of the robot's terminal
-ellipsoids (P_A, alpha = 2.95; P_B, alpha = 2.1: DESIGN §1), each method and each requested facet count:
+ellipsoids (P_A, alpha = 2.95; P_B, alpha = 2.1: docs/design.md §1), each method and each requested facet count:
 the facets and vertices obtained, the Monte Carlo volume ratio and its standard error, the exact volume
 ratio (volume of the convex hull of the vertices), the roundness (the largest s with the s-scaled
 ellipsoid inside the polytope) and the construction time in seconds, median of --repeats:

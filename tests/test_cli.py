@@ -1,8 +1,8 @@
-"""The rti-qih CLI (DESIGN §3), its latency statistics and its plots.
+"""The rti-qih CLI (docs/design.md §3), its latency statistics and its plots.
 
 Verbs run in-process through ``rti_qih.cli.main``; the demo and one error also as a real
 subprocess (``python -m rti_qih.cli``), which is what a user runs.  JSON key sets are checked
-exactly: the DESIGN §3 keys plus the documented extras.
+exactly: the docs/design.md §3 keys plus the documented extras.
 """
 import contextlib
 import io

@@ -10,7 +10,7 @@ from scipy.spatial import ConvexHull, HalfspaceIntersection
 from rti_qih import polytope as poly
 from rti_qih.polytope import Polytope, inner_polytope, max_level_on_vertices, roundness
 
-# DESIGN §1: the printed terminal matrices (28a, misprint corrected) and (29a); levels of the robot.
+# docs/design.md §1: the printed terminal matrices (28a, misprint corrected) and (29a); levels of the robot.
 P_A = np.array([[2.1960, 2.1613, 0, 0], [2.1613, 4.7463, 0, 0], [0, 0, 1.0642, 0.3162], [0, 0, 0.3162, 0.3365]])
 P_B = np.array([[44.9619, 48.8059, 0, 0], [48.8059, 96.0076, 0, 0], [0, 0, 2.0011, 0.6200], [0, 0, 0.6200, 0.4978]])
 ROBOT = [(P_A, 2.95), (P_B, 2.1)]

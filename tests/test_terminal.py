@@ -12,7 +12,7 @@ from rti_qih.model import Model
 from rti_qih.models import robot_arm_cart as rac
 from rti_qih.models import robot_arm_cart_kernels
 
-# DESIGN §1: (28a) with the (1,2) misprint corrected (3.1613 -> 2.1613), and (29a) as printed.
+# docs/design.md §1: (28a) with the (1,2) misprint corrected (3.1613 -> 2.1613), and (29a) as printed.
 P_A_PAPER = np.array([[2.1960, 2.1613, 0, 0], [2.1613, 4.7463, 0, 0],
                       [0, 0, 1.0642, 0.3162], [0, 0, 0.3162, 0.3365]])
 P_B_PAPER = np.array([[44.9619, 48.8059, 0, 0], [48.8059, 96.0076, 0, 0],

@@ -27,7 +27,7 @@ R = np.diag([0.1, 0.1])
 def model(**params: float) -> Model:
     """The robot arm-cart model; parameters m [kg], rho [-], J [kg m^2], r_s [m] by name.
 
-    Defaults m = 1, rho = 1, J = 6.43147775, r_s = 0.635 (DESIGN §1: J + m r_s^2 = 6.8347, rho m = 1).
+    Defaults m = 1, rho = 1, J = 6.43147775, r_s = 0.635 (docs/design.md §1: J + m r_s^2 = 6.8347, rho m = 1).
     """
     return Model(kernels, **params)
 
