@@ -1,9 +1,9 @@
 """The paper's example assembled: robot model, controller A or B, configuration, terminal set.
 
-``robot_problem("A", "realtime")`` gives the OCP of the paper's example (weights (25), kappa = 0.48
-for B, horizons 1 s for A and 2 s for B); ``terminal_set("A", "polytope")`` the RTI's default
-terminal set, the fine polytope inside its terminal ellipsoid (rti_qih.fine_polytope);
-``terminal_polytope("A")`` a fixed inner polytope of it (rti_qih.polytope, every row in every QP).
+``robot_problem("A", "realtime")`` gives the OCP of docs/design.md §1 (weights (25), kappa = 0.48 for B,
+horizons 1 s for A and 2 s for B); ``terminal_set("A", "polytope")`` the RTI's default terminal set,
+the fine polytope inside its terminal ellipsoid (rti_qih.fine_polytope); ``terminal_polytope("A")``
+a fixed inner polytope of it (rti_qih.polytope, every row in every QP).
 """
 from __future__ import annotations
 
