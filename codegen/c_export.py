@@ -280,7 +280,14 @@ def export_c(controller: "RTIController", folder) -> Path:
 
     The plan, duals, multiplier estimate and rho the controller holds at export time become
     the default start (``rti_init``); call ``controller.reset(x0)`` first to export the
-    start-up plan at x0 (``rti_set_plan`` loads any other plan at run time)."""
+    start-up plan at x0 (``rti_set_plan`` loads any other plan at run time).
+
+    The terminal set must be the linearised ellipsoid or a fixed polytope: the fine polytope's
+    per-step facet selection (rti_qih.fine_polytope) has no C mirror yet (ValueError)."""
+    if getattr(controller, "fine", None) is not None:
+        raise ValueError("controller: the C export mirrors the terminal sets 'ellipsoid' and a fixed Polytope; "
+                         "the fine polytope (RTIController's default terminal set) is not exported yet - build "
+                         "the controller with RTIController(ocp, 'ellipsoid') or a fixed inner_polytope")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     spec, _ = load_spec(controller.model.name)
