@@ -736,12 +736,14 @@ class RTIController:
         """The iteration state another implementation needs to continue exactly from here (the C
         export): plan xs (N+1, nx), us (N, nu), scaled duals y (m,), terminal multiplier mu, OSQP's
         current rho, whether a plan exists, whether a shift is pending before the next linearisation,
-        the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), and the last
-        measured state and applied input (the presolve's prediction when a shift is pending)."""
+        the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), the last
+        measured state and applied input (the presolve's prediction when a shift is pending), and for
+        the fine polytope the facets the duals belong to and the run of linearisations that kept them."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
                 "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy(),
-                "x_last": self._x_last.copy(), "u_last": self.u_apply.copy()}
+                "x_last": self._x_last.copy(), "u_last": self.u_apply.copy(),
+                "facet_ids": self._y_facet_ids.copy(), "same_facets": int(self._same_facets)}
 
     @property
     def recovery_weights(self) -> list[float]:

@@ -75,11 +75,28 @@ def test_simulate_runs_the_c_controller(pair):
 
 
 def test_polytope_terminal_set_matches():
-    """The polytopic terminal set (A-realtime, Table 1 state 3, 4 s)."""
+    """A fixed polytopic terminal set (A-realtime, Table 1 state 3, 4 s)."""
     ocp, python, c = _pair("A", "realtime", polytope=True)
     run = lockstep(python, c, STATES[2], 4.0)
     assert run["max_rel_input_error"] <= TOL
     np.testing.assert_array_equal(run["status_c"], run["status_py"])
+
+
+@pytest.mark.parametrize("controller,config,index,presolve", [("A", "realtime", 3, False), ("B", "paper", 2, False),
+                                                              ("A", "paper", 2, True)])
+def test_fine_polytope_terminal_set_matches(controller, config, index, presolve):
+    """The default terminal set, the fine polytope (4 s): the facets selected per step, the second
+    solves after a cap escape (A-realtime state 4) and the projection of the terminal node give the
+    Python controller's inputs, statuses and ADMM iterations bit for bit, with the presolve too."""
+    ocp = robot_problem(controller, config)
+    python = RTIController(ocp, presolve=presolve)
+    c = CController(RTIController(ocp, presolve=presolve))
+    assert c.reference.fine is not None and c.reference.layout.nf == 8
+    run = lockstep(python, c, STATES[index], 4.0)
+    assert run["max_rel_input_error"] == 0.0
+    np.testing.assert_array_equal(run["status_c"], run["status_py"])
+    np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+    assert python._reselections > 0 or controller != "A" or config != "realtime"
 
 
 def test_fallback_decisions_match():

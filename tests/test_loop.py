@@ -124,7 +124,7 @@ def test_cli_loop_json(ocp):
 
 @pytest.mark.parametrize("argv", [["--budget", "0"], ["--budget", "abc"], ["--budget", "-1ms"],
                                   ["--period", "1ms"], ["--x0", "1,2,3"], ["--controller", "C"],
-                                  ["--duration", "0.3"], ["--facets", "8"]])
+                                  ["--duration", "0.3"], ["--terminal", "ellipsoid", "--facets", "8"]])
 def test_cli_loop_errors_exit_2(argv):
     code, out, err = run_cli("loop", "--duration", "0.4", *argv)
     assert code == 2

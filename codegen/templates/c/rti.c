@@ -34,6 +34,7 @@ static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
 static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
+static double mu_write;                     /* the multiplier in the terminal block being written */
 static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or recovery) */
 static double x_last[RTI_NX];               /* last measured state (the presolve's prediction) */
 #if RTI_PRESOLVE
@@ -42,6 +43,14 @@ static double x_pred[RTI_NX];               /* the state predicted for the next 
 static int presolved;                       /* the prepared QP was solved at x_pred */
 static double h1[RTI_NH > 0 ? RTI_NH : 1], Jh1[(RTI_NH > 0 ? RTI_NH : 1) * RTI_NW]; /* grid point 1 */
 static int has_plan, shift_pending;
+#if RTI_FINE_POLYTOPE   /* the fine polytope's carried facets (rti_qih/fine_polytope.py) */
+static long long facet_ids[RTI_NF];       /* carried by the QP being written */
+static long long y_facet_ids[RTI_NF];     /* carried by the QP the duals y come from */
+static double H_fine[RTI_NF * RTI_NX], h_fine[RTI_NF];
+static double yN[RTI_NX], JN[RTI_NX * RTI_NX]; /* terminal output at xbar_N and its Jacobian */
+static int same_facets;                   /* linearisations in a row that kept every active facet */
+static double zsol[RTI_NV], ysol[RTI_NC]; /* a solution, its terminal node projected */
+#endif
 static rti_info_t info;
 static double time_limit;               /* [s] of ADMM per feedback, 0: none (rti_set_time_limit) */
 
@@ -238,6 +247,10 @@ static double terminal_cost(const double *x)
     double yv[RTI_NX], J[RTI_NX * RTI_NX], E = 0.0;
     int i, j, a, b;
     rti_terminal_output_jac(x, rti_p, yv, J);
+#if RTI_FINE_POLYTOPE
+    memcpy(yN, yv, sizeof yN);
+    memcpy(JN, J, sizeof JN);
+#endif
     for (i = 0; i < RTI_NX; ++i) {
         double py = 0.0;
         for (j = 0; j < RTI_NX; ++j) py += rti_P[i * RTI_NX + j] * yv[j];
@@ -279,11 +292,251 @@ static void write_slack_entries(void)
     Px_s[p] = rti_terminal_slack_l2 * inv_l1_term * inv_l1_term * rti_P_factor[p];
 }
 
+#if RTI_FINE_POLYTOPE
+static int solve(void);
+
+/* The K facets of P_fine carried at (y, J, x): rti_qih.fine_polytope.select_facets, operation for
+ * operation.  ids, H (K x nx), h; the terminal rows' duals y_w carried over by facet from y_ids.
+ * Returns how many facets with a nonzero dual in that QP are no longer carried. */
+static int select_facets(const double *yv, const double *J, const double *x, const long long *y_ids, long long *ids,
+                         double *H, double *h, double *y_w, int K)
+{
+    const int n = RTI_NX, G = RTI_FINE_CELLS, reach = RTI_FINE_REACH, m = RTI_NX - 1;
+    const double offset = rti_fine_geometry[0], edge_ratio = rti_fine_geometry[1];
+    const double *S = rti_fine_geometry + 2;
+    const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
+    const double *centres = edges + G + 1;
+    double w[RTI_NX], score[RTI_NF], ytmp[RTI_NF];
+    long long base[RTI_NX], cell[RTI_NX], Gm = 1;
+    int i, j, a = 0, b, f, g, count = 0, lost = 0;
+    double wa, mass = 0.0;
+    for (i = 0; i < m; ++i) Gm *= G;
+    for (i = 0; i < n; ++i) {
+        double acc = 0.0;
+        for (j = 0; j < n; ++j) acc += S[i * n + j] * yv[j];
+        w[i] = acc;
+    }
+    wa = fabs(w[0]);
+    for (i = 1; i < n; ++i)
+        if (fabs(w[i]) > wa) { a = i; wa = fabs(w[i]); }
+    if (!(wa > 0.0)) {
+        for (i = 0; i < n; ++i) w[i] = 0.0;
+        w[0] = 1.0;
+        a = 0;
+        wa = 1.0;
+    }
+    for (b = 0; b < n; ++b) {
+        const double wb = fabs(w[b]);
+        double sgn;
+        long long face;
+        int k, o, done = 0;
+        if (b != a && !(wb >= edge_ratio * wa)) continue;
+        sgn = w[b] >= 0.0 ? 1.0 : -1.0;
+        face = 2 * b + (w[b] >= 0.0 ? 0 : 1);
+        k = 0;
+        for (o = 0; o < n; ++o) {
+            double p;
+            int lo = 0, hi = G;
+            if (o == b) continue;
+            p = w[o] / wb;
+            while (hi - lo > 1) {
+                const int mid = (lo + hi) / 2;
+                if (edges[mid] <= p) lo = mid;
+                else hi = mid;
+            }
+            base[k] = lo;
+            cell[k] = -reach;
+            ++k;
+        }
+        while (!done) {
+            int inside = 1;
+            double num = sgn * w[b], den = 1.0;
+            long long fid = face * Gm, stride = 1;
+            k = 0;
+            for (o = 0; o < n; ++o) {
+                long long jj;
+                double t;
+                if (o == b) continue;
+                jj = base[k] + cell[k];
+                if (jj < 0 || jj >= G) { inside = 0; break; }
+                t = centres[jj];
+                num += t * w[o];
+                den += t * t;
+                fid += jj * stride;
+                stride *= G;
+                ++k;
+            }
+            if (inside) {
+                const double sc = num / sqrt(den);
+                if (count < K || sc > score[K - 1] || (sc == score[K - 1] && fid < ids[K - 1])) {
+                    int pos = count < K ? count : K - 1;
+                    while (pos > 0 && (sc > score[pos - 1] || (sc == score[pos - 1] && fid < ids[pos - 1]))) {
+                        score[pos] = score[pos - 1];
+                        ids[pos] = ids[pos - 1];
+                        --pos;
+                    }
+                    score[pos] = sc;
+                    ids[pos] = fid;
+                    if (count < K) ++count;
+                }
+            }
+            k = 0;
+            for (;;) {
+                if (k == m) { done = 1; break; }
+                cell[k] += 1;
+                if (cell[k] <= reach) break;
+                cell[k] = -reach;
+                ++k;
+            }
+        }
+    }
+    for (f = 0; f < K; ++f) {
+        const long long fid = ids[f];
+        const long long face = fid / Gm;
+        long long rest = fid - face * Gm;
+        const int bb = (int)(face / 2);
+        const double sgn = face % 2 == 0 ? 1.0 : -1.0;
+        double den = 1.0, nv, nrm = 0.0, rhs = offset;
+        int o, c;
+        for (o = 0; o < n; ++o) {
+            if (o == bb) continue;
+            base[o] = rest % G;
+            rest /= G;
+            den += centres[base[o]] * centres[base[o]];
+        }
+        nv = sqrt(den);
+        for (i = 0; i < n; ++i) {
+            double acc = 0.0;
+            for (o = 0; o < n; ++o) {
+                const double d = o == bb ? sgn / nv : centres[base[o]] / nv;
+                acc += S[i * n + o] * d;
+            }
+            w[i] = acc;
+        }
+        for (c = 0; c < RTI_NX; ++c) {
+            double acc = 0.0;
+            for (i = 0; i < n; ++i) acc += w[i] * J[i * RTI_NX + c];
+            H[f * RTI_NX + c] = acc;
+            nrm += acc * acc;
+        }
+        nrm = dmax(sqrt(nrm), 1e-300);
+        for (i = 0; i < n; ++i) {
+            double lin = yv[i];
+            for (c = 0; c < RTI_NX; ++c) lin -= J[i * RTI_NX + c] * x[c];
+            rhs -= w[i] * lin;
+        }
+        for (c = 0; c < RTI_NX; ++c) H[f * RTI_NX + c] /= nrm;
+        h[f] = rhs / nrm;
+    }
+    for (f = 0; f < K; ++f) ytmp[f] = y_w[f];
+    for (f = 0; f < K; ++f) {
+        double v = 0.0;
+        for (g = 0; g < K; ++g)
+            if (y_ids[g] == ids[f]) { v = ytmp[g]; break; }
+        y_w[f] = v;
+    }
+    for (g = 0; g < K; ++g) {
+        if (ytmp[g] != 0.0) {
+            int found = 0;
+            for (f = 0; f < K; ++f)
+                if (ids[f] == y_ids[g]) { found = 1; break; }
+            if (!found) { ++lost; mass += ytmp[g]; }
+        }
+    }
+    y_w[0] += mass;
+    return lost;
+}
+
+/* The carried rows H dx_N <= h - H xbar_N into the scaled QP values (qp.write_terminal_rows). */
+static void write_fine_rows(void)
+{
+    int f, j;
+    for (f = 0; f < RTI_NF; ++f) {
+        double acc = 0.0;
+        for (j = 0; j < RTI_NX; ++j) {
+            const int p = rti_pos_term[f * RTI_NX + j];
+            Ax_s[p] = H_fine[f * RTI_NX + j] * rti_A_factor[p];
+            acc += H_fine[f * RTI_NX + j] * xs[RTI_N * RTI_NX + j];
+        }
+        l_s[RTI_ROW_TERM + f] = -INF;
+        u_s[RTI_ROW_TERM + f] = scale_u(h_fine[f] - acc, RTI_ROW_TERM + f);
+    }
+}
+
+/* A solution's terminal node against P_fine (fine_polytope.check_solution); zsol in place.  x, ylin
+ * receive the node and its linearised output.  1: it left the carried cap. */
+static int check_solution(double *x, double *ylin)
+{
+    const double *S = rti_fine_geometry + 2;
+    const double *xbar = xs + RTI_N * RTI_NX;
+    const int c0 = RTI_N * RTI_NW;
+    double top_H[RTI_NX], top_h[1], top_yw[1];
+    long long top_id[1];
+    int i, j, f, step, moved = 0;
+    for (i = 0; i < RTI_NX; ++i) x[i] = xbar[i] + zsol[c0 + i] * rti_D[c0 + i];
+    for (step = 0; step < RTI_FINE_PROJECTION_STEPS; ++step) {
+        double level = 0.0, r;
+        for (i = 0; i < RTI_NX; ++i) {
+            double acc = yN[i];
+            for (j = 0; j < RTI_NX; ++j) acc += JN[i * RTI_NX + j] * (x[j] - xbar[j]);
+            ylin[i] = acc;
+        }
+        for (i = 0; i < RTI_NX; ++i) {
+            double acc = 0.0;
+            for (j = 0; j < RTI_NX; ++j) acc += S[i * RTI_NX + j] * ylin[j];
+            level += acc * acc;
+        }
+        if (!(level > 1.0 + RTI_FINE_LEVEL_TOL)) break;
+        top_yw[0] = 0.0;
+        select_facets(ylin, JN, x, top_id, top_id, top_H, top_h, top_yw, 1);
+        if (!(level <= 1.0 + RTI_FINE_PROJECTION_LEVEL_TOL)) {
+            for (f = 0; f < RTI_NF; ++f)
+                if (facet_ids[f] == top_id[0]) return 0;
+            return 1;
+        }
+        r = -top_h[0];
+        for (j = 0; j < RTI_NX; ++j) r += top_H[j] * x[j];
+        if (!(r > 0.0)) break;
+        for (j = 0; j < RTI_NX; ++j) x[j] -= r * top_H[j];
+        moved = 1;
+    }
+    if (moved)
+        for (i = 0; i < RTI_NX; ++i) zsol[c0 + i] = (x[i] - xbar[i]) / rti_D[c0 + i];
+    return 0;
+}
+
+/* RTIController._check_terminal: copy the solution into zsol, ysol; while its terminal node left the
+ * carried cap, carry the facets nearest to it and solve again from it (at most
+ * RTI_FINE_MAX_RESELECTIONS times); info.iterations sums the solves.  Returns the last status. */
+static int check_terminal(int status)
+{
+    double x[RTI_NX], ylin[RTI_NX];
+    long long old_ids[RTI_NF];
+    int attempt, iterations = info.iterations;
+    for (attempt = 0; attempt <= RTI_FINE_MAX_RESELECTIONS; ++attempt) {
+        memcpy(zsol, SOLVER->solution->x, sizeof zsol);
+        memcpy(ysol, SOLVER->solution->y, sizeof ysol);
+        if (!check_solution(x, ylin) || attempt == RTI_FINE_MAX_RESELECTIONS) break;
+        memcpy(old_ids, facet_ids, sizeof old_ids);
+        select_facets(ylin, JN, x, old_ids, facet_ids, H_fine, h_fine, ysol + RTI_ROW_TERM, RTI_NF);
+        write_fine_rows();
+        osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
+        osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
+        osqp_warm_start(SOLVER, zsol, ysol);
+        status = solve();
+        iterations += info.iterations;
+        if (status != OSQP_SOLVED) break;
+    }
+    info.iterations = iterations;
+    return status;
+}
+#endif
+
 /* Terminal rows and blocks, slack entries (the rest of write_qp_values). */
 static void write_terminal(double E)
 {
     const int c0 = RTI_N * RTI_NW;
-    const double curvature = RTI_LINEARISED_ELLIPSOID ? 1.0 + mu : 1.0;
+    const double curvature = 1.0 + mu_write;
     int a, b, f, s;
     for (a = 0; a < RTI_NX; ++a) {
         q_s[c0 + a] = dE[a] * rti_q_factor[c0 + a];
@@ -306,6 +559,10 @@ static void write_terminal(double E)
         u_s[RTI_ROW_TERM] = scale_u((rti_alpha - E) / nrm, RTI_ROW_TERM);
         (void)f;
     }
+#elif RTI_FINE_POLYTOPE
+    write_fine_rows();
+    (void)f;
+    (void)E;
 #else
     for (f = 0; f < RTI_NF; ++f) {
         double acc = 0.0;
@@ -423,6 +680,19 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     return 0;
 }
 
+int rti_set_facets(const long long *y_ids, int same)
+{
+#if RTI_FINE_POLYTOPE
+    memcpy(y_facet_ids, y_ids, sizeof y_facet_ids);
+    same_facets = same;
+    return 0;
+#else
+    (void)y_ids;
+    (void)same;
+    return -1;
+#endif
+}
+
 void rti_set_last(const double *x, const double *u)
 {
     memcpy(x_last, x, sizeof x_last);
@@ -522,6 +792,15 @@ int rti_prepare(void)
         }
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
+    mu_write = mu;
+#if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N; the curvature fades while they keep the active set */
+    if (select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
+                      RTI_NF) == 0)
+        same_facets += 1;
+    else
+        same_facets = 0;
+    mu_write = mu * pow(RTI_FINE_FLAT_DECAY, same_facets);
+#endif
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
     term_norm = dmax(sqrt(nrm), 1e-12);
     info.level = E;
@@ -541,7 +820,13 @@ int rti_prepare(void)
             if (embed(x_pred) > rti_recovery_threshold && !at_recovery()) enter_recovery();
             osqp_update_data_vec(SOLVER, 0, l_s, u_s);
             osqp_warm_start(SOLVER, z_ws, y_ws);
-            presolved = solve() == OSQP_SOLVED;
+            {
+                int st = solve();
+#if RTI_FINE_POLYTOPE  /* the cap follows the predicted state */
+                if (st == OSQP_SOLVED) st = check_terminal(st);
+#endif
+                presolved = st == OSQP_SOLVED;
+            }
             info.presolve_iterations = info.iterations;
         }
     }
@@ -627,12 +912,30 @@ int rti_feedback(const double *x, double *u)
         status = solve();
     }
     memcpy(x_last, x, sizeof x_last);
+#if RTI_FINE_POLYTOPE
+    if (status == OSQP_SOLVED) status = check_terminal(status);
+#endif
     info.osqp_status = status;
     if (status == OSQP_SOLVED) {
+#if RTI_FINE_POLYTOPE
+        const double *zhat = zsol;
+#else
         const double *zhat = SOLVER->solution->x;
+#endif
         double slack = 0.0, projection = 0.0;
         int k;
+#if RTI_FINE_POLYTOPE
+        memcpy(y, ysol, sizeof y);
+        memcpy(y_facet_ids, facet_ids, sizeof y_facet_ids);
+        {   /* the carried facets' multipliers summed (unit normals, like the ellipsoid row) */
+            double total = 0.0;
+            for (i = 0; i < RTI_NF; ++i)
+                total += dmax(y[RTI_ROW_TERM + i] * rti_E[RTI_ROW_TERM + i] / rti_cost_scaling, 0.0);
+            mu = total / term_norm;
+        }
+#else
         memcpy(y, SOLVER->solution->y, sizeof y);
+#endif
         memcpy(z_ws + RTI_COL_S0, zhat + RTI_COL_S0, sizeof(double) * (RTI_NV - RTI_COL_S0));
 #if RTI_LINEARISED_ELLIPSOID   /* multiplier of E <= alpha (the row is normalised by |dE|) */
         mu = dmax(y[RTI_ROW_TERM] * rti_E[RTI_ROW_TERM] / rti_cost_scaling, 0.0) / term_norm;
