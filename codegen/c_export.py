@@ -214,8 +214,7 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
                "rti_rho0": float(controller.solver.settings.get("rho", 0.1))}
     if fine is not None:
         scalars.update({"RTI_FINE_LEVEL_TOL": fp_mod.LEVEL_TOL,
-                        "RTI_FINE_PROJECTION_LEVEL_TOL": fp_mod.PROJECTION_LEVEL_TOL,
-                        "RTI_FINE_FLAT_DECAY": rti_mod.FLAT_DECAY})
+                        "RTI_FINE_PROJECTION_LEVEL_TOL": fp_mod.PROJECTION_LEVEL_TOL})
     H_poly = controller.H_poly
     h_poly = controller.h_poly
     Ax_init = lay.A_data * sc.A_factor
@@ -311,7 +310,7 @@ def export_c(controller: "RTIController", folder) -> Path:
 
 def main(argv=None) -> int:
     from rti_qih.models import robot_arm_cart
-    from rti_qih.robot_example import robot_problem, terminal_polytope
+    from rti_qih.robot_example import robot_problem, terminal_set
     from rti_qih.rti import RTIController
 
     parser = argparse.ArgumentParser(prog="python -m codegen.c_export",
@@ -319,13 +318,15 @@ def main(argv=None) -> int:
     parser.add_argument("folder", type=Path)
     parser.add_argument("--controller", choices=("A", "B"), default="A")
     parser.add_argument("--config", choices=("paper", "realtime"), default="realtime")
-    parser.add_argument("--polytope", action="store_true", help="polytopic terminal set (default: linearised ellipsoid)")
+    parser.add_argument("--terminal", choices=("polytope", "ellipsoid"), default="polytope",
+                        help="terminal set: the fine polytope (default, rti_qih.fine_polytope) or the linearised "
+                             "ellipsoid row")
     parser.add_argument("--x0", default=None, help="start-up state PHI_DEG,DPHI,R,DR (default: Table 1 state 1)")
     parser.add_argument("--presolve", action="store_true",
                         help="export RTIController(presolve=True): the feedback continues from a presolve")
     args = parser.parse_args(argv)
     ocp = robot_problem(args.controller, args.config)
-    ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None, presolve=args.presolve)
+    ctrl = RTIController(ocp, terminal_set(args.controller, args.terminal), presolve=args.presolve)
     phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else [float(v) for v in args.x0.split(",")]
     ctrl.reset(robot_arm_cart.to_deviation(phys))
     print(export_c(ctrl, args.folder))

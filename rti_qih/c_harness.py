@@ -92,7 +92,7 @@ class CController:
         lib.rti_set_time_limit.restype = ctypes.c_int
         lib.rti_set_penalty.argtypes = [ctypes.c_double, ctypes.c_double, dp]
         lib.rti_set_last.argtypes = [dp, dp]
-        lib.rti_set_facets.argtypes = [ctypes.POINTER(ctypes.c_longlong), ctypes.c_int]
+        lib.rti_set_facets.argtypes = [ctypes.POINTER(ctypes.c_longlong)]
         lib.rti_set_facets.restype = ctypes.c_int
         lib.rti_set_last.restype = None
         lib.rti_set_penalty.restype = None
@@ -133,8 +133,8 @@ class CController:
         self.lib.rti_set_last(_ptr(x_last), _ptr(u_last))
         if self.reference.fine is not None:
             ids = np.ascontiguousarray(s["facet_ids"], dtype=np.int64)
-            self._check(self.lib.rti_set_facets(ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
-                                                s["same_facets"]), "rti_set_facets")
+            self._check(self.lib.rti_set_facets(ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))),
+                        "rti_set_facets")
         self.records.clear()
 
     def reset(self, x0, **startup_options):

@@ -62,9 +62,11 @@ from rti_qih.validation import as_finite_array, positive_int
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
 
-#: The curvature (1 + mu) HE of the fine polytope's rows shrinks by this factor per linearisation
-#: that still carries every facet with a nonzero dual in the last solved QP (their own geometry is
-#: flat; qp.write_qp_values).
+#: In the start-up SQP the curvature (1 + mu) HE of the fine polytope's rows shrinks by this factor per
+#: linearisation that still carries every facet with a nonzero dual in the last solved QP (their own
+#: geometry is flat; qp.write_qp_values), so the SQP converges onto a vertex of P_fine.  The real-time
+#: steps keep the full curvature: it makes each QP strongly convex along the boundary (A-realtime
+#: ADMM iterations p50 12 -> 9 against fading it there too; the same closed-loop costs).
 FLAT_DECAY = 0.1
 #: The start-up SQP with the fine polytope has converged once its step is below this [input units] with
 #: the active facets carried over FINE_STARTUP_SETTLED times in a row: a vertex of P_fine is the meeting
@@ -331,6 +333,7 @@ class RTIController:
         self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
         self._check_work = np.zeros(nx + 3)
         self._same_facets = 0  # consecutive linearisations carrying the facets of the last solved QP
+        self._in_startup = False
         self._reselections = 0  # within-step reselections of the fine polytope's facets (cumulative)
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
@@ -399,7 +402,8 @@ class RTIController:
                 self._same_facets += 1
             else:
                 self._same_facets = 0
-            mu *= FLAT_DECAY ** self._same_facets
+            if self._in_startup:
+                mu *= FLAT_DECAY ** self._same_facets
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 
@@ -648,6 +652,7 @@ class RTIController:
         self.solver.reset_rho()
         recovering = False
         self._weights[:] = [1.0, 1.0]
+        self._in_startup = True
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
             # terminal rows, and slacks active at the full weight give multipliers of that size,
@@ -681,6 +686,7 @@ class RTIController:
                     self.fine is not None and step_norm < FINE_STARTUP_TOL and self._same_facets >= FINE_STARTUP_SETTLED)):
                 converged = True
                 break
+        self._in_startup = False
         self._set_weights(self._recovery_weights if recovering else self._exact_weights)
         self.solver.update_settings(**run_settings)
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
@@ -738,12 +744,12 @@ class RTIController:
         current rho, whether a plan exists, whether a shift is pending before the next linearisation,
         the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), the last
         measured state and applied input (the presolve's prediction when a shift is pending), and for
-        the fine polytope the facets the duals belong to and the run of linearisations that kept them."""
+        the fine polytope the facets the duals belong to."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
                 "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy(),
                 "x_last": self._x_last.copy(), "u_last": self.u_apply.copy(),
-                "facet_ids": self._y_facet_ids.copy(), "same_facets": int(self._same_facets)}
+                "facet_ids": self._y_facet_ids.copy()}
 
     @property
     def recovery_weights(self) -> list[float]:

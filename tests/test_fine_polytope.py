@@ -208,16 +208,6 @@ def test_bad_arguments_are_named():
         RTIController(robot_problem("A", "realtime"), fine_polytope(np.eye(3), 1.0))
 
 
-def test_c_export_refuses_the_fine_polytope(tmp_path):
-    """No C mirror of the per-step selection yet: the export says so instead of writing a controller
-    with frozen rows."""
-    from codegen.c_export import export_c
-
-    with pytest.raises(ValueError, match="fine polytope"):
-        export_c(RTIController(robot_problem("A", "realtime")), tmp_path)
-    assert not any(tmp_path.iterdir())
-
-
 # -- closed-loop and start-up targets -------------------------------------------------------------
 def closed_loop_targets(controller, config, index, **rti_options):
     """One closed loop (10 s) of the default RTI and of the reference NLP: the RTI's every QP solved,

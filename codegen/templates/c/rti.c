@@ -34,7 +34,7 @@ static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
 static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
-static double mu_write;                     /* the multiplier in the terminal block being written */
+
 static double w_path = 1.0, w_term = 1.0;   /* L1 weights in use (exact, or recovery) */
 static double x_last[RTI_NX];               /* last measured state (the presolve's prediction) */
 #if RTI_PRESOLVE
@@ -48,7 +48,6 @@ static long long facet_ids[RTI_NF];       /* carried by the QP being written */
 static long long y_facet_ids[RTI_NF];     /* carried by the QP the duals y come from */
 static double H_fine[RTI_NF * RTI_NX], h_fine[RTI_NF];
 static double yN[RTI_NX], JN[RTI_NX * RTI_NX]; /* terminal output at xbar_N and its Jacobian */
-static int same_facets;                   /* linearisations in a row that kept every active facet */
 static double zsol[RTI_NV], ysol[RTI_NC]; /* a solution, its terminal node projected */
 #endif
 static rti_info_t info;
@@ -536,7 +535,7 @@ static int check_terminal(int status)
 static void write_terminal(double E)
 {
     const int c0 = RTI_N * RTI_NW;
-    const double curvature = 1.0 + mu_write;
+    const double curvature = 1.0 + mu;
     int a, b, f, s;
     for (a = 0; a < RTI_NX; ++a) {
         q_s[c0 + a] = dE[a] * rti_q_factor[c0 + a];
@@ -680,15 +679,13 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     return 0;
 }
 
-int rti_set_facets(const long long *y_ids, int same)
+int rti_set_facets(const long long *y_ids)
 {
 #if RTI_FINE_POLYTOPE
     memcpy(y_facet_ids, y_ids, sizeof y_facet_ids);
-    same_facets = same;
     return 0;
 #else
     (void)y_ids;
-    (void)same;
     return -1;
 #endif
 }
@@ -792,14 +789,8 @@ int rti_prepare(void)
         }
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
-    mu_write = mu;
-#if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N; the curvature fades while they keep the active set */
-    if (select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
-                      RTI_NF) == 0)
-        same_facets += 1;
-    else
-        same_facets = 0;
-    mu_write = mu * pow(RTI_FINE_FLAT_DECAY, same_facets);
+#if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
+    select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
 #endif
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
     term_norm = dmax(sqrt(nrm), 1e-12);

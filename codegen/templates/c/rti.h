@@ -58,8 +58,8 @@ void rti_set_penalty(double path_l1, double term_l1, const double *slacks);
  * predicts the state from them when a shift is pending (loaded with a plan from elsewhere). */
 void rti_set_last(const double *x, const double *u);
 /* With the fine polytope as the terminal set: the facets (RTI_NF ids) the duals of rti_set_plan belong
- * to and how many linearisations in a row kept the active facets; -1 for another terminal set. */
-int rti_set_facets(const long long *y_ids, int same);
+ * to; -1 for another terminal set. */
+int rti_set_facets(const long long *y_ids);
 
 /* Start without a plan: the terminal law rolled out from x0 and clipped to U (the start-up guess
  * of the Python controller, without its SQP iterations). */
