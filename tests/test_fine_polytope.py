@@ -228,7 +228,7 @@ def closed_loop_targets(controller, config, index, **rti_options):
 
 @pytest.mark.parametrize("index", [2, 3])
 def test_closed_loop_A_realtime(index):
-    """The states where the terminal constraint binds longest (3 and 4): measured gaps -0.3 %, +0.1 %
+    """The states where the terminal constraint binds longest (3 and 4): measured gaps -0.2 %, +0.1 %
     (the fixed 32-facet polytope: +0.6 %, +4.4 %)."""
     closed_loop_targets("A", "realtime", index)
 

@@ -17,7 +17,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: The keys documented in `rti-qih profile --help` (and the README).
 PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps",
                 "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
-                "terminal", "facets"}
+                "terminal", "facets", "terminal_rows"}
 BREAKDOWN_KEYS = {"linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds",
                   "osqp_solve", "osqp_solve_call", "python_overhead", "total"}
 STAT_KEYS = {"p50", "p90", "p99", "max"}
@@ -52,6 +52,7 @@ def test_profile_json_has_every_documented_key(profile_json):
     assert set(js["osqp_iterations"]) == {"p50", "p90", "max"}
     assert js["steps"] == 40 and len(js["loops"]) == 4 and sum(js["status_counts"].values()) == 40
     assert (js["controller"], js["config"], js["N"], js["M"]) == ("A", "realtime", 5, 10)
+    assert (js["terminal"], js["terminal_rows"]) == ("polytope", 8)  # the fine polytope's facets carried
     assert js["plots"] == {"histogram": str(hist), "timeseries": str(ts)}
     assert hist.read_bytes()[:8] == PNG_MAGIC and ts.read_bytes()[:8] == PNG_MAGIC
 

@@ -286,14 +286,15 @@ def test_origin_not_an_equilibrium():
 def test_terminal_report(controller):
     d = terminal_report(controller, 12)
     assert set(d) == {"controller", "P", "K", "alpha", "kappa", "polytope", "binding_constraint", "alpha_seconds"}
-    assert set(d["polytope"]) == {"facets", "volume_ratio"}
-    assert d["controller"] == controller and d["polytope"]["facets"] == 12
-    assert 0 < d["polytope"]["volume_ratio"] < 1
+    assert set(d["polytope"]) == {"facets", "volume_ratio", "level", "carried", "cells"}
+    poly = d["polytope"]  # the fine polytope, 12 facets carried per QP
+    assert d["controller"] == controller and poly["carried"] == 12 and poly["facets"] == 8 * poly["cells"] ** 3
+    assert 0.9999 <= poly["level"] < 1 and poly["volume_ratio"] == pytest.approx(poly["level"] ** 2, rel=1e-12)
     assert d["alpha"] == pytest.approx(ALPHA_A if controller == "A" else ALPHA_B, rel=1e-8)
     assert d["kappa"] == (None if controller == "A" else KAPPA_B)
     assert np.array(d["P"]).shape == (4, 4) and np.array(d["K"]).shape == (2, 4)
     text = format_terminal_report(d)
-    assert f"controller {controller}" in text and f"{d['alpha']:.6f}" in text and "12 facets" in text
+    assert f"controller {controller}" in text and f"{d['alpha']:.6f}" in text and "12 carried per QP" in text
 
 
 def test_terminal_report_rejects_unknown_controller():
