@@ -36,8 +36,7 @@ import scipy.sparse as sps
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from codegen.generate import (KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, forward_sensitivity_assignments,
-                              load_spec)
+from codegen.generate import KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, forward_sensitivity_assignments
 from codegen.spec import ModelSpec
 
 if TYPE_CHECKING:
@@ -283,7 +282,7 @@ def export_c(controller: "RTIController", folder) -> Path:
     start-up plan at x0 (``rti_set_plan`` loads any other plan at run time)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    spec, _ = load_spec(controller.model.name)
+    spec = controller.model.symbolic_spec()
     (folder / "rti_model.h").write_text(model_source(spec, controller.kind))
     header, source = data_source(controller)
     (folder / "rti_data.h").write_text(header)

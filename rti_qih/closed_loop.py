@@ -122,7 +122,7 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
     levels = ocp.terminal.level(model, xs)
     inside = np.flatnonzero(levels <= ocp.terminal.alpha)
     return ClosedLoopResult(t, xs, us, float(cost), max(input_violation, 0.0), max(state_violation, 0.0),
-                            float(np.max(np.abs(hvals))), float(t[inside[0]]) if inside.size else None,
+                            float(np.max(np.abs(hvals), initial=0.0)), float(t[inside[0]]) if inside.size else None,
                             cpu, startup, np.arange(K * substeps + 1) * hp, x_fine)
 
 

@@ -34,6 +34,7 @@ class Model:
 
     def __init__(self, kernels: ModuleType, **params: float):
         self.kernels = kernels
+        self._spec_source = None  # set by from_spec: the ModelSpec or spec file the kernels come from
         self.name: str = kernels.NAME
         self.nx: int = kernels.NX
         self.nu: int = kernels.NU
@@ -68,6 +69,49 @@ class Model:
         f0 = self.f(np.zeros(self.nx), np.zeros(self.nu))
         if np.max(np.abs(f0), initial=0.0) > 1e-12:
             raise ValueError(f"params: f(0, 0) = {f0} is not 0, the origin is not an equilibrium")
+
+    @classmethod
+    def from_spec(cls, spec_or_path, *, cache_dir=None, **params: float) -> "Model":
+        """The model of a :class:`codegen.spec.ModelSpec` or of a ``.py`` file defining ``spec()``.
+
+        The kernels are generated on first use and kept in a cache folder outside the package
+        (``cache_dir``, else ``$RTI_QIH_CACHE_DIR``, else the platform's user cache folder, e.g.
+        ``~/.cache/rti_qih``), keyed by the spec's source and the generator version; a cached model
+        from a file loads without SymPy.  ``params`` override the spec's defaults by name.
+        See ``codegen.kernel_cache``.
+        """
+        from codegen.kernel_cache import load_kernels
+
+        kernels, source = load_kernels(spec_or_path, cache_dir)
+        model = cls(kernels, **params)
+        model._spec_source = source
+        return model
+
+    def symbolic_spec(self):
+        """The :class:`codegen.spec.ModelSpec` the kernels were generated from (imports SymPy).
+
+        Known for models from :meth:`from_spec` and for the shipped models; a spec file edited
+        since the kernels were generated raises ValueError."""
+        from pathlib import Path
+
+        source = self._spec_source
+        if source is None:
+            from codegen.specs import SPECS
+
+            if self.name in SPECS and self.kernels.__name__ == f"rti_qih.models.{self.name}_kernels":
+                from codegen.generate import load_spec
+
+                return load_spec(self.name)[0]
+            raise ValueError(f"model {self.name!r}: its spec is unknown (build the model with Model.from_spec, "
+                             "or pass the spec to the caller explicitly)")
+        if isinstance(source, Path):
+            from codegen.kernel_cache import cache_key, load_spec_file
+
+            if not self.kernels.__name__.endswith(cache_key(source)[0]):
+                raise ValueError(f"model {self.name!r}: {source} changed since its kernels were generated; "
+                                 "build the model again with Model.from_spec")
+            return load_spec_file(source)
+        return source
 
     @property
     def has_feedback_linearisation(self) -> bool:

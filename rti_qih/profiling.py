@@ -28,9 +28,9 @@ Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the me
 
 The instrumentation's cost is calibrated by wrapping a no-op the same way (``instrumentation_us``
 per step, removed from python_overhead and total); the instrumented pass's totals therefore differ
-from the timed pass's by noise only.  Active constraints per step: input at its bound
-(|u_j| >= u_max_j (1 - 1e-3)), state bound touched on the plant's fine grid during the sample
-(within 1e-3 of the range), terminal row active (predicted terminal level E(x_N) >= alpha
+from the timed pass's by noise only.  Active constraints per step (:func:`active_names`): input at a
+bound (within 1e-3 of its range), path bound touched on the plant's fine grid during the sample
+(within 1e-3 of its range; no such flags when nh = 0), terminal row active (predicted terminal level E(x_N) >= alpha
 (1 - 1e-3)), and fallback steps.
 """
 from __future__ import annotations
@@ -51,8 +51,6 @@ from rti_qih.rti import RTIController
 #: Breakdown pieces in order (see the module docstring).
 PIECES = ("linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds", "osqp_solve",
           "osqp_solve_call", "python_overhead", "total")
-#: Active-constraint flags per step.
-ACTIVE = ("input_T1", "input_T2", "state_x1", "terminal", "fallback")
 #: Keys of :meth:`Profile.to_json`.
 JSON_KEYS = ("latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps", "steps",
              "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note")
@@ -62,10 +60,17 @@ ACTIVE_TOL = 1e-3
 _EVAL, _WRITE, _UPDM, _UPDB, _WARM, _SOLVE = range(6)
 
 
+def active_names(model) -> tuple[str, ...]:
+    """Names of the active-constraint flags per step: ``input_<name>`` for each input,
+    ``path_<i>`` for each path function (1-based; none when nh = 0), ``terminal``, ``fallback``."""
+    return (tuple(f"input_{name}" for name in model.input_names) + tuple(f"path_{i + 1}" for i in range(model.nh))
+            + ("terminal", "fallback"))
+
+
 @dataclass
 class LoopProfile:
     """One closed loop: label, the plant result, per-step phases [ns], iterations, status names,
-    active flags (K, len(ACTIVE)) bool, breakdown (K, len(PIECES)) [ns] of the instrumented pass."""
+    active flags (K, len(active_names(model))) bool, breakdown (K, len(PIECES)) [ns] of the instrumented pass."""
 
     label: str
     result: ClosedLoopResult
@@ -104,7 +109,8 @@ class Profile:
             "osqp_iterations": {"p50": float(np.median(iters)), "p90": float(np.percentile(iters, 90)),
                                 "max": int(iters.max())},
             "status_counts": dict(counts),
-            "active_constraint_steps": {name: int(active[:, j].sum()) for j, name in enumerate(ACTIVE)},
+            "active_constraint_steps": {name: int(active[:, j].sum())
+                                        for j, name in enumerate(active_names(o.model))},
             "steps": int(prep.size),
             "loops": [{"label": lp.label, "cost": lp.result.cost, "steps": int(lp.prepare_ns.size),
                        "latency_us": phase_latency_us(lp.prepare_ns, lp.feedback_ns)} for lp in self.loops],
@@ -216,17 +222,20 @@ class _Instrumented:
 
 
 def _active_flags(ctrl: RTIController, ocp: OCP, res: ClosedLoopResult) -> np.ndarray:
+    """Flags (K, len(active_names(model))): inputs at a bound, path rows touched on the fine grid
+    during the sample (or at its end), the terminal row active, fallback steps."""
     K = res.u.shape[0]
-    flags = np.zeros((K, len(ACTIVE)), dtype=bool)
-    u_max = np.asarray(ocp.u_max, float)
-    flags[:, 0:2] = np.abs(res.u) >= u_max * (1 - ACTIVE_TOL)
-    hv = ocp.model.path(res.x_fine)[:, 0]
-    tol = ACTIVE_TOL * float(ocp.h_max[0] - ocp.h_min[0])
-    touch = (hv >= ocp.h_max[0] - tol) | (hv <= ocp.h_min[0] + tol)
+    nu, nh = ocp.model.nu, ocp.model.nh
+    flags = np.zeros((K, nu + nh + 2), dtype=bool)
+    u_tol = ACTIVE_TOL * (ocp.u_max - ocp.u_min)
+    flags[:, :nu] = (res.u >= ocp.u_max - u_tol) | (res.u <= ocp.u_min + u_tol)
+    hv = ocp.model.path(res.x_fine)  # (K sub + 1, nh)
+    tol = ACTIVE_TOL * (ocp.h_max - ocp.h_min)
+    touch = (hv >= ocp.h_max - tol) | (hv <= ocp.h_min + tol)
     sub = (res.x_fine.shape[0] - 1) // K
-    flags[:, 2] = touch[:K * sub].reshape(K, sub).any(axis=1) | touch[sub::sub][:K]
-    flags[:, 3] = ctrl.terminal_levels()[-K:] >= ocp.terminal.alpha * (1 - ACTIVE_TOL)
-    flags[:, 4] = ctrl.records.view("status")[-K:] < 0
+    flags[:, nu:nu + nh] = touch[:K * sub].reshape(K, sub, nh).any(axis=1) | touch[sub::sub][:K]
+    flags[:, nu + nh] = ctrl.terminal_levels()[-K:] >= ocp.terminal.alpha * (1 - ACTIVE_TOL)
+    flags[:, nu + nh + 1] = ctrl.records.view("status")[-K:] < 0
     return flags
 
 
@@ -284,9 +293,11 @@ def timeseries_figure(profile: Profile) -> Figure:
     n = len(profile.loops)
     fig = Figure(figsize=(11, 2.6 * n + 0.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(n, 1, sharex=True))
-    marks = {"input_T1": ("C2", "|T1| at bound"), "input_T2": ("C4", "|T2| at bound"),
-             "state_x1": ("C3", "phi at bound"), "terminal": ("C5", "terminal row active"),
-             "fallback": ("k", "fallback")}
+    model = profile.ocp.model
+    names = active_names(model)
+    texts = ([f"{n} at a bound" for n in model.input_names] + [f"h{i + 1} at a bound" for i in range(model.nh)]
+             + ["terminal row active", "fallback"])
+    colors = [f"C{2 + j % 8}" for j in range(len(names) - 1)] + ["k"]
     for ax, lp in zip(axes, profile.loops):
         t = lp.result.t[:-1]
         ax.plot(t, (lp.prepare_ns + lp.feedback_ns) * 1e-3, "-o", ms=2.5, color="C0", label="total")
@@ -296,8 +307,8 @@ def timeseries_figure(profile: Profile) -> Figure:
         ax.set_ylabel("latency [us]")
         ax.set_title(f"x0 = {lp.label}: cost {lp.result.cost:.4f}", fontsize=10)
         tr = ax.get_xaxis_transform()
-        for j, (name, (color, text)) in enumerate(marks.items()):
-            on = lp.active[:, ACTIVE.index(name)]
+        for j, (color, text) in enumerate(zip(colors, texts)):
+            on = lp.active[:, j]
             ax.scatter(t[on], np.full(on.sum(), 0.04 + 0.05 * j), transform=tr, marker="s", s=9, color=color,
                        label=text)
         it = ax.twinx()

@@ -251,7 +251,8 @@ def run_loop(ctrl: RTIController, ocp: OCP, x0, duration: float = 10.0, *, budge
 
 # -- summary ---------------------------------------------------------------------------------
 def loop_summary(result: LoopResult, ocp: OCP) -> dict:
-    """Misses, fallbacks, latency percentiles, constraint margins and cost of one loop (JSON-able)."""
+    """Misses, fallbacks, latency percentiles, constraint margins and cost of one loop (JSON-able);
+    state_margin is None for a model without path constraints."""
     s, res = result.steps, result.closed_loop
     hv = ocp.model.path(res.x_fine)
     u_abs_max = np.abs(res.u).max(axis=0)
@@ -269,7 +270,8 @@ def loop_summary(result: LoopResult, ocp: OCP) -> dict:
         "osqp_iterations": {"p50": float(np.median(s.iterations)), "max": int(s.iterations.max())},
         "cost": res.cost,
         "input_margin": (np.asarray(ocp.u_max) - u_abs_max).tolist(),
-        "state_margin": float(min(np.min(ocp.h_max - hv.max(axis=0)), np.min(hv.min(axis=0) - ocp.h_min))),
+        "state_margin": (float(min(np.min(ocp.h_max - hv.max(axis=0)), np.min(hv.min(axis=0) - ocp.h_min)))
+                         if ocp.model.nh else None),  # no path constraints: no margin
         "max_input_violation": res.max_input_violation,
         "max_state_violation": res.max_state_violation,
         "inputs_finite": bool(np.all(np.isfinite(res.u))),

@@ -594,7 +594,7 @@ class RTIController:
         dE, HE = np.empty(self.model.nx), np.empty((self.model.nx, self.model.nx))
         level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, dE, HE)
         hs = lin.hsub[:, lay.grid - 1, :]
-        path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
+        path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2), initial=0.0).sum())
         if lay.linearised_ellipsoid:
             term = max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
         else:

@@ -21,7 +21,7 @@ PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts"
 BREAKDOWN_KEYS = {"linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds",
                   "osqp_solve", "osqp_solve_call", "python_overhead", "total"}
 STAT_KEYS = {"p50", "p90", "p99", "max"}
-ACTIVE_KEYS = {"input_T1", "input_T2", "state_x1", "terminal", "fallback"}
+ACTIVE_KEYS = {"input_u1", "input_u2", "path_1", "terminal", "fallback"}
 
 
 def run_cli(*argv):
