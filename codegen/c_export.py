@@ -21,7 +21,9 @@ expressions through the same common-subexpression elimination as the Numba kerne
 ``codegen.generate``, and the RK4, QP-writing, shift and step code follows
 ``codegen/templates/rk4_kernels.py.in``, ``rti_qih.qp`` and ``rti_qih.rti`` operation by operation.
 
-Run ``python -m codegen.c_export --controller A --config realtime OUT`` (see docs/embedded.md).
+Run ``python -m codegen.c_export --controller A --config realtime OUT`` for the robot example, or
+``python -m codegen.c_export --model path/to/spec.py --controller B OUT`` for the model of a spec
+file (see docs/embedded.md).
 """
 from __future__ import annotations
 
@@ -294,25 +296,98 @@ def export_c(controller: "RTIController", folder) -> Path:
     return folder
 
 
+def _numbers(text: str | None, flag: str, n: int, default) -> np.ndarray:
+    """A comma-separated list of n finite numbers (or the default when text is None)."""
+    if text is None:
+        return np.asarray(default, dtype=float)
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
+    if values.size != n or not np.all(np.isfinite(values)):
+        raise ValueError(f"{flag}: expected {n} comma-separated finite numbers, got {text!r}")
+    return values
+
+
+def _model_controller(args):
+    """(RTIController, start-up state) of a shipped model other than the robot or of a spec file."""
+    import importlib
+
+    from rti_qih.model import Model
+    from rti_qih.ocp import make_ocp
+    from rti_qih.polytope import inner_polytope
+    from rti_qih.rti import RTIController
+    from rti_qih.terminal import design_A, design_B, lqr_gain
+
+    from codegen.specs import SPECS
+
+    if args.model in SPECS:
+        module = importlib.import_module(f"rti_qih.models.{args.model}")
+        model = module.model()
+    else:
+        module, model = None, Model.from_spec(args.model)
+    Q = np.diag(_numbers(args.Q, "--Q", model.nx, np.diag(getattr(module, "Q", np.eye(model.nx)))))
+    R = np.diag(_numbers(args.R, "--R", model.nu, np.diag(getattr(module, "R", np.eye(model.nu)))))
+    if args.controller == "A":
+        design = design_A(model, Q, R)
+    else:
+        kappa = args.kappa if args.kappa is not None else getattr(module, "KAPPA", None)
+        if kappa is None:  # half the largest admissible kappa, -max Re eig(A + B K)
+            A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
+            K, _ = lqr_gain(A, B, Q, R)
+            kappa = -0.5 * float(np.max(np.linalg.eigvals(A + B @ K).real))
+        design = design_B(model, Q, R, kappa)
+    N = int(round(args.horizon / args.delta))
+    if N < 1 or abs(N * args.delta - args.horizon) > 1e-9 * args.horizon:
+        raise ValueError(f"--horizon: expected a positive multiple of --delta={args.delta} s, got {args.horizon}")
+    ocp = make_ocp(model, design, args.delta, args.h, N)
+    ctrl = RTIController(ocp, inner_polytope(design.P, design.alpha) if args.polytope else None,
+                         presolve=args.presolve)
+    return ctrl, _numbers(args.x0, "--x0", model.nx, np.zeros(model.nx))
+
+
 def main(argv=None) -> int:
     from rti_qih.models import robot_arm_cart
     from rti_qih.robot_example import robot_problem, terminal_polytope
     from rti_qih.rti import RTIController
 
-    parser = argparse.ArgumentParser(prog="python -m codegen.c_export",
-                                     description="Export the robot example's RTI controller as a C99 folder.")
+    parser = argparse.ArgumentParser(
+        prog="python -m codegen.c_export",
+        description="Export an RTI controller as a C99 folder: the robot example (default), another shipped "
+                    "model, or the model of a spec file (--model SPEC.py).")
     parser.add_argument("folder", type=Path)
-    parser.add_argument("--controller", choices=("A", "B"), default="A")
-    parser.add_argument("--config", choices=("paper", "realtime"), default="realtime")
+    parser.add_argument("--model", default="robot_arm_cart", metavar="NAME|SPEC.py",
+                        help="a shipped model or a .py file defining spec() (default robot_arm_cart)")
+    parser.add_argument("--controller", choices=("A", "B"), default="A",
+                        help="A: feedback-linearisation terminal design (needs the spec's map); B: Jacobian linearisation")
+    parser.add_argument("--config", choices=("paper", "realtime"), default="realtime",
+                        help="the robot's configuration (robot only)")
+    parser.add_argument("--Q", default=None, metavar="Q1,...", help="diagonal of Q (other models; default identity)")
+    parser.add_argument("--R", default=None, metavar="R1,...", help="diagonal of R (other models; default identity)")
+    parser.add_argument("--kappa", type=float, default=None,
+                        help="controller B's kappa (other models; default half the largest admissible)")
+    parser.add_argument("--delta", type=float, default=0.1, help="sampling time [s] (other models; default 0.1)")
+    parser.add_argument("--h", type=float, default=0.01, help="RK4 step [s] (other models; default 0.01)")
+    parser.add_argument("--horizon", type=float, default=1.0, help="horizon T_p [s] (other models; default 1)")
     parser.add_argument("--polytope", action="store_true", help="polytopic terminal set (default: linearised ellipsoid)")
-    parser.add_argument("--x0", default=None, help="start-up state PHI_DEG,DPHI,R,DR (default: Table 1 state 1)")
+    parser.add_argument("--x0", default=None,
+                        help="start-up state: robot PHI_DEG,DPHI,R,DR (default Table 1 state 1); other models "
+                             "X1,...,XN in the model's coordinates (default the origin)")
     parser.add_argument("--presolve", action="store_true",
                         help="export RTIController(presolve=True): the feedback continues from a presolve")
     args = parser.parse_args(argv)
-    ocp = robot_problem(args.controller, args.config)
-    ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None, presolve=args.presolve)
-    phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else [float(v) for v in args.x0.split(",")]
-    ctrl.reset(robot_arm_cart.to_deviation(phys))
+    try:
+        if args.model == "robot_arm_cart":
+            ocp = robot_problem(args.controller, args.config)
+            ctrl = RTIController(ocp, terminal_polytope(args.controller) if args.polytope else None,
+                                 presolve=args.presolve)
+            phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else _numbers(args.x0, "--x0", 4, None)
+            x0 = robot_arm_cart.to_deviation(phys)
+        else:
+            ctrl, x0 = _model_controller(args)
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    ctrl.reset(x0)
     print(export_c(ctrl, args.folder))
     return 0
 

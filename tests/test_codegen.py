@@ -2,11 +2,10 @@
 from pathlib import Path
 
 import pytest
+import sympy as sp
 
-sp = pytest.importorskip("sympy", reason="codegen tests need the 'codegen' extra (sympy)")
-
-from codegen import FeedbackLinearisation, ModelSpec, generate_source, load_spec  # noqa: E402
-from codegen.specs import SPECS  # noqa: E402
+from codegen import FeedbackLinearisation, ModelSpec, generate_source, load_spec
+from codegen.specs import SPECS
 
 MODELS = Path(__file__).resolve().parent.parent / "rti_qih" / "models"
 

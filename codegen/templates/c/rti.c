@@ -170,7 +170,6 @@ static double scale_u(double v, int r) { return v < INF ? v * rti_E[r] : INF; }
 /* Scaled QP values of interval k from the RK4 results (write_qp_values + scale_qp_values). */
 static void write_interval(int k)
 {
-    const double inv_l1 = 1.0 / w_path;
     int i, j, a, b;
     for (i = 0; i < RTI_NX; ++i) {
         int r = RTI_ROW_DYN + k * RTI_NX + i, p;
@@ -194,6 +193,7 @@ static void write_interval(int k)
     }
 #if RTI_NH > 0
     {
+        const double inv_l1 = 1.0 / w_path;
         int gi;
         for (gi = 0; gi < RTI_G; ++gi) {
             for (i = 0; i < RTI_NH; ++i) {
