@@ -372,7 +372,7 @@ def main(argv=None) -> int:
     parser.add_argument("--polytope", action="store_true", help="polytopic terminal set (default: linearised ellipsoid)")
     parser.add_argument("--x0", default=None,
                         help="start-up state: robot PHI_DEG,DPHI,R,DR (default Table 1 state 1); other models "
-                             "X1,...,XN in the model's coordinates (default the origin)")
+                             "X1,...,XN in the model's coordinates (default the origin; write --x0=-1,2 for a leading minus)")
     parser.add_argument("--presolve", action="store_true",
                         help="export RTIController(presolve=True): the feedback continues from a presolve")
     args = parser.parse_args(argv)
