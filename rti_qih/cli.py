@@ -128,13 +128,20 @@ def _terminal_choice(args) -> tuple[str, int | None]:
 
 
 def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
-             duration: float, presolve: bool = False):
+             duration: float, presolve: bool = False, fine_grid: bool = True):
     """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
     every step of ``duration`` [s].  Every timed closed loop gets a fresh controller, so its result
-    equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process."""
+    equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process.
+    A duration beyond what the closed loop records (with the plant's fine grid, or streamed:
+    ``fine_grid=False``) is a CliError before anything is allocated."""
+    from rti_qih.closed_loop import MAX_SAMPLES, max_samples
     from rti_qih.robot_example import robot_problem, terminal_polytope
 
     ocp = robot_problem(controller, config)
+    limit = max_samples(ocp.model) if fine_grid else MAX_SAMPLES
+    if duration > limit * ocp.delta:
+        raise CliError(f"--duration: at most {limit * ocp.delta:g} s ({limit} samples of {ocp.delta:g} s"
+                       + (", the plant's fine-grid record within 2 GiB" if fine_grid else "") + f"), got {duration:g} s")
     if solver == "nlp":
         from rti_qih.nlp import NLPController
 
@@ -396,7 +403,8 @@ def _cmd_loop(args) -> None:
     from rti_qih.realtime_loop import StatusLine, combined_summary, loop_summary, run_loop
 
     terminal, facets = _terminal_choice(args)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
+    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve,
+                         fine_grid=False)
     budget = ocp.delta if args.budget is None else args.budget
     period = (ocp.delta if args.period is None else args.period) if args.paced else None
     if args.period is not None and not args.paced:
@@ -408,7 +416,8 @@ def _cmd_loop(args) -> None:
     for label, x0 in zip(labels, states):
         status = StatusLine(f"x0 = {label}") if live else None
         try:
-            res = run_loop(make(), ocp, x0, args.duration, budget_s=budget, period_s=period, on_step=status)
+            res = run_loop(make(), ocp, x0, args.duration, budget_s=budget, period_s=period, on_step=status,
+                           fine_grid=False)  # streamed: memory ~0.3 kB per sample (records for the percentiles)
         finally:
             if status is not None:
                 status.close()

@@ -19,6 +19,11 @@ from rti_qih.model import Model
 from rti_qih.ocp import OCP
 from rti_qih.validation import as_finite_array, positive_float, positive_int
 
+#: Memory of a closed loop's fine-grid record and its evaluation (see :func:`max_samples`).
+MAX_RECORD_BYTES = 2 << 30
+#: The most samples of one closed loop (its per-sample arrays; 10^7 is 23 days at delta = 0.2 s).
+MAX_SAMPLES = 10_000_000
+
 
 class Controller(Protocol):
     """What the closed loop needs of a controller."""
@@ -36,7 +41,8 @@ class ClosedLoopResult:
     max_input_violation / max_state_violation: largest violation of U / of the path bounds on the
     fine plant grid (0 when respected).  max_abs_path: largest |h(x)| on the fine grid.
     terminal_time: first t_k with E(x_k) <= alpha (None if never).  cpu_time_s: time spent in
-    the controller's reset and step calls.  t_fine, x_fine: the plant on its fine grid.
+    the controller's reset and step calls.  path_min, path_max (nh,): extremes of h(x) on the fine
+    grid.  t_fine, x_fine: the plant on its fine grid (None when simulated with fine_grid=False).
     """
 
     t: np.ndarray
@@ -49,8 +55,10 @@ class ClosedLoopResult:
     terminal_time: float | None
     cpu_time_s: float
     startup_time_s: float
-    t_fine: np.ndarray = field(repr=False)
-    x_fine: np.ndarray = field(repr=False)
+    path_min: np.ndarray
+    path_max: np.ndarray
+    t_fine: np.ndarray | None = field(repr=False)
+    x_fine: np.ndarray | None = field(repr=False)
 
     @property
     def terminal_reached(self) -> bool:
@@ -59,11 +67,14 @@ class ClosedLoopResult:
 
 def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, plant: Model | None = None,
              plant_substeps: int = 200, input_disturbance: Callable | None = None,
-             measurement_noise: Callable | None = None) -> ClosedLoopResult:
+             measurement_noise: Callable | None = None, fine_grid: bool = True) -> ClosedLoopResult:
     """Run ``controller`` for ``duration`` [s] from x0 (nx,) on ``plant`` (default: ocp.model).
 
     input_disturbance(k, u) -> u_plant and measurement_noise(k, x) -> x_measured are optional
-    hooks (k the sample index) for disturbance and noise studies.
+    hooks (k the sample index) for disturbance and noise studies.  fine_grid: keep the plant on
+    its fine grid (``t_fine``, ``x_fine``; at most :func:`max_samples` samples, a one-line
+    ValueError beyond, before anything is allocated); False streams it (cost, margins and
+    violations are the same; memory about (nx + nu) doubles per sample, at most MAX_SAMPLES).
     """
     model = ocp.model
     plant = model if plant is None else plant
@@ -75,17 +86,29 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
     x0 = as_finite_array(x0, "x0", (model.nx,))
     duration = positive_float(duration, "duration")
     substeps = positive_int(plant_substeps, "plant_substeps")
+    if not isinstance(fine_grid, (bool, np.bool_)):
+        raise TypeError(f"fine_grid: expected True or False, got {fine_grid!r}")
     K = int(round(duration / ocp.delta))
     if K < 1 or abs(K * ocp.delta - duration) > 1e-9 * duration:
         raise ValueError(f"duration: expected a positive multiple of delta={ocp.delta} s, got {duration}")
     nx, nu = model.nx, model.nu
+    limit = max_samples(model, substeps) if fine_grid else MAX_SAMPLES
+    if K > limit:
+        raise ValueError(f"duration: at most {limit * ocp.delta:.6g} s ({limit} samples of delta = {ocp.delta:g} s) "
+                         + (f"fit the {MAX_RECORD_BYTES >> 30} GiB record of the plant's fine grid ({substeps} "
+                            "points per sample; fine_grid=False streams it)" if fine_grid else
+                            "per closed loop") + f", got {duration:g} s")
     hp = ocp.delta / substeps
     t = np.arange(K + 1) * ocp.delta
     xs = np.empty((K + 1, nx))
     us = np.empty((K, nu))
-    x_fine = np.empty((K * substeps + 1, nx))
-    u_fine = np.empty((K * substeps + 1, nu))
-    xs[0] = x_fine[0] = x0
+    x_fine = np.empty((K * substeps + 1, nx)) if fine_grid else None
+    seg_x = np.empty((substeps + 1, nx))  # the plant over one sample (both ends)
+    seg_u = np.empty((substeps + 1, nu))
+    xs[0] = x0
+    W, kind = ocp.W, ocp.terminal.kind
+    cost, input_violation = 0.0, 0.0
+    h_lo, h_hi = np.full(model.nh, np.inf), np.full(model.nh, -np.inf)
     cpu = 0.0
     t0 = time.perf_counter()
     controller.reset(x0)
@@ -100,30 +123,37 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
         us[k] = u
         u_plant = u if input_disturbance is None else as_finite_array(
             input_disturbance(k, u.copy()), "input_disturbance (its return value)", (nu,))
-        base = k * substeps
+        seg_x[0] = xs[k]
         for j in range(substeps):
-            plant.kernels.rk4_simulate(x_fine[base + j], u_plant, plant.p, hp, 1, x_fine[base + j + 1])
-        u_fine[base:base + substeps] = u_plant
-        xs[k + 1] = x_fine[base + substeps]
-    u_fine[-1] = us[-1]
-    # stage cost of the controller along the plant: Simpson's rule per interval (even substeps)
-    y, _, _ = model.stage_output(x_fine, u_fine, ocp.terminal.kind)
-    W = ocp.W
-    F = np.einsum("ni,ij,nj->n", y, W, y)
-    cost = 0.0
-    for k in range(K):
-        seg = F[k * substeps:(k + 1) * substeps + 1].copy()
-        y_end, _, _ = model.stage_output(x_fine[(k + 1) * substeps], us[k], ocp.terminal.kind)
-        seg[-1] = y_end @ W @ y_end  # the input on [t_k, t_k+1) holds up to t_k+1
-        cost += _simpson(seg, hp)
-    hvals = model.path(x_fine)
-    state_violation = float(np.max(np.maximum(hvals - ocp.h_max, ocp.h_min - hvals), initial=0.0))
-    input_violation = float(np.max(np.maximum(us - ocp.u_max, ocp.u_min - us), initial=0.0))
+            plant.kernels.rk4_simulate(seg_x[j], u_plant, plant.p, hp, 1, seg_x[j + 1])
+        xs[k + 1] = seg_x[substeps]
+        if fine_grid:
+            x_fine[k * substeps:(k + 1) * substeps + 1] = seg_x
+        # stage cost of the controller along the plant (Simpson's rule); the input on [t_k, t_k+1)
+        # holds up to t_k+1 (the same input at both ends of the sample)
+        seg_u[:] = u_plant
+        y, _, _ = model.stage_output(seg_x, seg_u, kind)
+        cost += _simpson(np.einsum("ni,ij,nj->n", y, W, y), hp)
+        hv = model.path(seg_x)
+        np.minimum(h_lo, hv.min(axis=0, initial=np.inf), out=h_lo)
+        np.maximum(h_hi, hv.max(axis=0, initial=-np.inf), out=h_hi)
+        input_violation = max(input_violation, float(np.max(np.maximum(u - ocp.u_max, ocp.u_min - u), initial=0.0)))
+    state_violation = float(np.max(np.maximum(h_hi - ocp.h_max, ocp.h_min - h_lo), initial=0.0))
     levels = ocp.terminal.level(model, xs)
     inside = np.flatnonzero(levels <= ocp.terminal.alpha)
     return ClosedLoopResult(t, xs, us, float(cost), max(input_violation, 0.0), max(state_violation, 0.0),
-                            float(np.max(np.abs(hvals), initial=0.0)), float(t[inside[0]]) if inside.size else None,
-                            cpu, startup, np.arange(K * substeps + 1) * hp, x_fine)
+                            float(np.max(np.maximum(np.abs(h_lo), np.abs(h_hi)), initial=0.0)),
+                            float(t[inside[0]]) if inside.size else None, cpu, startup, h_lo, h_hi,
+                            np.arange(K * substeps + 1) * hp if fine_grid else None, x_fine)
+
+
+def max_samples(model: Model, plant_substeps: int = 200) -> int:
+    """The most samples a closed loop with the fine-grid record (``fine_grid=True``) takes: the
+    record and its evaluation (states, inputs, stage outputs and their Jacobians, path values:
+    2 (nx + nu) + ny (1 + nx + nu) + nh + 1 doubles per fine point) within MAX_RECORD_BYTES."""
+    ny = model.nx + model.nu
+    per_point = 8 * (2 * (model.nx + model.nu) + ny * (1 + model.nx + model.nu) + model.nh + 1)
+    return min(MAX_SAMPLES, MAX_RECORD_BYTES // (per_point * plant_substeps))
 
 
 def _simpson(values: np.ndarray, h: float) -> float:

@@ -23,6 +23,10 @@ CONFIGURATIONS = {
 }
 
 
+#: The most RK4 steps over the horizon (N M): the linearisation stores sensitivities at each.
+MAX_GRID_POINTS = 100_000
+
+
 @dataclass(frozen=True)
 class OCP:
     """A validated, discretised instance of Problem 1.  Build with :func:`make_ocp`.
@@ -90,6 +94,9 @@ def make_ocp(model: Model, terminal: TerminalDesign, delta: float, h: float, N: 
         raise TypeError(f"path_on_grid: expected True or False, got {path_on_grid!r}")
     M = substeps(delta, h)
     N = positive_int(N, "N")
+    if N * M > MAX_GRID_POINTS:
+        raise ValueError(f"N, h: at most {MAX_GRID_POINTS} RK4 steps over the horizon (N delta / h), got N = {N} "
+                         f"intervals of M = {M} steps")
     bounds = {}
     for name, value, default, n in (("u_min", u_min, model.u_min, model.nu), ("u_max", u_max, model.u_max, model.nu),
                                     ("h_min", h_min, model.h_min, model.nh), ("h_max", h_max, model.h_max, model.nh)):

@@ -97,6 +97,15 @@ def roundness(P, alpha, polytope: Polytope) -> float:
     return float(np.min(polytope.h / support))
 
 
+#: Memory of the pairwise differences that spread the facet normals (facets^2 n doubles).
+MAX_SPREAD_BYTES = 1 << 30
+
+
+def max_facets(n: int) -> int:
+    """The most facets :func:`inner_polytope` builds in n dimensions (see MAX_SPREAD_BYTES)."""
+    return math.isqrt(MAX_SPREAD_BYTES // (8 * n))
+
+
 def inner_polytope(P, alpha, facets=None, method=None, seed=0, mc_samples=DEFAULT_MC_SAMPLES) -> Polytope:
     """Polytope H x <= h contained in {x : x' P x <= alpha} (verified on its vertices).
 
@@ -115,6 +124,9 @@ def inner_polytope(P, alpha, facets=None, method=None, seed=0, mc_samples=DEFAUL
     if facets < n + 1:
         raise ValueError(f"facets: at least n + 1 = {n + 1} half-spaces are needed to bound a polytope "
                          f"in {n} dimensions, got {facets}")
+    if facets > max_facets(n):
+        raise ValueError(f"facets: at most {max_facets(n)} in {n} dimensions (spreading the normals takes "
+                         f"facets^2 n doubles, limit {MAX_SPREAD_BYTES >> 30} GiB), got {facets}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     mc_samples = positive_int(mc_samples, "mc_samples")

@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from rti_qih.closed_loop import ClosedLoopResult, simulate
+from rti_qih.closed_loop import MAX_SAMPLES, ClosedLoopResult, simulate
 from rti_qih.latency import percentiles_us, phase_latency_us
 from rti_qih.ocp import OCP
 from rti_qih.rti import RTIController
@@ -233,10 +233,13 @@ def run_loop(ctrl: RTIController, ocp: OCP, x0, duration: float = 10.0, *, budge
 
     period_s: None as fast as possible, else the paced wall-clock period [s].  simulate_options go
     to :func:`rti_qih.closed_loop.simulate` (plant, plant_substeps, input_disturbance,
-    measurement_noise).  OSQP's time limit is back at "none" afterwards.
+    measurement_noise, fine_grid: False for long loops, which then stream the plant's fine grid).  OSQP's time limit is back at "none" afterwards.
     """
     budget_s = ocp.delta if budget_s is None else budget_s
-    K = int(round(duration / ocp.delta))
+    K = int(round(positive_float(duration, "duration") / ocp.delta))
+    if K > MAX_SAMPLES:
+        raise ValueError(f"duration: at most {MAX_SAMPLES * ocp.delta:g} s ({MAX_SAMPLES} samples of delta = "
+                         f"{ocp.delta:g} s) per loop, got {duration:g} s")
     loop = BudgetedController(ctrl, budget_s, period_s=period_s, on_step=on_step, capacity=max(K, 1))
     gc_was_enabled = gc.isenabled()
     gc.disable()
@@ -254,7 +257,6 @@ def loop_summary(result: LoopResult, ocp: OCP) -> dict:
     """Misses, fallbacks, latency percentiles, constraint margins and cost of one loop (JSON-able);
     state_margin is None for a model without path constraints."""
     s, res = result.steps, result.closed_loop
-    hv = ocp.model.path(res.x_fine)
     u_abs_max = np.abs(res.u).max(axis=0)
     counts: dict[str, int] = {}
     for name in s.status:
@@ -270,7 +272,7 @@ def loop_summary(result: LoopResult, ocp: OCP) -> dict:
         "osqp_iterations": {"p50": float(np.median(s.iterations)), "max": int(s.iterations.max())},
         "cost": res.cost,
         "input_margin": (np.asarray(ocp.u_max) - u_abs_max).tolist(),
-        "state_margin": (float(min(np.min(ocp.h_max - hv.max(axis=0)), np.min(hv.min(axis=0) - ocp.h_min)))
+        "state_margin": (float(min(np.min(ocp.h_max - res.path_max), np.min(res.path_min - ocp.h_min)))
                          if ocp.model.nh else None),  # no path constraints: no margin
         "max_input_violation": res.max_input_violation,
         "max_state_violation": res.max_state_violation,

@@ -151,7 +151,13 @@ class StepRecords:
     recovering), presolve_iterations the ADMM iterations of the prepare's presolve (0: none).
     """
 
+    #: The most steps a record holds (about (nx + 11) 8-byte values a step: 1.2 GB for nx = 4).
+    MAX_CAPACITY = 10_000_000
+
     def __init__(self, capacity: int, nx: int):
+        capacity = positive_int(capacity, "record_capacity")
+        if capacity > self.MAX_CAPACITY:
+            raise ValueError(f"record_capacity: at most {self.MAX_CAPACITY} steps, got {capacity}")
         self.capacity = capacity
         self.count = 0
         self.prepare_ns = np.zeros(capacity, dtype=np.int64)
