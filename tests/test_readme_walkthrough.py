@@ -1,0 +1,59 @@
+"""The README's "Your own model" walkthrough, run exactly as printed in a temporary folder.
+
+Each fenced block after a ``<!-- walkthrough: KIND -->`` marker is taken verbatim: ``file NAME``
+blocks are written to NAME, consecutive ``python`` blocks run as one session (the walkthrough
+continues its variables), ``shell`` blocks run in bash, all in the README's order."""
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+MARKED = re.compile(r"<!-- walkthrough: (file \S+|python|shell) -->\n```\w*\n(.*?)```", re.S)
+
+
+def walkthrough() -> list[tuple[str, str]]:
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("### Your own model"):]
+    section = section[:section.index("\n## ")]
+    return MARKED.findall(section)
+
+
+def test_walkthrough_has_every_step():
+    kinds = [k.split()[0] for k, _ in walkthrough()]
+    assert kinds == ["file", "python", "python", "shell", "shell"]
+
+
+@pytest.mark.skipif(shutil.which("make") is None or shutil.which("gcc") is None, reason="needs make and gcc")
+def test_walkthrough_runs_as_printed(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RTI_QIH_CACHE_DIR": str(tmp_path / "cache")}
+    outputs, session = [], []
+
+    def run(cmd):
+        out = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, f"{cmd}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
+        outputs.append(out.stdout)
+
+    for kind, body in walkthrough():
+        if kind.startswith("file"):
+            (tmp_path / kind.split()[1]).write_text(body)
+        elif kind == "python":
+            session.append(body)
+        else:
+            if session:
+                run([sys.executable, "-c", "\n".join(session)])
+                session = []
+            run(["bash", "-c", f"set -e\n{body}"])
+    python_out, bench_out = outputs[0], outputs[1]
+    printed = re.search(r"It prints `(alpha = [^`]+)` and `(cost [^`]+)`", (ROOT / "README.md").read_text())
+    assert printed and python_out.splitlines() == [printed.group(1), printed.group(2)]
+    run_c = json.loads(bench_out.splitlines()[-1])
+    assert set(run_c["status"]) == {1} and np.linalg.norm(run_c["final_state"]) < 0.02
+    assert (tmp_path / "pendulum_cli" / "librti.a").is_file()
+    assert list((tmp_path / "cache").glob("pendulum-*/pendulum_kernels.py"))
