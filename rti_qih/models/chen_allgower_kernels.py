@@ -214,7 +214,7 @@ def terminal_law(kind, x, K, p, u):
 # Model-independent RK4 kernels (from codegen/templates/rk4_kernels.py.in).  They call the
 # model kernels above by name, so each generated module is self-contained and caches.
 #
-# Discretisation of Problem 1 (DESIGN §1): piecewise-constant input over an interval of M RK4
+# Discretisation of Problem 1 (docs/design.md §1): piecewise-constant input over an interval of M RK4
 # steps of size h; the stage-cost integral is an extra quadrature state qdot = F(x, u) of the
 # same RK4, F = y' W y with the least-squares output y of `stage_output` (kind 0 or 1), so
 #     q = sum_j sum_i c_i F(X_ji, u),  c = h/6 (1, 2, 2, 1),  X_ji the RK4 stage points.
