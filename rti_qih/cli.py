@@ -262,6 +262,25 @@ def _cmd_terminal(args) -> None:
     _emit(args, report, format_terminal_report(report))
 
 
+def _output_folder(path, flag: str) -> Path:
+    """The folder of a verb's PNGs (created when its parent exists); CliError otherwise."""
+    folder = Path(path)
+    if not folder.is_dir():
+        if not folder.parent.is_dir():
+            raise CliError(f"{flag}: directory {str(folder.parent)!r} does not exist")
+        try:
+            folder.mkdir()
+        except OSError as exc:
+            raise CliError(f"{flag}: cannot create {str(folder)!r}: {exc.strerror or exc}") from None
+    return folder
+
+
+def _add_out(p) -> None:
+    p.add_argument("--out", default=".", metavar="DIR",
+                   help="folder of the PNGs (default: the current folder; created if missing); a relative PNG "
+                        "path below is taken inside it")
+
+
 def _cmd_table1(args) -> None:
     from rti_qih.reproduction import format_table1, table1
 
@@ -273,6 +292,8 @@ def _cmd_fig1(args) -> None:
     from rti_qih.reproduction import fig1
 
     out = Path(args.out)
+    if out.suffix.lower() != ".png":  # a folder: fig1.png (and the overview) inside it
+        out = _output_folder(out, "--out") / "fig1.png"
     if not out.parent.is_dir():
         raise CliError(f"--out: directory {str(out.parent)!r} does not exist")
     if not 1 <= args.state <= 4:
@@ -286,7 +307,7 @@ def _cmd_demo(args) -> None:
 
     t_wall = time.perf_counter()
     terminal, facets = _terminal_choice(args)
-    plot = None if args.no_plot else Path(args.plot)
+    plot = None if args.no_plot else _output_folder(args.out, "--out") / args.plot
     if plot is not None and not plot.parent.is_dir():
         raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
     states_phys = np.array(robot_arm_cart.TABLE1_STATES)
@@ -461,10 +482,11 @@ def _cmd_profile(args) -> None:
     terminal, facets = _terminal_choice(args)
     plots = {}
     if not args.no_plot:
-        for key, path in (("histogram", args.histogram), ("timeseries", args.timeseries)):
+        folder = _output_folder(args.out, "--out")
+        for key, path in (("histogram", folder / args.histogram), ("timeseries", folder / args.timeseries)):
             if not Path(path).parent.is_dir():
                 raise CliError(f"--{key}: directory {str(Path(path).parent)!r} does not exist")
-            plots[key] = path
+            plots[key] = str(path)
     ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
     labels, states = _loop_states(args)
     prof = profile_closed_loops(ocp, make, states, labels, args.duration, args.controller, args.config)
@@ -528,6 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem(demo)
     _add_rti_options(demo)
     _add_duration(demo, "simulated time per state")
+    _add_out(demo)
     demo.add_argument("--plot", default="rti_qih_demo.png", metavar="PATH",
                       help="PNG of the time profiles (default rti_qih_demo.png in the current directory)")
     demo.add_argument("--no-plot", action="store_true", help="do not write the PNG")
@@ -579,7 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "solid, B dash-dot) for one Table 1 state, and a four-state overview.")
     f1.add_argument("--state", type=int, default=1, help="Table 1 state number 1..4 (default 1)")
     f1.add_argument("--solver", choices=("nlp", "rti"), default="nlp", help="closed loops with the NLP or the RTI")
-    f1.add_argument("--out", default="fig1.png", help="PNG path (the overview is written beside it)")
+    f1.add_argument("--out", default="fig1.png", metavar="DIR|PATH",
+                    help="folder of fig1.png, or its PNG path (default fig1.png in the current folder); the "
+                         "overview is written beside it")
 
     loop = _verb(sub, _cmd_loop, "loop", help="time-budgeted real-time loop against the simulated plant",
                  description="The RTI against the simulated plant with a compute budget per sample "
@@ -617,6 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rti_options(prof)
     _add_x0(prof, required=False)
     _add_duration(prof, "simulated time per state")
+    _add_out(prof)
     prof.add_argument("--histogram", default="rti_qih_latency_hist.png", metavar="PATH",
                       help="PNG of the per-phase histograms (default rti_qih_latency_hist.png)")
     prof.add_argument("--timeseries", default="rti_qih_latency_timeseries.png", metavar="PATH",
