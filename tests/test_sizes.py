@@ -63,13 +63,22 @@ def test_simulate_checks_the_duration_before_the_controller_starts(ocp):
 
 
 def test_streamed_closed_loop_equals_the_recorded_one_in_bounded_memory(ocp):
-    x0 = np.array([-0.683, -0.864])
-    full = simulate(RTIController(ocp), ocp, x0, 2.0)
-    streamed = simulate(RTIController(ocp), ocp, x0, 2.0, fine_grid=False)
-    assert streamed.x_fine is None and full.x_fine.shape == (20 * 200 + 1, 2)
+    from rti_qih.models import robot_arm_cart
+    from rti_qih.robot_example import robot_problem
+
+    robot = robot_problem("A", "realtime")  # Table 1 state 2 starts on the path bound: margins matter
+    x_robot = robot_arm_cart.table1_states()[1]
+    full = simulate(RTIController(robot), robot, x_robot, 2.0)
+    streamed = simulate(RTIController(robot), robot, x_robot, 2.0, fine_grid=False)
+    assert streamed.x_fine is None and full.x_fine.shape == (10 * 200 + 1, 4)
     for name in ("cost", "max_input_violation", "max_state_violation", "max_abs_path", "terminal_time"):
         assert getattr(streamed, name) == getattr(full, name), name
+    hv = robot.model.path(full.x_fine)  # the extremes from the recorded fine grid
+    np.testing.assert_array_equal(streamed.path_min, hv.min(axis=0))
+    np.testing.assert_array_equal(streamed.path_max, hv.max(axis=0))
+    assert full.max_abs_path == np.abs(hv).max() > 0.99 * robot_arm_cart.X1_MAX
     np.testing.assert_array_equal(streamed.x, full.x)
+    x0 = np.array([-0.683, -0.864])
     duration = 100.0  # 1000 samples: a fine-grid record of 1000 * 200 * 19 doubles = 29 MiB
     ctrl = RTIController(ocp, record_capacity=1000)
     simulate(ctrl, ocp, x0, 1.0, fine_grid=False)  # compiled and warm
