@@ -174,7 +174,7 @@ def test_default_cache_folder_follows_the_platform_and_the_environment(monkeypat
     if sys.platform.startswith("linux"):
         monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
         assert default_cache_dir() == tmp_path / "xdg" / "rti_qih"
-    assert ROOT not in default_cache_dir().parents
+    assert ROOT not in default_cache_dir().parents and default_cache_dir().name == "rti_qih"
 
 
 @pytest.mark.parametrize("bad, match", [("missing.py", "existing .py file"), ("not_python.txt", "existing .py file"),
