@@ -276,15 +276,20 @@ def osqp_codegen(controller: "RTIController", folder: Path) -> Path:
 
 # -- the folder -------------------------------------------------------------------------------
 
-def export_c(controller: "RTIController", folder) -> Path:
+def export_c(controller: "RTIController", folder, spec: ModelSpec | None = None) -> Path:
     """Write the standalone C controller of ``controller`` into ``folder``; return its path.
 
     The plan, duals, multiplier estimate and rho the controller holds at export time become
     the default start (``rti_init``); call ``controller.reset(x0)`` first to export the
-    start-up plan at x0 (``rti_set_plan`` loads any other plan at run time)."""
+    start-up plan at x0 (``rti_set_plan`` loads any other plan at run time).  spec: the model's
+    ModelSpec, needed only for a model built from a kernel module of its own (``Model(module)``);
+    models from ``Model.from_spec`` and the shipped ones know theirs."""
+    if spec is None:
+        spec = controller.model.symbolic_spec()
+    elif not isinstance(spec, ModelSpec) or spec.name != controller.model.name:
+        raise ValueError(f"spec: expected the ModelSpec of model {controller.model.name!r}, got {spec!r:.80}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    spec = controller.model.symbolic_spec()
     (folder / "rti_model.h").write_text(model_source(spec, controller.kind))
     header, source = data_source(controller)
     (folder / "rti_data.h").write_text(header)

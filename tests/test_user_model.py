@@ -205,3 +205,26 @@ def test_codegen_command_line_writes_a_spec_file_module(tmp_path):
 
     written = (tmp_path / "gen" / "leaky_kernels.py").read_text()
     assert written == generate_source(load_spec_file(spec_path), "leaky_spec.py")
+
+
+def test_export_c_of_a_model_from_a_module_on_disk_needs_its_spec(tmp_path):
+    import importlib.util
+
+    from codegen import write_model
+    from codegen.c_export import export_c, model_source
+    from codegen.kernel_cache import load_spec_file
+
+    spec_path = tmp_path / "leaky_spec.py"
+    spec_path.write_text(SPEC_FILE % "2.0")
+    spec = load_spec_file(spec_path)
+    path = write_model(spec, "leaky_spec.py", tmp_path / "gen")
+    loader = importlib.util.spec_from_file_location("leaky_kernels_on_disk", path)
+    module = importlib.util.module_from_spec(loader)
+    loader.loader.exec_module(module)
+    model = Model(module)
+    ocp = make_ocp(model, design_B(model, np.eye(1), np.eye(1), 1.0), 0.1, 0.02, 5)
+    ctrl = RTIController(ocp)
+    with pytest.raises(ValueError, match="its spec is unknown"):
+        export_c(ctrl, tmp_path / "c")
+    export_c(ctrl, tmp_path / "c", spec=spec)
+    assert (tmp_path / "c" / "rti_model.h").read_text() == model_source(spec, ctrl.kind)
