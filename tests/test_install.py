@@ -49,7 +49,9 @@ def test_wheel_install_exports_builds_and_runs(tmp_path):
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], tmp_path, env)
     python = venv / "bin" / "python"
-    _run([str(python), "-m", "pip", "install", "-q", "--no-deps", str(wheel)], tmp_path, env)
+    # --force-reinstall: where the project is already installed (CI's editable install), pip would
+    # otherwise keep that one; the venv gets its own copy, the outside one is left alone
+    _run([str(python), "-m", "pip", "install", "-q", "--no-deps", "--force-reinstall", str(wheel)], tmp_path, env)
     work = tmp_path / "work"
     work.mkdir()
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env['PATH']}"  # `python` of the README command is the venv's
