@@ -23,8 +23,9 @@ from rti_qih.terminal import design_A, design_B, lqr_gain
 ROOT = Path(__file__).resolve().parent.parent
 C_COMPILER = __import__("rti_qih.c_harness", fromlist=["compiler"]).compiler()
 needs_cc = pytest.mark.skipif(C_COMPILER is None, reason="no C compiler")
-#: (nx, nu, nh, feedback linearisation)
-SHAPES = [(2, 1, 0, True), (3, 1, 1, False), (5, 2, 2, True), (8, 2, 1, False)]
+#: (nx, nu, nh, feedback linearisation); each new model costs ~25 s of Numba compilation, so the
+#: model with the map also runs design B (the quadratic kind), and nx = 4 is the shipped models'
+SHAPES = [(2, 1, 0, True), (5, 2, 2, True), (8, 2, 1, False)]
 
 
 @pytest.fixture(scope="session")
@@ -32,10 +33,10 @@ def kernel_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("kernel_cache")
 
 
-def _problem(shape, cache, N=10):
+def _problem(shape, cache, N=10, controller=None):
     model = Model.from_spec(chain_spec(*shape), cache_dir=cache)
     Q, R = np.eye(model.nx), np.eye(model.nu)
-    if shape[3]:
+    if (controller or ("A" if shape[3] else "B")) == "A":
         design = design_A(model, Q, R)
     else:
         A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
@@ -66,6 +67,10 @@ def test_every_shape_runs_the_rti_with_both_terminal_sets_and_the_real_time_loop
     summary = loop_summary(loop, ocp)
     assert summary["samples"] == 10 and summary["inputs_finite"]
     assert (summary["state_margin"] is None) == (model.nh == 0)
+    if model.has_feedback_linearisation:  # design B on the same model (its quadratic output kind)
+        ocp_b = _problem(shape, kernel_cache, controller="B")
+        assert ocp_b.terminal.controller == "B" and ocp_b.terminal.kind == 0
+        _check_loop(simulate(RTIController(ocp_b), ocp_b, x0, 2.0), ocp_b, x0)
 
 
 def test_no_path_constraints_rti_and_nlp_agree(kernel_cache):
