@@ -110,6 +110,8 @@ def test_c_export_of_a_spec_model_matches_python(shape, kernel_cache, tmp_path):
     ocp = _problem(shape, kernel_cache)
     py = RTIController(ocp)
     c = CController(py, tmp_path / "c")
+    warnings = [ln for ln in c.build_log.splitlines() if "warning:" in ln and "/osqp/" not in ln]
+    assert not warnings, warnings  # the template compiles cleanly for this shape (nh = 0 included)
     out = lockstep(py, c, np.full(ocp.model.nx, 0.3), 1.0)
     assert out["max_rel_input_error"] < 1e-9
     np.testing.assert_array_equal(out["status_py"], out["status_c"])
