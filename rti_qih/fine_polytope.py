@@ -244,14 +244,25 @@ def covering_cosine(G: int, m: int) -> float:
     Exact (up to round-off): the minimum over every cell (up to a permutation of the axes, which
     leaves the angle unchanged) of the minimum over its 2^m corners of
     cos = (1 + q'c) / sqrt((1 + |q|^2)(1 + |c|^2)) for corner q and centre c.  When that enumeration
-    would exceed _EXACT_CERTIFICATE_LIMIT corner evaluations, the rigorous bound angle <= sum over the
-    axes of |atan(q_k) - atan(c_k)| (the speed of the gnomonic map along one axis is at most
-    1 / (1 + p_k^2) on a face) is used instead: cos(m * the largest half-cell angle).
+    would exceed _EXACT_CERTIFICATE_LIMIT corner evaluations, the smaller of two rigorous bounds on
+    the angle is used instead: the sum over the axes of |atan(q_k) - atan(c_k)| (the speed of the
+    gnomonic map along one axis is at most 1 / (1 + p_k^2) on a face), and the arc length of the
+    straight segment from centre to corner, at most |q - c| / sqrt(1 + min |p|^2) over the cell.
     """
     edges, centres = _grid(G)
     if math.comb(G + m - 1, m) * 2 ** m > _EXACT_CERTIFICATE_LIMIT:
+        # per-axis bound: the arc from centre to corner, one axis at a time, is at most the sum of the
+        # axes' angle changes (the map's speed along axis k is at most 1 / (1 + p_k^2))
         half = np.maximum(np.arctan(centres) - np.arctan(edges[:-1]), np.arctan(edges[1:]) - np.arctan(centres))
-        angle = m * float(np.max(half))
+        per_axis = m * float(np.max(half))
+        # metric bound: the straight segment centre -> corner has arc length at most
+        # |q - c| / sqrt(1 + min |p|^2) (|du|^2 <= |dp|^2 / (1 + |p|^2)); with w_j, a_j the largest
+        # centre-to-edge distance and the smallest |t| of 1-D cell j, sum_k w_k^2 / (1 + sum_k a_k^2)
+        # <= max_j w_j^2 / (1/m + a_j^2) (the mediant inequality)
+        w = np.maximum(centres - edges[:-1], edges[1:] - centres)
+        a = np.where((edges[:-1] <= 0.0) & (edges[1:] >= 0.0), 0.0, np.minimum(np.abs(edges[:-1]), np.abs(edges[1:])))
+        metric = math.sqrt(float(np.max(w * w / (1.0 / m + a * a))))
+        angle = min(per_axis, metric) * (1.0 + 1e-12)
         if angle >= 0.5 * math.pi:
             return 0.0
         return math.cos(angle)

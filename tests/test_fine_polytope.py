@@ -94,14 +94,24 @@ def test_covering_of_the_default_polytope_on_dense_samples():
                                rtol=1e-12)
 
 
-def test_covering_cosine_exact_matches_the_l1_bound_ordering():
-    """The exact enumeration is tighter than the rigorous per-axis bound cos(m * half-cell angle),
-    and both grow towards 1 with the cells."""
-    for G in (8, 16, 32):
-        exact = covering_cosine(G, 3)
-        bound = math.cos(3 * math.pi / (4 * G))
-        assert bound < exact < 1.0
+def test_covering_bounds_hold_against_the_exact_enumeration(monkeypatch):
+    """Where the exact enumeration is too large (n >= 6) the rigorous bounds take over: on grids small
+    enough to enumerate (n = 4) the bound's angle is at least the exact worst cell's and within 25 %
+    of it; the certified level grows with the cells; the default reaches 0.9999 in any dimension."""
+    from rti_qih import fine_polytope as F
+
+    exact = {G: math.acos(covering_cosine(G, 3)) for G in (8, 20, 40)}
+    monkeypatch.setattr(F, "_EXACT_CERTIFICATE_LIMIT", 0)
+    covering_cosine.cache_clear()
+    try:
+        for G, angle in exact.items():
+            bound = math.acos(covering_cosine(G, 3))
+            assert angle <= bound <= 1.25 * angle
+    finally:
+        covering_cosine.cache_clear()
     assert covering_cosine(16, 3) < covering_cosine(32, 3)
+    for n in (2, 3, 5, 8):
+        assert fine_polytope(np.eye(n), 1.0).level >= DEFAULT_LEVEL
 
 
 # -- the selection ------------------------------------------------------------------------------
