@@ -54,8 +54,9 @@ from rti_qih.validation import positive_float, positive_int, symmetric_matrix
 
 #: The level reached in every direction, as a fraction of alpha (c^2 >= this).
 DEFAULT_LEVEL = 0.9999
-#: Facets carried by each QP.
+#: Facets carried by each QP, and the most accepted (QP rows; the candidate block grows with it).
 DEFAULT_CARRIED = 8
+MAX_CARRIED = 64
 #: The cosine used is the certified one times (1 - this): covers the round-off of the selection's
 #: gnomonic projection and of the certificate's own arithmetic (both ~1e-16).
 COVERING_MARGIN = 1e-12
@@ -191,6 +192,8 @@ def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int = DEFAULT
     carried = positive_int(carried, "carried")
     if carried < n:
         raise ValueError(f"carried: expected at least n = {n} facets (a vertex of P_fine has n), got {carried}")
+    if carried > MAX_CARRIED:
+        raise ValueError(f"carried: at most {MAX_CARRIED} facets per QP (each is a QP row), got {carried}")
     reach = 1
     while (reach + 1) ** m < carried:  # the main face's quadrant of the block holds at least K cells
         reach += 1

@@ -32,12 +32,12 @@ def _peak_bytes(fn):
 
 
 @pytest.mark.parametrize("argv, limit", [
-    (["terminal", "--facets", "100000"], "facets: at most 5792 in 4 dimensions"),
+    (["terminal", "--facets", "100000"], "carried: at most 64 facets per QP"),
     (["closed-loop", "--x0", "0,0,0.3,0", "--duration", "1e9"], "--duration: at most 4793.4 s (23967 samples"),
     (["profile", "--duration", "1e9"], "--duration: at most 4793.4 s"),
     (["demo", "--duration", "1e9"], "--duration: at most 4793.4 s"),
     (["loop", "--duration", "1e9"], "--duration: at most 2e+06 s (10000000 samples"),
-    (["loop", "--terminal", "polytope", "--facets", "10000000"], "facets: at most 5792"),
+    (["loop", "--terminal", "polytope", "--facets", "10000000"], "carried: at most 64 facets per QP"),
 ])
 def test_cli_bad_sizes_are_one_line_errors_before_allocating(argv, limit, capsys):
     peak = _peak_bytes(lambda: cli.main(argv))
