@@ -253,6 +253,12 @@ def _terminal_set(ocp: OCP, terminal):
         if terminal != "polytope":
             raise ValueError(f"terminal: expected 'polytope', 'ellipsoid', a FinePolytope or a Polytope, "
                              f"got {terminal!r}")
+        if ocp.model.nx == 1:  # the ellipsoid is an interval: two facets are exact
+            from rti_qih.polytope import Polytope
+
+            r = math.sqrt(ocp.terminal.alpha / float(ocp.terminal.P[0, 0]))
+            return Polytope(H=np.array([[1.0], [-1.0]]), h=np.array([r, r]), vertices=np.array([[r], [-r]]),
+                            method="interval", volume_ratio=1.0, volume_ratio_se=0.0)
         return fine_polytope(ocp.terminal.P, ocp.terminal.alpha)
     if isinstance(terminal, FinePolytope):
         if terminal.n != ocp.model.nx:
@@ -270,8 +276,9 @@ class RTIController:
 
     terminal: the terminal set of the QP (6d):
       "polytope" (default): the fine polytope inside the terminal ellipsoid,
-        rti_qih.fine_polytope.fine_polytope(P, alpha) (level 0.999 alpha in every direction, 8 facets
-        carried per QP, chosen at each linearisation); or a FinePolytope built with other options;
+        rti_qih.fine_polytope.fine_polytope(P, alpha) (level 0.9999 alpha in every direction, 8 facets
+        carried per QP, chosen at each linearisation; for nx = 1 the interval itself, two rows); or a
+        FinePolytope built with other options;
       "ellipsoid" (or None): one linearised row of E(x_N) <= alpha (an outer approximation away
         from convergence, exact at a fixed point);
       a fixed Polytope (rti_qih.polytope.inner_polytope) inside the ellipsoid (every row in every QP).
