@@ -46,15 +46,20 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 
+from rti_qih import osqp_native, rti_phases
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver
+from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
+                                F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
+                                I_SHIFT_PENDING, I_STATUS, N_FSTATE, N_ISTATE)
 from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights
 from rti_qih.validation import as_finite_array, positive_int
 
@@ -153,7 +158,7 @@ class StepRecords:
 
     def __init__(self, capacity: int, nx: int):
         self.capacity = capacity
-        self.count = 0
+        self.count_array = np.zeros(1, dtype=np.int64)  # steps recorded (written by compiled code too)
         self.prepare_ns = np.zeros(capacity, dtype=np.int64)
         self.feedback_ns = np.zeros(capacity, dtype=np.int64)
         self.status = np.zeros(capacity, dtype=np.int64)
@@ -166,14 +171,19 @@ class StepRecords:
         self.slack_l1 = np.zeros(capacity)
         self.presolve_iterations = np.zeros(capacity, dtype=np.int64)
 
+    @property
+    def count(self) -> int:
+        """Steps recorded since the last clear (the buffer holds the last ``capacity``)."""
+        return int(self.count_array[0])
+
     def clear(self) -> None:
-        self.count = 0
+        self.count_array[0] = 0
 
     def append(self, prepare_ns: int, feedback_ns: int, status: int, osqp_status: int, iterations: int,
                osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray, slack_l1: float,
                presolve_iterations: int) -> None:
         """Record one step (overwrites the oldest once ``capacity`` steps are held)."""
-        i = self.count % self.capacity
+        i = self.count_array[0] % self.capacity
         self.prepare_ns[i] = prepare_ns
         self.feedback_ns[i] = feedback_ns
         self.status[i] = status
@@ -185,7 +195,7 @@ class StepRecords:
         self.plan_xN[i] = plan_xN
         self.slack_l1[i] = slack_l1
         self.presolve_iterations[i] = presolve_iterations
-        self.count += 1
+        self.count_array[0] += 1
 
     def view(self, name: str) -> np.ndarray:
         """The recorded values of ``name`` in step order (the last ``capacity`` steps)."""
@@ -212,6 +222,20 @@ class StartupReport:
     qp_iterations: int
 
 
+class _Slot:
+    """A scalar of the controller's state held in one of its state vectors (``_fstate`` float64,
+    ``_istate`` int64, shared with the compiled phases), read as ``cast``."""
+
+    def __init__(self, vector: str, index: int, cast):
+        self.vector, self.index, self.cast = vector, index, cast
+
+    def __get__(self, obj, owner=None):
+        return self if obj is None else self.cast(getattr(obj, self.vector)[self.index])
+
+    def __set__(self, obj, value) -> None:
+        getattr(obj, self.vector)[self.index] = value
+
+
 class RTIController:
     """Real-time-iteration NMPC of an :class:`OCP`.
 
@@ -224,10 +248,30 @@ class RTIController:
     presolve: solve the prepared QP at the predicted state in prepare() (module docstring): the
     feedback is then about one ADMM iteration, for a second solve per step; False (the default)
     leaves every ADMM iteration to the feedback.
+    compiled: None (default) runs each phase as one compiled call driving OSQP's C API
+    (rti_qih.rti_phases, rti_qih.osqp_native) when OSQP's ABI check passes, else (with a one-line
+    warning) the Python implementation over OSQP's Python API; True requires the compiled path
+    (RuntimeError when it is unavailable); False selects the Python implementation.  Both give
+    the same inputs, statuses and iterations.
     """
 
+    _mu = _Slot("_fstate", F_MU, float)
+    _violation = _Slot("_fstate", F_VIOLATION, float)  # of the last measured state (_embed_state)
+    _solved_l1 = _Slot("_fstate", F_SOLVED_L1, float)  # the path L1 weight of the last QP solved
+    _slack = _Slot("_fstate", F_SLACK, float)
+    _projection = _Slot("_fstate", F_PROJECTION, float)
+    _term_norm = _Slot("_fstate", F_TERM_NORM, float)
+    _last_level = _Slot("_fstate", F_LEVEL, float)
+    _has_plan = _Slot("_istate", I_HAS_PLAN, bool)
+    _shift_pending = _Slot("_istate", I_SHIFT_PENDING, bool)
+    _presolved = _Slot("_istate", I_PRESOLVED, bool)  # the prepared QP was solved at the predicted state
+    _presolve_iterations = _Slot("_istate", I_PRESOLVE_ITERATIONS, int)
+    _status = _Slot("_istate", I_STATUS, int)
+    _prepare_ns = _Slot("_istate", I_PREPARE_NS, int)
+
     def __init__(self, ocp: OCP, polytope: "Polytope | None" = None, settings: dict | None = None,
-                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = False):
+                 record_capacity: int = 20000, path_rows: str = "critical", presolve: bool = False,
+                 compiled: bool | None = None):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         if polytope is not None:
@@ -241,6 +285,8 @@ class RTIController:
         record_capacity = positive_int(record_capacity, "record_capacity")
         if not isinstance(presolve, (bool, np.bool_)):
             raise TypeError(f"presolve: expected True or False, got {presolve!r}")
+        if compiled is not None and not isinstance(compiled, (bool, np.bool_)):
+            raise TypeError(f"compiled: expected None, True or False, got {compiled!r}")
         self.presolve = bool(presolve)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
@@ -263,25 +309,18 @@ class RTIController:
         self.H_poly = np.zeros((1, nx)) if polytope is None else np.ascontiguousarray(polytope.H, dtype=float)
         self.h_poly = np.zeros(1) if polytope is None else np.ascontiguousarray(polytope.h, dtype=float)
         self.u_apply = np.zeros(nu)
+        self._x_shape = (nx,)
+        self.u_law = np.zeros(nu)  # scratch of the compiled fallback (the terminal law at the state)
         self.records = StepRecords(record_capacity, nx)
         self.startup: StartupReport | None = None
-        self._has_plan = False
-        self._shift_pending = False
-        self._prepare_ns = 0
-        self._last_level = 0.0
-        self._status = 0
-        self._slack = self._projection = 0.0
-        self._exact_weights = [ocp.slack_l1, ocp.terminal_slack_l1]
-        self._recovery_weights = [min(ocp.recovery_slack_l1, w) for w in self._exact_weights]
-        self._weights = list(self._exact_weights)  # L1 weights in use (start-up homotopy, recovery)
-        self._at_exact, self._at_recovery = True, self._recovery_weights == self._exact_weights
-        self._violation = 0.0  # of the last measured state (_embed_state)
-        self._solved_l1 = ocp.slack_l1  # the path L1 weight of the last QP solved
-        self._presolved = False  # the prepared QP was solved at the predicted state (presolve)
-        self._presolve_iterations = 0
+        self._fstate, self._istate = np.zeros(N_FSTATE), np.zeros(N_ISTATE, dtype=np.int64)
+        self._exact_weights = np.array([ocp.slack_l1, ocp.terminal_slack_l1], dtype=float)
+        self._recovery_weights = np.minimum(ocp.recovery_slack_l1, self._exact_weights)
+        self._weights = self._fstate[F_W_PATH:F_W_TERM + 1]  # L1 weights in use (start-up homotopy, recovery)
+        self._weights[:] = self._exact_weights
+        self._solved_l1 = ocp.slack_l1
         self._x_last, self._x_pred = np.zeros(nx), np.zeros(nx)  # last measured state, its prediction
         self._term_norm = 1.0
-        self._mu = 0.0
         self.Px_s, self.Ax_s = np.zeros_like(self.Px), np.zeros_like(self.Ax)
         self.q_s, self.l_s, self.u_s = np.zeros(lay.n), np.zeros(lay.m), np.zeros(lay.m)
         # scaling factors: identity for the first (representative) linearisation, then frozen
@@ -313,7 +352,73 @@ class RTIController:
         P, A = lay.matrices()
         P.data[:] = self.Px_s
         A.data[:] = self.Ax_s
-        self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
+        problem = None if compiled is False else osqp_native.abi_problem()
+        if compiled and problem is not None:
+            raise RuntimeError(f"compiled: OSQP's C API cannot be driven directly ({problem})")
+        if problem is not None:
+            warnings.warn(f"rti_qih: OSQP's C API not usable ({problem}); using OSQP's Python API (slower)",
+                          RuntimeWarning, stacklevel=2)
+        if compiled is False or problem is not None:
+            self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
+            self._ws = None
+        else:
+            self.solver = osqp_native.NativeQPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
+            self._ws = self._workspace()
+
+    @property
+    def compiled(self) -> bool:
+        """True when each phase runs as one compiled call over OSQP's C API (rti_qih.rti_phases)."""
+        return self._ws is not None
+
+    def _workspace(self):
+        """The compiled phases' workspace over this controller's arrays and state vectors."""
+        o, lay, lin, sc, m, s, rec = self.ocp, self.layout, self.lin, self.scaling, self.model, self.solver, self.records
+        kind, h, M = int(self.kind), float(o.h), int(o.M)
+        typeof = nb.typeof
+        arg_types = {
+            "linearize_all": tuple(typeof(a) for a in (self.xs, self.us, m.p, h, M, kind, lin.W, lin.w_diag, lin.xsub,
+                                                     lin.Ssub, lin.q, lin.g, lin.H, lin.hsub, lin.Jhsub,
+                                                     lin.defects)),
+            "terminal_cost": tuple(typeof(a) for a in (kind, self.xs[0], self.P, m.p, self.dE, self.HE)),
+            "shift_trajectory": tuple(typeof(a) for a in (kind, self.xs, self.us, self.K, m.p, h, M, o.u_min,
+                                                        o.u_max)),
+            "rk4_simulate": tuple(typeof(a) for a in (self._x_last, self.u_apply, m.p, h, M, self._x_pred)),
+            "rollout_terminal_law": tuple(typeof(a) for a in (kind, self.xs[0], self.K, m.p, h, M, o.u_min, o.u_max,
+                                                            self.xs, self.us)),
+            "terminal_law": tuple(typeof(a) for a in (kind, self.xs[0], self.K, m.p, self.u_law)),
+        }
+        kern = rti_phases.make_kernels(m.kernels, arg_types)
+        values = {
+            "kern": kern, "solver": s.address, "sol_x": s.x, "sol_y": s.y, "osqp_status": s.status_val,
+            "osqp_iter": s.iterations, "osqp_time": s.solve_time, "check_termination": s.check_termination,
+            "kind": kind, "K": self.K, "P": self.P, "p": m.p, "h": h, "M": M, "W": lin.W, "w_diag": lin.w_diag,
+            "u_min": o.u_min, "u_max": o.u_max, "h_min": o.h_min, "h_max": o.h_max, "alpha": float(o.terminal.alpha),
+            "slack_l2": float(o.slack_l2), "terminal_slack_l2": float(o.terminal_slack_l2),
+            "recovery_threshold": float(o.recovery_threshold), "exact_weights": self._exact_weights,
+            "recovery_weights": self._recovery_weights, "presolve": self.presolve,
+            "xsub": lin.xsub, "Ssub": lin.Ssub, "qcost": lin.q, "g": lin.g, "H": lin.H, "hsub": lin.hsub,
+            "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
+            "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply,
+            "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law,
+            "grid": lay.grid, "critical": lay.critical_path_rows, "linearised_ellipsoid": lay.linearised_ellipsoid,
+            "pos_dynA": lay.pos_dynA, "pos_dynB": lay.pos_dynB, "pos_path": lay.pos_path,
+            "pos_path_s": lay.pos_path_s, "pos_Pblk": lay.pos_Pblk, "pos_Pterm": lay.pos_Pterm,
+            "pos_Pslack": lay.pos_Pslack, "pos_term": lay.pos_term, "pos_term_s": lay.pos_term_s,
+            "row_dyn": lay.row_dyn, "row_in": lay.row_in, "row_path": lay.row_path, "row_term": lay.row_term,
+            "row_slack": lay.row_slack, "col_s0": lay.col_s0, "col_sT": lay.col_sT, "dual_shift": lay.dual_shift,
+            "Px": self.Px, "Ax": self.Ax, "q": self.q, "l": self.l, "u": self.u, "P_factor": self._P_factor,
+            "A_factor": self._A_factor, "q_factor": self._q_factor, "E_row": self._E_row, "Px_s": self.Px_s,
+            "Ax_s": self.Ax_s, "q_s": self.q_s, "l_s": self.l_s, "u_s": self.u_s, "H_poly": self.H_poly,
+            "h_poly": self.h_poly, "D": sc.D, "c": float(sc.c), "E_x0": self.E_x0, "D_x0": self.D_x0,
+            "dual_shift_ratio": self.dual_shift_ratio, "z_ws": self.z_ws, "y": self.y, "y_ws": self.y_ws,
+            "fstate": self._fstate, "istate": self._istate,
+            "rec_count": rec.count_array, "rec_prepare_ns": rec.prepare_ns, "rec_status": rec.status,
+            "rec_osqp_status": rec.osqp_status, "rec_iterations": rec.iterations,
+            "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
+            "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
+            "rec_presolve_iterations": rec.presolve_iterations,
+        }
+        return rti_phases.Workspace(*[values[name] for name in rti_phases.WORKSPACE_FIELDS])
 
     # -- phases --------------------------------------------------------------------------
     def _linearise(self) -> None:
@@ -329,7 +434,12 @@ class RTIController:
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
         presolve, solve the QP at the predicted state (see the module docstring)."""
-        self._prepare(self.presolve)
+        if self._ws is None:
+            self._prepare(self.presolve)
+        else:
+            t0 = time.perf_counter_ns()
+            rti_phases.prepare(self._ws, self.presolve)
+            self._istate[I_PREPARE_NS] = time.perf_counter_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
         t0 = time.perf_counter_ns()
@@ -369,9 +479,19 @@ class RTIController:
         from it; the caller decides what to apply).
         """
         t0 = time.perf_counter_ns()
-        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (self.model.nx,)
+        ws = self._ws
+        if ws is not None:
+            if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape:
+                i = rti_phases.feedback(ws, x)  # -1: x not finite
+            else:
+                i = -1
+            if i < 0:  # the slow path names what is wrong
+                i = rti_phases.feedback(ws, np.ascontiguousarray(as_finite_array(x, "x", self._x_shape)))
+            self.records.feedback_ns[i] = time.perf_counter_ns() - t0
+            return self.u_apply.copy()
+        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
                 and math.isfinite(x.sum())):
-            x = as_finite_array(x, "x", (self.model.nx,))  # the slow path names what is wrong
+            x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
         info = self._solve_at(x, recover=True)
         if self.presolve:  # the next prediction starts here
             self._x_last[:] = x
@@ -435,8 +555,14 @@ class RTIController:
         self.z_ws[lay.col_s0:lay.col_sT] *= weights[0] / self._weights[0]
         self.z_ws[lay.col_sT] *= weights[1] / self._weights[1]
         self._weights[:] = weights
-        self._at_exact = self._weights == self._exact_weights
-        self._at_recovery = self._weights == self._recovery_weights
+
+    @property
+    def _at_exact(self) -> bool:
+        return bool(np.array_equal(self._weights, self._exact_weights))
+
+    @property
+    def _at_recovery(self) -> bool:
+        return bool(np.array_equal(self._weights, self._recovery_weights))
 
     def _use_solution(self, info, x, recover: bool) -> bool:
         """Apply a solved QP's step, else the fallback (sets ``u_apply``); True when solved.
@@ -447,7 +573,7 @@ class RTIController:
         if info.status_val == SOLVED:
             zhat, y = self.solver.solution()
             if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
-                self.y = y
+                self.y[:] = y
                 if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
                     self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
@@ -552,7 +678,7 @@ class RTIController:
                 recovering = True
                 break
             step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
-            if step_norm < tol and self._weights == self._exact_weights:
+            if step_norm < tol and self._at_exact:
                 converged = True
                 break
         self._set_weights(self._recovery_weights if recovering else self._exact_weights)
@@ -610,13 +736,13 @@ class RTIController:
         measured state and applied input (the presolve's prediction when a shift is pending)."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
-                "weights": list(self._weights), "slacks": self.z_ws[self.layout.col_s0:].copy(),
+                "weights": [float(w) for w in self._weights], "slacks": self.z_ws[self.layout.col_s0:].copy(),
                 "x_last": self._x_last.copy(), "u_last": self.u_apply.copy()}
 
     @property
     def recovery_weights(self) -> list[float]:
         """The L1 weights (path, terminal) of the recovery steps: OCP.recovery_slack_l1 capped at the exact ones."""
-        return list(self._recovery_weights)
+        return [float(w) for w in self._recovery_weights]
 
     def terminal_levels(self) -> np.ndarray:
         """E at the last node of each recorded step's plan: the predicted terminal level, which can

@@ -1,0 +1,349 @@
+"""The RTI phases as single compiled calls on a workspace (rti_qih.rti, the compiled path).
+
+:func:`prepare` and :func:`feedback` are the compiled forms of ``RTIController._prepare`` and
+``RTIController._solve_at(x, recover=True)`` plus the record of the step: shift, linearisation,
+QP value write, OSQP matrix update, presolve, state embedding, warm start, ADMM, solution read,
+fallback, penalty-weight adaptation and the record all run without returning to Python.  OSQP is
+called through its C API (rti_qih.osqp_native); the model's kernels through first-class function
+values held in the workspace (typed by signature, so the phases are cached once for every model).
+
+The workspace is a Numba structref holding the controller's own arrays (the same memory the
+Python path and the start-up use) and two state vectors: ``fstate`` (float64, the F_* indices)
+and ``istate`` (int64, the I_* indices), the scalar state of the controller.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numba import types
+from numba.experimental import structref
+
+from rti_qih import osqp_native as native
+from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
+from rti_qih.qp import write_qp_values, write_slack_weights
+
+#: fstate indices: terminal multiplier, L1 weights in use (path, terminal), last measured state's
+#: path violation, the step's path L1 weight, largest slack, input projection, |dE|, terminal level.
+F_MU, F_W_PATH, F_W_TERM, F_VIOLATION, F_SOLVED_L1, F_SLACK, F_PROJECTION, F_TERM_NORM, F_LEVEL = range(9)
+N_FSTATE = 9
+#: istate indices: a plan exists, a shift is pending, the QP was presolved, presolve iterations,
+#: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns].
+I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS = range(6)
+N_ISTATE = 6
+
+
+
+@structref.register
+class KernelsType(types.StructRef):
+    """The model's kernels as first-class functions."""
+
+
+class Kernels(structref.StructRefProxy):
+    """Boxed :class:`KernelsType` (made by :func:`make_kernels`)."""
+
+
+structref.define_boxing(KernelsType, Kernels)
+
+KERNEL_NAMES = ("linearize_all", "terminal_cost", "shift_trajectory", "rk4_simulate", "rollout_terminal_law",
+                "terminal_law")
+
+
+def make_kernels(kernels, arg_types: dict) -> Kernels:
+    """The kernels ``KERNEL_NAMES`` of a model's kernel module, compiled for the argument types
+    ``arg_types[name]`` (a tuple of Numba types) and held as function values."""
+    results = {"linearize_all": types.float64, "terminal_cost": types.float64}
+    fields = [(name, types.FunctionType(results.get(name, types.none)(*arg_types[name]))) for name in KERNEL_NAMES]
+    ktype = KernelsType(fields)
+    ctor = nb.njit(ktype(types.TypeRef(ktype), *[t for _, t in fields]), cache=True)(_new_kernels)
+    return ctor(ktype, *[getattr(kernels, name) for name in KERNEL_NAMES])
+
+
+def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simulate, rollout_terminal_law,
+                 terminal_law):
+    k = structref.new(ktype)
+    k.linearize_all = linearize_all
+    k.terminal_cost = terminal_cost
+    k.shift_trajectory = shift_trajectory
+    k.rk4_simulate = rk4_simulate
+    k.rollout_terminal_law = rollout_terminal_law
+    k.terminal_law = terminal_law
+    return k
+
+
+@structref.register
+class WorkspaceType(types.StructRef):
+    """All arrays and constants of the compiled phases (fields: :data:`WORKSPACE_FIELDS`)."""
+
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class Workspace(structref.StructRefProxy):
+    """Boxed :class:`WorkspaceType`; built by ``RTIController`` (rti_qih.rti)."""
+
+
+#: Field names of the workspace, in constructor order.
+WORKSPACE_FIELDS = (
+    "kern", "solver", "sol_x", "sol_y", "osqp_status", "osqp_iter", "osqp_time", "check_termination",
+    "kind", "K", "P", "p", "h", "M", "W", "w_diag", "u_min", "u_max", "h_min", "h_max", "alpha",
+    "slack_l2", "terminal_slack_l2", "recovery_threshold", "exact_weights", "recovery_weights", "presolve",
+    "xsub", "Ssub", "qcost", "g", "H", "hsub", "Jhsub", "defects", "h1", "Jh1",
+    "xs", "us", "dE", "HE", "u_apply", "x_last", "x_pred", "u_law",
+    "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
+    "pos_Pterm", "pos_Pslack", "pos_term", "pos_term_s", "row_dyn", "row_in", "row_path", "row_term", "row_slack",
+    "col_s0", "col_sT", "dual_shift",
+    "Px", "Ax", "q", "l", "u", "P_factor", "A_factor", "q_factor", "E_row", "Px_s", "Ax_s", "q_s", "l_s", "u_s",
+    "H_poly", "h_poly", "D", "c", "E_x0", "D_x0", "dual_shift_ratio",
+    "z_ws", "y", "y_ws", "fstate", "istate",
+    "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
+    "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
+)
+
+structref.define_proxy(Workspace, WorkspaceType, list(WORKSPACE_FIELDS))
+
+
+# -- pieces (inlined into the two phases) ----------------------------------------------------
+@nb.njit(cache=True, inline="always")
+def _finite_sum(a) -> bool:
+    s = 0.0
+    for v in a.ravel():
+        s += v
+    return math.isfinite(s)
+
+
+@nb.njit(cache=True, inline="always")
+def _all_finite(a) -> bool:
+    for v in a.ravel():
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _at(ws, weights) -> bool:
+    return ws.fstate[F_W_PATH] == weights[0] and ws.fstate[F_W_TERM] == weights[1]
+
+
+@nb.njit(cache=True)
+def set_weights(ws, w_path, w_term):
+    """L1 weights for the next QP writes; the slack warm start (shat = l1 s) follows (as _set_weights)."""
+    fs = ws.fstate
+    r = w_path / fs[F_W_PATH]
+    for c in range(ws.col_s0, ws.col_sT):
+        ws.z_ws[c] *= r
+    ws.z_ws[ws.col_sT] *= w_term / fs[F_W_TERM]
+    fs[F_W_PATH], fs[F_W_TERM] = w_path, w_term
+
+
+@nb.njit(cache=True)
+def enter_recovery(ws):
+    """The prepared QP at the recovery weights: slack entries rewritten, OSQP refactorises."""
+    set_weights(ws, ws.recovery_weights[0], ws.recovery_weights[1])
+    write_slack_weights(ws.fstate[F_W_PATH], ws.fstate[F_W_TERM], ws.slack_l2, ws.terminal_slack_l2, ws.pos_path_s,
+                        ws.pos_term_s, ws.pos_Pslack, ws.Ax, ws.Px, ws.A_factor, ws.P_factor, ws.Ax_s, ws.Px_s)
+    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+
+
+@nb.njit(cache=True)
+def embed(ws, x) -> float:
+    """Initial-state rows and primal warm start at x; returns the first-order path violation
+    one integration step after x (as rti._embed_state)."""
+    nx = x.shape[0]
+    for i in range(nx):
+        d = x[i] - ws.xs[0, i]
+        ws.l_s[i] = d * ws.E_x0[i]
+        ws.u_s[i] = ws.l_s[i]
+        ws.z_ws[i] = d / ws.D_x0[i]
+    violation = 0.0
+    for i in range(ws.h1.shape[0]):
+        v = ws.h1[i]
+        for j in range(nx):
+            v += ws.Jh1[i, j] * (x[j] - ws.xs[0, j])
+        violation = max(violation, v - ws.h_max[i], ws.h_min[i] - v)
+    return violation
+
+
+@nb.njit(cache=True)
+def linearise(ws):
+    """Linearise at (xs, us) and write the QP values (as RTIController._linearise)."""
+    k = ws.kern
+    N = ws.us.shape[0]
+    k.linearize_all(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost, ws.g,
+                    ws.H, ws.hsub, ws.Jhsub, ws.defects)
+    fs = ws.fstate
+    fs[F_LEVEL] = k.terminal_cost(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE)
+    fs[F_TERM_NORM] = write_qp_values(
+        fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
+        ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
+        ws.H_poly, ws.h_poly, ws.linearised_ellipsoid, ws.slack_l2, ws.terminal_slack_l2, ws.pos_dynA, ws.pos_dynB,
+        ws.pos_path, ws.pos_path_s, ws.pos_Pblk, ws.pos_Pterm, ws.pos_Pslack, ws.pos_term, ws.pos_term_s,
+        ws.row_dyn, ws.row_in, ws.row_path, ws.row_term, ws.col_s0, ws.Px, ws.Ax, ws.q, ws.l, ws.u, ws.P_factor,
+        ws.A_factor, ws.q_factor, ws.E_row, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+
+
+@nb.njit(cache=True)
+def _solve_warm(ws):
+    native.warm_start(ws.solver, ws.z_ws, ws.y_ws)
+    native.solve(ws.solver)
+
+
+@nb.njit(cache=True)
+def start_plan(ws, x):
+    """The terminal law rolled out from x and clipped to U, duals of unused slacks, zero primal
+    warm start, no plan (as RTIController._start_plan)."""
+    ws.kern.rollout_terminal_law(ws.kind, x, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.xs, ws.us)
+    ws.y[:] = 0.0
+    for r in range(ws.row_slack, ws.y.shape[0]):
+        ws.y[r] = -ws.c / ws.E_row[r]
+    ws.z_ws[:] = 0.0
+    ws.istate[I_HAS_PLAN] = 0
+
+
+@nb.njit(cache=True)
+def _apply_solution(ws):
+    """A solved QP's full step (as rti._apply_step); False when the solution is not finite."""
+    zhat, fs = ws.sol_x, ws.fstate
+    if not _finite_sum(zhat):
+        return False
+    ws.y[:] = ws.sol_y
+    if ws.linearised_ellipsoid:
+        rt = ws.row_term
+        fs[F_MU] = max(ws.y[rt] * ws.E_row[rt] / ws.c, 0.0) / fs[F_TERM_NORM]
+    N, nx, nu = ws.us.shape[0], ws.xs.shape[1], ws.us.shape[1]
+    nw = nx + nu
+    D = ws.D
+    for k in range(N):
+        for i in range(nx):
+            ws.xs[k, i] += zhat[k * nw + i] * D[k * nw + i]
+        for j in range(nu):
+            ws.us[k, j] += zhat[k * nw + nx + j] * D[k * nw + nx + j]
+    c0 = N * nw
+    for i in range(nx):
+        ws.xs[N, i] += zhat[c0 + i] * D[c0 + i]
+    inv_path, inv_term = 1.0 / fs[F_W_PATH], 1.0 / fs[F_W_TERM]
+    slack = 0.0
+    last = zhat.shape[0] - 1
+    for s in range(c0 + nx, last):
+        slack = max(slack, zhat[s] * D[s] * inv_path)
+        ws.z_ws[s] = zhat[s]
+    ws.z_ws[last] = zhat[last]
+    slack = max(slack, zhat[last] * D[last] * inv_term)
+    projection = 0.0
+    for j in range(nu):
+        v = min(max(ws.us[0, j], ws.u_min[j]), ws.u_max[j])
+        projection = max(projection, abs(v - ws.us[0, j]))
+        ws.u_apply[j] = v
+    fs[F_SLACK], fs[F_PROJECTION] = slack, projection
+    ws.istate[I_HAS_PLAN] = 1
+    return True
+
+
+@nb.njit(cache=True)
+def _fall_back(ws, x, restart):
+    """The fallback input (as RTIController._use_solution's unsolved branch)."""
+    ws.fstate[F_SLACK] = math.nan
+    ws.fstate[F_PROJECTION] = 0.0
+    nu = ws.us.shape[1]
+    if ws.istate[I_HAS_PLAN] and not restart and _all_finite(ws.us[0]):
+        for j in range(nu):
+            ws.u_apply[j] = min(max(ws.us[0, j], ws.u_min[j]), ws.u_max[j])
+        ws.istate[I_STATUS] = -1
+        return
+    if restart or not (_all_finite(ws.xs) and _all_finite(ws.us)):
+        start_plan(ws, x)
+    ws.kern.terminal_law(ws.kind, x, ws.K, ws.p, ws.u_law)
+    if not _all_finite(ws.u_law):
+        ws.u_law[:] = 0.0
+    for j in range(nu):
+        ws.u_apply[j] = min(max(ws.u_law[j], ws.u_min[j]), ws.u_max[j])
+    ws.istate[I_STATUS] = -2
+
+
+# -- the two phases -------------------------------------------------------------------------
+@nb.njit(cache=True)
+def prepare(ws, presolve):
+    """Preparation phase (as RTIController._prepare): shift, linearise, OSQP matrix update and,
+    with presolve and a plan, the solve at the predicted state."""
+    ist = ws.istate
+    shifted = ist[I_SHIFT_PENDING] != 0
+    if shifted:
+        ws.kern.shift_trajectory(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max)
+        for r in range(ws.y_ws.shape[0]):
+            ws.y_ws[r] = ws.y[ws.dual_shift[r]] * ws.dual_shift_ratio[r]
+        for c in range(ws.col_s0, ws.z_ws.shape[0] - 2):
+            ws.z_ws[c] = ws.z_ws[c + 1]
+        ist[I_SHIFT_PENDING] = 0
+    else:
+        ws.y_ws[:] = ws.y
+    linearise(ws)
+    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    ist[I_PRESOLVED] = 0
+    ist[I_PRESOLVE_ITERATIONS] = 0
+    if presolve and ist[I_HAS_PLAN]:
+        if shifted:
+            ws.kern.rk4_simulate(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred)
+        else:
+            ws.x_pred[:] = ws.xs[0]
+        if _finite_sum(ws.x_pred):
+            if embed(ws, ws.x_pred) > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
+                enter_recovery(ws)
+            native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+            _solve_warm(ws)
+            ist[I_PRESOLVE_ITERATIONS] = ws.osqp_iter[0]
+            ist[I_PRESOLVED] = 1 if ws.osqp_status[0] == SOLVED else 0
+
+
+@nb.njit(cache=True)
+def feedback(ws, x):
+    """Feedback phase at x (nx,) (as RTIController.feedback): solve, apply or fall back, adapt the
+    L1 weights, record the step.  Returns the record slot, or -1 (nothing done) when x is not finite."""
+    if not _finite_sum(x):
+        return -1
+    fs, ist = ws.fstate, ws.istate
+    violation = embed(ws, x)
+    fs[F_VIOLATION] = violation
+    if violation > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
+        enter_recovery(ws)
+    fs[F_SOLVED_L1] = fs[F_W_PATH]
+    native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+    if ist[I_PRESOLVED]:
+        interval = ws.check_termination[0]
+        if interval > 1:
+            ws.check_termination[0] = 1
+            native.solve(ws.solver)
+            ws.check_termination[0] = interval
+        else:
+            native.solve(ws.solver)
+    else:
+        _solve_warm(ws)
+    status = ws.osqp_status[0]
+    solved = status == SOLVED and _apply_solution(ws)
+    if solved:
+        ist[I_STATUS] = status
+        if not _at(ws, ws.exact_weights) and violation <= ws.recovery_threshold:
+            set_weights(ws, min(10.0 * fs[F_W_PATH], ws.exact_weights[0]), min(10.0 * fs[F_W_TERM],
+                                                                               ws.exact_weights[1]))
+    else:
+        _fall_back(ws, x, violation > ws.recovery_threshold)
+        if status != TIME_LIMIT_REACHED:
+            set_weights(ws, ws.recovery_weights[0], ws.recovery_weights[1])
+    if ws.presolve:
+        ws.x_last[:] = x
+    ist[I_SHIFT_PENDING] = 1
+    # the record (feedback_ns is written by the caller, which times this call)
+    cap = ws.rec_status.shape[0]
+    i = ws.rec_count[0] % cap
+    ws.rec_prepare_ns[i] = ist[I_PREPARE_NS]
+    ws.rec_status[i] = ist[I_STATUS]
+    ws.rec_osqp_status[i] = status
+    ws.rec_iterations[i] = ws.osqp_iter[0]
+    ws.rec_osqp_solve_ns[i] = int(ws.osqp_time[0] * 1e9)
+    ws.rec_slack[i] = fs[F_SLACK]
+    ws.rec_projection[i] = fs[F_PROJECTION]
+    ws.rec_plan_xN[i, :] = ws.xs[ws.xs.shape[0] - 1]
+    ws.rec_slack_l1[i] = fs[F_SOLVED_L1]
+    ws.rec_presolve_iterations[i] = ist[I_PRESOLVE_ITERATIONS]
+    ws.rec_count[0] += 1
+    return i
