@@ -2,9 +2,10 @@
 
 The ``osqp`` 1.x wheel's extension (``osqp/ext_builtin*.so``) exports OSQP's C API and the wheel
 ships OSQP's public headers (for its code generation).  This module loads the extension's
-symbols for Numba (``llvmlite.binding.load_library_permanently``) and declares the hot-path
-functions by name (``types.ExternalFunction``), so compiled code that calls them is cached like
-any other (a ctypes function pointer would be baked in as an address).  A solver is set up with
+hot-path symbols' addresses into Numba's JIT under their names (``llvmlite.binding.add_symbol``;
+the extension stays out of the process's global symbol scope) and declares them by name
+(``types.ExternalFunction``), so compiled code that calls them is cached like any other (a ctypes
+function pointer would be baked in as an address).  A solver is set up with
 ``osqp_setup`` through ctypes off the hot path; its solution, info and settings structures stay at
 fixed addresses for the solver's lifetime and are exposed as NumPy views, which compiled code
 reads and writes like any array.
@@ -26,6 +27,7 @@ import re
 import weakref
 from pathlib import Path
 
+import llvmlite.binding as llvm
 import numba as nb
 import numpy as np
 import osqp
@@ -46,6 +48,7 @@ c_update_data_vec = types.ExternalFunction("osqp_update_data_vec", _i(_p, _p, _p
 c_update_data_mat = types.ExternalFunction("osqp_update_data_mat", _i(_p, _p, _p, _i, _p, _p, _i))
 c_warm_start = types.ExternalFunction("osqp_warm_start", _i(_p, _p, _p))
 c_solve = types.ExternalFunction("osqp_solve", _i(_p))
+_HOT_PATH = ("osqp_update_data_vec", "osqp_update_data_mat", "osqp_warm_start", "osqp_solve")
 
 
 def read_header() -> str:
@@ -104,7 +107,7 @@ def _declare(lib: ctypes.CDLL, S: dict[str, type]) -> None:
     lib.osqp_cleanup.restype = OSQP_INT
     lib.osqp_get_dimensions.argtypes = [ps, ctypes.c_void_p, ctypes.c_void_p]
     lib.osqp_get_dimensions.restype = None
-    for name in ("osqp_update_data_vec", "osqp_update_data_mat", "osqp_warm_start", "osqp_solve"):
+    for name in _HOT_PATH:
         getattr(lib, name)  # AttributeError when the extension lacks a hot-path symbol
 
 
@@ -200,9 +203,11 @@ def abi_problem(header: str | None = None) -> str | None:
                 if found is None:
                     problem = None
                     break
-            if problem is None:
-                import llvmlite.binding as llvm
-                llvm.load_library_permanently(str(_EXT_PATH))
+            if problem is None:  # the addresses for the names the compiled code calls, without
+                # loading the extension into the global symbol scope (it would interpose its
+                # symbols on other OSQP builds in the process, e.g. an exported C controller)
+                for name in _HOT_PATH:
+                    llvm.add_symbol(name, ctypes.cast(getattr(lib, name), ctypes.c_void_p).value)
         except (OSError, AttributeError, KeyError, ValueError, TypeError) as exc:
             problem = f"{type(exc).__name__}: {exc}"
     if header is None:
