@@ -274,7 +274,9 @@ class NativeQPSolver:
 
     # -- the QPSolver interface (Python level: start-up and slow paths) ---------------------
     def current_settings(self, keys) -> dict:
-        return {k: getattr(self._live_settings, k) for k in keys}
+        """The settings as configured (as osqp.OSQP.settings: rho is the configured one, not the
+        value adaptive rho moved it to)."""
+        return {k: getattr(self._settings, k) for k in keys}
 
     def update_settings(self, **settings) -> None:
         """As osqp.OSQP.update_settings: rho through osqp_update_rho, the rest through osqp_update_settings."""

@@ -310,6 +310,7 @@ class RTIController:
         self.h_poly = np.zeros(1) if polytope is None else np.ascontiguousarray(polytope.h, dtype=float)
         self.u_apply = np.zeros(nu)
         self._x_shape = (nx,)
+        self._x_in = np.zeros(nx)  # the measured state handed to the compiled feedback
         self.u_law = np.zeros(nu)  # scratch of the compiled fallback (the terminal law at the state)
         self.records = StepRecords(record_capacity, nx)
         self.startup: StartupReport | None = None
@@ -398,7 +399,7 @@ class RTIController:
             "recovery_weights": self._recovery_weights, "presolve": self.presolve,
             "xsub": lin.xsub, "Ssub": lin.Ssub, "qcost": lin.q, "g": lin.g, "H": lin.H, "hsub": lin.hsub,
             "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
-            "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply,
+            "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply, "x_in": self._x_in,
             "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law,
             "grid": lay.grid, "critical": lay.critical_path_rows, "linearised_ellipsoid": lay.linearised_ellipsoid,
             "pos_dynA": lay.pos_dynA, "pos_dynB": lay.pos_dynB, "pos_path": lay.pos_path,
@@ -418,7 +419,7 @@ class RTIController:
             "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
             "rec_presolve_iterations": rec.presolve_iterations,
         }
-        return rti_phases.Workspace(*[values[name] for name in rti_phases.WORKSPACE_FIELDS])
+        return rti_phases.make_workspace(values)
 
     # -- phases --------------------------------------------------------------------------
     def _linearise(self) -> None:
@@ -481,12 +482,13 @@ class RTIController:
         t0 = time.perf_counter_ns()
         ws = self._ws
         if ws is not None:
+            i = -1
             if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape:
-                i = rti_phases.feedback(ws, x)  # -1: x not finite
-            else:
-                i = -1
+                self._x_in[:] = x
+                i = rti_phases.feedback(ws)  # -1: x not finite
             if i < 0:  # the slow path names what is wrong
-                i = rti_phases.feedback(ws, np.ascontiguousarray(as_finite_array(x, "x", self._x_shape)))
+                self._x_in[:] = as_finite_array(x, "x", self._x_shape)
+                i = rti_phases.feedback(ws)
             self.records.feedback_ns[i] = time.perf_counter_ns() - t0
             return self.u_apply.copy()
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape

@@ -90,7 +90,7 @@ WORKSPACE_FIELDS = (
     "kind", "K", "P", "p", "h", "M", "W", "w_diag", "u_min", "u_max", "h_min", "h_max", "alpha",
     "slack_l2", "terminal_slack_l2", "recovery_threshold", "exact_weights", "recovery_weights", "presolve",
     "xsub", "Ssub", "qcost", "g", "H", "hsub", "Jhsub", "defects", "h1", "Jh1",
-    "xs", "us", "dE", "HE", "u_apply", "x_last", "x_pred", "u_law",
+    "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law",
     "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
     "pos_Pterm", "pos_Pslack", "pos_term", "pos_term_s", "row_dyn", "row_in", "row_path", "row_term", "row_slack",
     "col_s0", "col_sT", "dual_shift",
@@ -101,7 +101,39 @@ WORKSPACE_FIELDS = (
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
 )
 
-structref.define_proxy(Workspace, WorkspaceType, list(WORKSPACE_FIELDS))
+structref.define_boxing(WorkspaceType, Workspace)
+
+
+def make_workspace(values: dict) -> Workspace:
+    """The workspace holding ``values`` (a dict with every name of :data:`WORKSPACE_FIELDS`; arrays
+    are held by reference, scalars by value).  The constructor is compiled once and cached for
+    each combination of field types."""
+    ordered = tuple(values[name] for name in WORKSPACE_FIELDS)
+    ws_type = WorkspaceType([(name, nb.typeof(v)) for name, v in zip(WORKSPACE_FIELDS, ordered)])
+    return _new_workspace(ws_type, ordered)
+
+
+@nb.extending.intrinsic
+def _store_fields(typingctx, inst_type, values_type):
+    """Store the tuple ``values`` into the fields of a new (zeroed) structref, in field order
+    (what one ``inst.name = value`` per field would do, for any number of fields)."""
+    def codegen(context, builder, sig, args):
+        inst, values = args
+        data = structref._Utils(context, builder, inst_type).get_data_struct(inst)
+        for i, (name, field_type) in enumerate(inst_type.field_dict.items()):
+            value = context.cast(builder, builder.extract_value(values, i), values_type[i], field_type)
+            context.nrt.incref(builder, field_type, value)
+            setattr(data, name, value)
+        return context.get_dummy_value()
+
+    return types.none(inst_type, values_type), codegen
+
+
+@nb.njit(cache=True)
+def _new_workspace(ws_type, values):
+    ws = structref.new(ws_type)
+    _store_fields(ws, values)
+    return ws
 
 
 # -- pieces (inlined into the two phases) ----------------------------------------------------
@@ -111,6 +143,13 @@ def _finite_sum(a) -> bool:
     for v in a.ravel():
         s += v
     return math.isfinite(s)
+
+
+@nb.njit(cache=True, inline="always")
+def _copy(dst, src):
+    """dst[:] = src element by element (a slice assignment may allocate an overlap copy)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
 
 
 @nb.njit(cache=True, inline="always")
@@ -207,7 +246,7 @@ def _apply_solution(ws):
     zhat, fs = ws.sol_x, ws.fstate
     if not _finite_sum(zhat):
         return False
-    ws.y[:] = ws.sol_y
+    _copy(ws.y, ws.sol_y)
     if ws.linearised_ellipsoid:
         rt = ws.row_term
         fs[F_MU] = max(ws.y[rt] * ws.E_row[rt] / ws.c, 0.0) / fs[F_TERM_NORM]
@@ -276,7 +315,7 @@ def prepare(ws, presolve):
             ws.z_ws[c] = ws.z_ws[c + 1]
         ist[I_SHIFT_PENDING] = 0
     else:
-        ws.y_ws[:] = ws.y
+        _copy(ws.y_ws, ws.y)
     linearise(ws)
     native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
@@ -285,7 +324,7 @@ def prepare(ws, presolve):
         if shifted:
             ws.kern.rk4_simulate(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred)
         else:
-            ws.x_pred[:] = ws.xs[0]
+            _copy(ws.x_pred, ws.xs[0])
         if _finite_sum(ws.x_pred):
             if embed(ws, ws.x_pred) > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
                 enter_recovery(ws)
@@ -296,9 +335,11 @@ def prepare(ws, presolve):
 
 
 @nb.njit(cache=True)
-def feedback(ws, x):
-    """Feedback phase at x (nx,) (as RTIController.feedback): solve, apply or fall back, adapt the
-    L1 weights, record the step.  Returns the record slot, or -1 (nothing done) when x is not finite."""
+def feedback(ws):
+    """Feedback phase at the measured state ``ws.x_in`` (nx,) (as RTIController.feedback): solve,
+    apply or fall back, adapt the L1 weights, record the step.  Returns the record slot, or -1
+    (nothing done) when the state is not finite."""
+    x = ws.x_in
     if not _finite_sum(x):
         return -1
     fs, ist = ws.fstate, ws.istate
@@ -330,7 +371,7 @@ def feedback(ws, x):
         if status != TIME_LIMIT_REACHED:
             set_weights(ws, ws.recovery_weights[0], ws.recovery_weights[1])
     if ws.presolve:
-        ws.x_last[:] = x
+        _copy(ws.x_last, x)
     ist[I_SHIFT_PENDING] = 1
     # the record (feedback_ns is written by the caller, which times this call)
     cap = ws.rec_status.shape[0]
@@ -342,7 +383,7 @@ def feedback(ws, x):
     ws.rec_osqp_solve_ns[i] = int(ws.osqp_time[0] * 1e9)
     ws.rec_slack[i] = fs[F_SLACK]
     ws.rec_projection[i] = fs[F_PROJECTION]
-    ws.rec_plan_xN[i, :] = ws.xs[ws.xs.shape[0] - 1]
+    _copy(ws.rec_plan_xN[i], ws.xs[ws.xs.shape[0] - 1])
     ws.rec_slack_l1[i] = fs[F_SOLVED_L1]
     ws.rec_presolve_iterations[i] = ist[I_PRESOLVE_ITERATIONS]
     ws.rec_count[0] += 1

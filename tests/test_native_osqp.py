@@ -1,0 +1,202 @@
+"""The compiled RTI phases over OSQP's C API (rti_qih.rti_phases, rti_qih.osqp_native) against the
+Python implementation over OSQP's Python API; the ABI check and its fallback; no per-step allocation."""
+import tracemalloc
+
+import numpy as np
+import osqp
+import pytest
+from numba.core.runtime import _nrt_python as nrt
+
+from rti_qih import osqp_native
+from rti_qih.models import cart_pendulum, robot_arm_cart
+from rti_qih.ocp import make_ocp
+from rti_qih.robot_example import robot_problem
+from rti_qih.rti import RTIController
+from rti_qih import terminal as T
+
+STATES = robot_arm_cart.table1_states()
+RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations")
+native = pytest.mark.skipif(osqp_native.abi_problem() is not None,
+                            reason=f"OSQP's C API not usable here: {osqp_native.abi_problem()}")
+
+
+def _plant(ocp, x, u):
+    out = np.empty_like(x)
+    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, out)
+    return out
+
+
+def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False):
+    """Both implementations, fed the same state each step (the plant driven by the compiled one's input),
+    from a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs
+    are the same bit for bit; returns the two controllers (records of the last start)."""
+    c = RTIController(ocp, presolve=presolve, compiled=True)
+    p = RTIController(ocp, presolve=presolve, compiled=False)
+    assert c.compiled and not p.compiled
+    for x0 in x0s:
+        x = np.array(x0, dtype=float)
+        rc, rp = c.reset(x), p.reset(x)
+        assert (rc.iterations, rc.qp_iterations, rc.step_norm) == (rp.iterations, rp.qp_iterations, rp.step_norm)
+        if split:
+            c.prepare(), p.prepare()
+        for k in range(steps):
+            if events is not None:
+                x = events(k, c, x)
+                events(k, p, x)
+            if split:
+                uc, up = c.feedback(x), p.feedback(x)
+                c.prepare(), p.prepare()
+            else:
+                uc, up = c.step(x), p.step(x)
+            np.testing.assert_array_equal(uc, up, err_msg=f"input at step {k} from {x0}")
+            x = _plant(ocp, x, uc)
+        for name in RECORDS:
+            np.testing.assert_array_equal(c.records.view(name), p.records.view(name), err_msg=name)
+        assert c.warm_state()["rho"] == p.warm_state()["rho"]
+    return c, p
+
+
+@native
+@pytest.mark.parametrize("controller, config, steps", [("A", "realtime", 30), ("A", "paper", 40), ("B", "paper", 40)])
+@pytest.mark.parametrize("presolve", [False, True])
+def test_table1_loops_identical(controller, config, steps, presolve):
+    """The four Table 1 closed loops in sequence on one controller pair (rho carried across the
+    start-ups): the same inputs, statuses, ADMM and presolve iterations, slacks and plans, bit for bit."""
+    c, _ = _lockstep(robot_problem(controller, config), STATES, steps, presolve=presolve, split=presolve)
+    assert np.all(c.records.view("status") == 1)
+
+
+@native
+def test_pendulum_identical():
+    model = cart_pendulum.model()
+    A, B = model.jacobians(np.zeros(4), np.zeros(1))
+    K, _ = T.lqr_gain(A, B, np.eye(4), np.eye(1))
+    design = T.design_B(model, np.eye(4), np.eye(1), -0.5 * np.max(np.linalg.eigvals(A + B @ K).real))
+    ocp = make_ocp(model, design, delta=0.1, h=0.02, N=10)
+    for presolve in (False, True):
+        c, _ = _lockstep(ocp, [np.array([0.1, 0.15, 0.0, 0.0])], 30, presolve=presolve)
+        assert np.all(c.records.view("status") == 1)
+
+
+@native
+@pytest.mark.parametrize("presolve", [False, True])
+def test_recovery_and_restart_identical(presolve):
+    """A start beyond the phi bound (recovery weights, then back to the exact ones) and a state pushed
+    beyond it mid-run (A-realtime: the restart from the terminal law)."""
+    ocp = robot_problem("A", "realtime")
+    beyond = robot_arm_cart.to_deviation(np.array([280.0, 0.0, 0.635, 0.0]))
+    c, _ = _lockstep(ocp, [beyond], 15, presolve=presolve)
+    w = c.records.view("slack_l1")
+    assert w[0] == ocp.recovery_slack_l1 and w[-1] == ocp.slack_l1
+
+    def kick(k, ctrl, x):
+        return robot_arm_cart.to_deviation(np.array([290.0, 0.0, 0.635, 0.0])) if k == 5 else x
+
+    c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick)
+    assert "fallback_terminal_law" in c.records.status_names() or ocp.recovery_slack_l1 in c.records.view("slack_l1")
+
+
+@native
+@pytest.mark.parametrize("setting", [{"max_iter": 2}, {"time_limit": 1e-9}])
+def test_forced_fallbacks_identical(setting):
+    """Steps 3-5 with an iteration cap (max_iter_reached: the recovery weights follow) or a time limit
+    (kept weights): the same fallbacks, then the same recovery."""
+    ocp = robot_problem("A", "realtime")
+    good = {"max_iter": 4000, "time_limit": 1e10}
+
+    def fail(k, ctrl, x):
+        if k in (3, 6):
+            ctrl.solver.update_settings(**(setting if k == 3 else {key: good[key] for key in setting}))
+        return x
+
+    c, _ = _lockstep(ocp, [STATES[2]], 12, events=fail)
+    names = c.records.status_names()
+    assert names[3:6] == ["fallback_shifted_plan"] * 3 and names[6:] == ["solved"] * 6
+
+
+@native
+def test_nan_and_bad_state_rejected_on_the_compiled_path():
+    ctrl = RTIController(robot_problem("A", "realtime"))
+    ctrl.reset(STATES[0])
+    for bad, match in ((np.array([np.nan, 0, 0, 0]), "finite"), (np.zeros(3), "shape"), ("x", "x")):
+        with pytest.raises((ValueError, TypeError), match="x"):
+            ctrl.step(bad)
+    u = ctrl.step([float(v) for v in STATES[0]])  # a list goes through the slow path
+    assert u.shape == (2,) and ctrl.records.count == 1
+
+
+# -- the ABI check ------------------------------------------------------------------------------
+@native
+def test_abi_check_detects_layout_mismatches(monkeypatch):
+    header = osqp_native.read_header()
+    assert osqp_native.abi_problem(header) is None
+    swapped = header.replace("  OSQPFloat sigma;", "  OSQPFloat @;").replace("  OSQPFloat alpha;", "  OSQPFloat sigma;")
+    assert "OSQPSettings.alpha" in osqp_native.abi_problem(swapped.replace("@", "alpha"))
+    shorter = header.replace("  OSQPInt   polish_refine_iter;", "")
+    assert "past the end of OSQPSettings" in osqp_native.abi_problem(shorter)
+    assert "OSQPInfo" in osqp_native.abi_problem(header.replace("OSQPInt   iter;", "OSQPFloat iter;"))
+    monkeypatch.setattr(osqp.ext_builtin, "OSQP_USE_LONG", 1)
+    assert "OSQP_USE_LONG=1" in osqp_native.abi_problem(header)
+
+
+def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
+    monkeypatch.setattr(osqp_native, "abi_problem", lambda header=None: "OSQPSettings.rho: simulated mismatch")
+    ocp = robot_problem("A", "realtime")
+    with pytest.warns(RuntimeWarning, match=r"OSQP's C API not usable \(OSQPSettings.rho: simulated mismatch\)"):
+        ctrl = RTIController(ocp)
+    assert not ctrl.compiled
+    ctrl.reset(STATES[0])
+    u = ctrl.step(STATES[0])
+    assert ctrl.records.status_names() == ["solved"] and np.all((u >= ocp.u_min) & (u <= ocp.u_max))
+    with pytest.raises(RuntimeError, match="simulated mismatch"):
+        RTIController(ocp, compiled=True)
+
+
+# -- allocation ---------------------------------------------------------------------------------
+@native
+def test_no_per_step_allocation_and_complete_records():
+    """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each): no Python memory kept
+    per step (tracemalloc) and no allocation in the controller's own compiled code (Numba's NRT
+    statistics: the generated model kernels' scratch arrays are counted separately); every step
+    recorded."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, record_capacity=1000)
+    ctrl.reset(STATES[0])
+    ctrl.step(STATES[0])
+    lin_allocs = _nrt_allocs(lambda: (ctrl.lin.evaluate(ctrl.xs, ctrl.us, ocp.h),
+                                      ocp.model.kernels.terminal_cost(ctrl.kind, ctrl.xs[-1], ctrl.P, ocp.model.p,
+                                                                      ctrl.dE, ctrl.HE),
+                                      ocp.model.kernels.shift_trajectory(ctrl.kind, ctrl.xs.copy(), ctrl.us.copy(),
+                                                                         ctrl.K, ocp.model.p, ocp.h, ocp.M,
+                                                                         ocp.u_min, ocp.u_max)))
+    x = STATES[1].copy()
+    tracemalloc.start()
+    before, _ = tracemalloc.get_traced_memory()
+    fb_allocs, prep_allocs = 0, 0
+    for k in range(1000):
+        if k % 250 == 0:
+            x = STATES[k // 250].copy()
+        prep_allocs += _nrt_allocs(ctrl.prepare)
+        fb_allocs += _nrt_allocs(lambda: ctrl.feedback(x))
+        x = _plant(ocp, x, ctrl.u_apply)
+    after, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert after - before < 2000  # bytes, over 1000 steps
+    assert fb_allocs == 0
+    assert prep_allocs == 1000 * lin_allocs
+    rec = ctrl.records
+    assert rec.count == 1000
+    for name in ("prepare_ns", "feedback_ns", "osqp_solve_ns", "iterations"):
+        assert np.all(rec.view(name) > 0), name
+    assert np.all(rec.view("status") == 1) and np.all(np.isfinite(rec.view("plan_xN")))
+
+
+def _nrt_allocs(fn) -> int:
+    enabled = nrt.memsys_stats_enabled()
+    nrt.memsys_enable_stats()
+    a0 = nrt.memsys_get_stats_alloc()
+    fn()
+    n = nrt.memsys_get_stats_alloc() - a0
+    if not enabled:
+        nrt.memsys_disable_stats()
+    return n
