@@ -19,10 +19,14 @@ import time
 import weakref
 from pathlib import Path
 
+import numba as nb
 import numpy as np
+from numba import types
+from numba.experimental import structref
 
 from codegen.c_export import export_c
 from rti_qih.rti import RTIController, StepRecords
+from rti_qih.rti_phases import new_struct
 from rti_qih.validation import as_finite_array
 
 
@@ -64,6 +68,45 @@ def _ptr(a: np.ndarray):
     return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
 
+@structref.register
+class _RecorderType(types.StructRef):
+    """The C controller's statistics (views of its memory) and the records they are copied into."""
+
+
+class _Recorder(structref.StructRefProxy):
+    """Boxed :class:`_RecorderType`."""
+
+
+structref.define_boxing(_RecorderType, _Recorder)
+
+_RECORDER_FIELDS = ("info_i32", "info_f64", "int_at", "float_at", "nodes", "count", "prepare_ns", "feedback_ns", "status", "osqp_status",
+                    "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations")
+_INFO_INT = ("status", "osqp_status", "iterations", "presolve_iterations")
+_INFO_FLOAT = ("slack", "projection", "slack_l1")
+
+
+@nb.njit(cache=True)
+def _record(r, prepare_ns, feedback_ns):
+    """One step's record from the C controller's rti_info_t (viewed as int32 and as float64; int_at,
+    float_at: the indices of _INFO_INT and _INFO_FLOAT in those views) and its plan's last node."""
+    i = r.count[0] % r.status.shape[0]
+    a, b = r.int_at, r.float_at
+    r.prepare_ns[i] = prepare_ns
+    r.feedback_ns[i] = feedback_ns
+    r.status[i] = r.info_i32[a[0]]
+    r.osqp_status[i] = r.info_i32[a[1]]
+    r.iterations[i] = r.info_i32[a[2]]
+    r.presolve_iterations[i] = r.info_i32[a[3]]
+    r.slack[i] = r.info_f64[b[0]]
+    r.projection[i] = r.info_f64[b[1]]
+    r.slack_l1[i] = r.info_f64[b[2]]
+    nx = r.plan_xN.shape[1]
+    base = r.nodes.shape[0] - nx
+    for j in range(nx):
+        r.plan_xN[i, j] = r.nodes[base + j]
+    r.count[0] += 1
+
+
 class CController:
     """The C controller exported from ``controller`` (an RTIController), in the Python loop.
 
@@ -99,6 +142,8 @@ class CController:
         lib.rti_feedback.restype = ctypes.c_int
         lib.rti_status.restype = ctypes.POINTER(RTIInfo)
         lib.rti_get_plan.argtypes = [dp, dp, dp]
+        lib.rti_nodes.restype = ctypes.c_void_p
+        lib.rti_nodes.argtypes = []
         lib.rti_simulate.argtypes = [dp, dp, ctypes.c_double, ctypes.c_int, dp]
         lib.rti_init.argtypes = []
         lay = controller.layout
@@ -106,10 +151,25 @@ class CController:
         self._x = np.zeros(self.nx)
         self._u = np.zeros(self.nu)
         self._x_ptr, self._u_ptr = _ptr(self._x), _ptr(self._u)
+        self._prepare, self._feedback = lib.rti_prepare, lib.rti_feedback  # bound once (attribute lookups)
         self._info = lib.rti_status().contents
         self.records = StepRecords(record_capacity, self.nx)
         self.startup = None
         self._prepare_ns = 0
+        # views of the C controller's memory (static storage: fixed for the library's lifetime)
+        self._nodes = np.ctypeslib.as_array((ctypes.c_double * ((self.N + 1) * self.nx)).from_address(lib.rti_nodes()))
+        size = ctypes.sizeof(RTIInfo)
+        info = ctypes.addressof(self._info)
+        rec = self.records
+        self._recorder = new_struct(_RecorderType, _RECORDER_FIELDS, {
+            "info_i32": np.ctypeslib.as_array((ctypes.c_int32 * (size // 4)).from_address(info)),
+            "info_f64": np.ctypeslib.as_array((ctypes.c_double * (size // 8)).from_address(info)),
+            "int_at": np.array([getattr(RTIInfo, f).offset // 4 for f in _INFO_INT]),
+            "float_at": np.array([getattr(RTIInfo, f).offset // 8 for f in _INFO_FLOAT]),
+            "nodes": self._nodes, "count": rec.count_array, "prepare_ns": rec.prepare_ns,
+            "feedback_ns": rec.feedback_ns, "status": rec.status, "osqp_status": rec.osqp_status,
+            "iterations": rec.iterations, "slack": rec.slack, "projection": rec.projection, "plan_xN": rec.plan_xN,
+            "slack_l1": rec.slack_l1, "presolve_iterations": rec.presolve_iterations})
         self._check(lib.rti_init(), "rti_init")
 
     @staticmethod
@@ -153,30 +213,26 @@ class CController:
     # -- phases ---------------------------------------------------------------------------
     def prepare(self) -> None:
         t0 = time.perf_counter_ns()
-        code = self.lib.rti_prepare()
+        code = self._prepare()
         self._prepare_ns = time.perf_counter_ns() - t0
         self._check(code, "rti_prepare")
 
     def feedback(self, x) -> np.ndarray:
         """Feedback at the measured state x (nx,); returns u (nu,).  Raises ValueError for a
         wrong shape or a non-finite state (as the Python controller)."""
-        x = as_finite_array(x, "x", (self.nx,))
+        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x.shape
+                and math.isfinite(x.sum())):
+            x = as_finite_array(x, "x", (self.nx,))  # the slow path names what is wrong
         self._x[:] = x
         t0 = time.perf_counter_ns()
-        self.lib.rti_feedback(self._x_ptr, self._u_ptr)
+        self._feedback(self._x_ptr, self._u_ptr)
         elapsed = time.perf_counter_ns() - t0
-        self._record(elapsed)
+        _record(self._recorder, self._prepare_ns, elapsed)
         return self._u.copy()
 
     def step(self, x) -> np.ndarray:
         self.prepare()
         return self.feedback(x)
-
-    def _record(self, feedback_ns: int) -> None:
-        info = self._info
-        self.records.append(self._prepare_ns, feedback_ns, info.status, info.osqp_status, info.iterations, 0,
-                            info.slack, info.projection, self.plan[0][-1], info.slack_l1,
-                            info.presolve_iterations)
 
     # -- inspection -----------------------------------------------------------------------
     def status(self) -> dict:

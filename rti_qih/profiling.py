@@ -6,7 +6,10 @@ excludes Numba compilation):
 
   timed pass         unmodified controller: prepare / feedback / total per step (``latency_us``).
   instrumented pass  the pieces of each step timed by wrapping them on the controller instance
-                     (``time.perf_counter_ns`` around each call): ``breakdown_us``.
+                     (``time.perf_counter_ns`` around each call): ``breakdown_us``.  This pass
+                     runs the Python implementation of the phases (over the same OSQP solver):
+                     the compiled phases (the default, rti_qih.rti_phases) have no separate
+                     pieces to wrap, so its totals are those of the Python implementation.
 
 Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the means add up to
 ``total``):
@@ -28,7 +31,7 @@ Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the me
 
 The instrumentation's cost is calibrated by wrapping a no-op the same way (``instrumentation_us``
 per step, removed from python_overhead and total); the instrumented pass's totals therefore differ
-from the timed pass's by noise only.  Active constraints per step: input at its bound
+from the timed pass's by the Python implementation's extra cost and noise only.  Active constraints per step: input at its bound
 (|u_j| >= u_max_j (1 - 1e-3)), state bound touched on the plant's fine grid during the sample
 (within 1e-3 of the range), terminal row active (predicted terminal level E(x_N) >= alpha
 (1 - 1e-3)), and fallback steps.
@@ -125,6 +128,10 @@ class _Timers:
         self.solve_own = [0.0]  # [ns], OSQP's own solve times of the step's solves
         acc, calls, own, clock = self.acc, self.calls, self.solve_own, time.perf_counter_ns
         solver, lin = ctrl.solver, ctrl.lin
+        # the pieces are separate calls only in the Python implementation of the phases (the
+        # compiled phases, rti_qih.rti_phases, run them inside one call): time that one, over
+        # the same OSQP solver
+        ctrl._ws = None
 
         def wrap(fn, idx):
             def timed(*a):

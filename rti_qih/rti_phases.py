@@ -108,9 +108,14 @@ def make_workspace(values: dict) -> Workspace:
     """The workspace holding ``values`` (a dict with every name of :data:`WORKSPACE_FIELDS`; arrays
     are held by reference, scalars by value).  The constructor is compiled once and cached for
     each combination of field types."""
-    ordered = tuple(values[name] for name in WORKSPACE_FIELDS)
-    ws_type = WorkspaceType([(name, nb.typeof(v)) for name, v in zip(WORKSPACE_FIELDS, ordered)])
-    return _new_workspace(ws_type, ordered)
+    return new_struct(WorkspaceType, WORKSPACE_FIELDS, values)
+
+
+def new_struct(struct_class, fields, values: dict):
+    """A new instance of the structref type class ``struct_class`` with the named ``fields``
+    holding ``values[name]`` (typed by Numba's typeof; arrays held by reference)."""
+    ordered = tuple(values[name] for name in fields)
+    return _new_struct(struct_class([(name, nb.typeof(v)) for name, v in zip(fields, ordered)]), ordered)
 
 
 @nb.extending.intrinsic
@@ -130,10 +135,10 @@ def _store_fields(typingctx, inst_type, values_type):
 
 
 @nb.njit(cache=True)
-def _new_workspace(ws_type, values):
-    ws = structref.new(ws_type)
-    _store_fields(ws, values)
-    return ws
+def _new_struct(struct_type, values):
+    inst = structref.new(struct_type)
+    _store_fields(inst, values)
+    return inst
 
 
 # -- pieces (inlined into the two phases) ----------------------------------------------------

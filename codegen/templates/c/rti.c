@@ -686,6 +686,8 @@ int rti_feedback(const double *x, double *u)
 
 const rti_info_t *rti_status(void) { return &info; }
 
+const double *rti_nodes(void) { return xs; }
+
 void rti_get_plan(double *xs_out, double *us_out, double *y_out)
 {
     memcpy(xs_out, xs, sizeof xs);

@@ -87,6 +87,9 @@ const rti_info_t *rti_status(void);
 /* Copy the current plan (xs (RTI_N+1)*RTI_NX, us RTI_N*RTI_NU) and the duals (y RTI_NC; may be NULL). */
 void rti_get_plan(double *xs, double *us, double *y);
 
+/* The current plan's nodes in place ((RTI_N+1)*RTI_NX, read-only, updated by every step). */
+const double *rti_nodes(void);
+
 /* The controller's RK4 model: `steps` steps of size h [s] from x with constant u -> out (RTI_NX). */
 void rti_simulate(const double *x, const double *u, double h, int steps, double *out);
 
