@@ -247,9 +247,11 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
 
 
 def _terminal_law(has_fl: bool):
-    """Kernel of the terminal feedback k(x): Kx (kind 0) or u(x, K Phi(x)) (kind 1, (19))."""
-    lines = ["", "", _INLINE, "def terminal_law(kind, x, K, p, u):",
-             '    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""',
+    """Kernels of the terminal feedback k(x): Kx (kind 0) or u(x, K Phi(x)) (kind 1, (19)); the
+    ``_work`` form takes its scratch (NX + NU floats) from the caller."""
+    lines = ["", "", _INLINE, "def terminal_law_work(kind, x, K, p, u, work):",
+             '    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19);',
+             '    work (>= NX + NU,) scratch (kind 1)."""',
              "    if kind == 0:",
              "        for i in range(NU):",
              "            acc = 0.0",
@@ -258,16 +260,19 @@ def _terminal_law(has_fl: bool):
              "            u[i] = acc"]
     if has_fl:
         lines += ["    elif kind == 1:",
-                  "        z = np.empty(NX)",
+                  "        z = work[:NX]",
                   "        _terminal_output_fl(x, p, z)",
-                  "        v = np.empty(NU)",
+                  "        v = work[NX:NX + NU]",
                   "        for i in range(NU):",
                   "            acc = 0.0",
                   "            for j in range(NX):",
                   "                acc += K[i, j] * z[j]",
                   "            v[i] = acc",
                   "        fl_control(x, v, p, u)"]
-    lines += ["    else:", "        raise ValueError('terminal_law: unsupported kind')"]
+    lines += ["    else:", "        raise ValueError('terminal_law: unsupported kind')",
+              "", "", _INLINE, "def terminal_law(kind, x, K, p, u):",
+              '    """terminal_law_work with its own scratch (allocated for kind 1 only)."""',
+              "    terminal_law_work(kind, x, K, p, u, np.empty(NX + NU) if kind == 1 else u)"]
     return lines
 
 

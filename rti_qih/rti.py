@@ -375,19 +375,18 @@ class RTIController:
         """The compiled phases' workspace over this controller's arrays and state vectors."""
         o, lay, lin, sc, m, s, rec = self.ocp, self.layout, self.lin, self.scaling, self.model, self.solver, self.records
         kind, h, M = int(self.kind), float(o.h), int(o.M)
-        typeof = nb.typeof
+        work = np.zeros(m.kernels.WORK)
         arg_types = {
-            "linearize_all": tuple(typeof(a) for a in (self.xs, self.us, m.p, h, M, kind, lin.W, lin.w_diag, lin.xsub,
-                                                     lin.Ssub, lin.q, lin.g, lin.H, lin.hsub, lin.Jhsub,
-                                                     lin.defects)),
-            "terminal_cost": tuple(typeof(a) for a in (kind, self.xs[0], self.P, m.p, self.dE, self.HE)),
-            "shift_trajectory": tuple(typeof(a) for a in (kind, self.xs, self.us, self.K, m.p, h, M, o.u_min,
-                                                        o.u_max)),
-            "rk4_simulate": tuple(typeof(a) for a in (self._x_last, self.u_apply, m.p, h, M, self._x_pred)),
-            "rollout_terminal_law": tuple(typeof(a) for a in (kind, self.xs[0], self.K, m.p, h, M, o.u_min, o.u_max,
-                                                            self.xs, self.us)),
-            "terminal_law": tuple(typeof(a) for a in (kind, self.xs[0], self.K, m.p, self.u_law)),
+            "linearize_all_work": (self.xs, self.us, m.p, h, M, kind, lin.W, lin.w_diag, lin.xsub, lin.Ssub, lin.q,
+                                   lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, work),
+            "terminal_cost_work": (kind, self.xs[0], self.P, m.p, self.dE, self.HE, work),
+            "shift_trajectory_work": (kind, self.xs, self.us, self.K, m.p, h, M, o.u_min, o.u_max, work),
+            "rk4_simulate_work": (self._x_last, self.u_apply, m.p, h, M, self._x_pred, work),
+            "rollout_terminal_law_work": (kind, self.xs[0], self.K, m.p, h, M, o.u_min, o.u_max, self.xs, self.us,
+                                          work),
+            "terminal_law_work": (kind, self.xs[0], self.K, m.p, self.u_law, work),
         }
+        arg_types = {name: tuple(nb.typeof(a) for a in args) for name, args in arg_types.items()}
         kern = rti_phases.make_kernels(m.kernels, arg_types)
         values = {
             "kern": kern, "solver": s.address, "sol_x": s.x, "sol_y": s.y, "osqp_status": s.status_val,
@@ -400,7 +399,7 @@ class RTIController:
             "xsub": lin.xsub, "Ssub": lin.Ssub, "qcost": lin.q, "g": lin.g, "H": lin.H, "hsub": lin.hsub,
             "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
             "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply, "x_in": self._x_in,
-            "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law,
+            "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law, "work": work,
             "grid": lay.grid, "critical": lay.critical_path_rows, "linearised_ellipsoid": lay.linearised_ellipsoid,
             "pos_dynA": lay.pos_dynA, "pos_dynB": lay.pos_dynB, "pos_path": lay.pos_path,
             "pos_path_s": lay.pos_path_s, "pos_Pblk": lay.pos_Pblk, "pos_Pterm": lay.pos_Pterm,

@@ -46,14 +46,15 @@ class Kernels(structref.StructRefProxy):
 
 structref.define_boxing(KernelsType, Kernels)
 
-KERNEL_NAMES = ("linearize_all", "terminal_cost", "shift_trajectory", "rk4_simulate", "rollout_terminal_law",
-                "terminal_law")
+#: The model kernels the phases call: the forms taking their scratch from the caller (``ws.work``).
+KERNEL_NAMES = ("linearize_all_work", "terminal_cost_work", "shift_trajectory_work", "rk4_simulate_work",
+                "rollout_terminal_law_work", "terminal_law_work")
 
 
 def make_kernels(kernels, arg_types: dict) -> Kernels:
     """The kernels ``KERNEL_NAMES`` of a model's kernel module, compiled for the argument types
     ``arg_types[name]`` (a tuple of Numba types) and held as function values."""
-    results = {"linearize_all": types.float64, "terminal_cost": types.float64}
+    results = {"linearize_all_work": types.float64, "terminal_cost_work": types.float64}
     fields = [(name, types.FunctionType(results.get(name, types.none)(*arg_types[name]))) for name in KERNEL_NAMES]
     ktype = KernelsType(fields)
     ctor = nb.njit(ktype(types.TypeRef(ktype), *[t for _, t in fields]), cache=True)(_new_kernels)
@@ -63,12 +64,12 @@ def make_kernels(kernels, arg_types: dict) -> Kernels:
 def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simulate, rollout_terminal_law,
                  terminal_law):
     k = structref.new(ktype)
-    k.linearize_all = linearize_all
-    k.terminal_cost = terminal_cost
-    k.shift_trajectory = shift_trajectory
-    k.rk4_simulate = rk4_simulate
-    k.rollout_terminal_law = rollout_terminal_law
-    k.terminal_law = terminal_law
+    k.linearize_all_work = linearize_all
+    k.terminal_cost_work = terminal_cost
+    k.shift_trajectory_work = shift_trajectory
+    k.rk4_simulate_work = rk4_simulate
+    k.rollout_terminal_law_work = rollout_terminal_law
+    k.terminal_law_work = terminal_law
     return k
 
 
@@ -90,7 +91,7 @@ WORKSPACE_FIELDS = (
     "kind", "K", "P", "p", "h", "M", "W", "w_diag", "u_min", "u_max", "h_min", "h_max", "alpha",
     "slack_l2", "terminal_slack_l2", "recovery_threshold", "exact_weights", "recovery_weights", "presolve",
     "xsub", "Ssub", "qcost", "g", "H", "hsub", "Jhsub", "defects", "h1", "Jh1",
-    "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law",
+    "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law", "work",
     "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
     "pos_Pterm", "pos_Pslack", "pos_term", "pos_term_s", "row_dyn", "row_in", "row_path", "row_term", "row_slack",
     "col_s0", "col_sT", "dual_shift",
@@ -214,10 +215,10 @@ def linearise(ws):
     """Linearise at (xs, us) and write the QP values (as RTIController._linearise)."""
     k = ws.kern
     N = ws.us.shape[0]
-    k.linearize_all(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost, ws.g,
-                    ws.H, ws.hsub, ws.Jhsub, ws.defects)
+    k.linearize_all_work(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost,
+                         ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
     fs = ws.fstate
-    fs[F_LEVEL] = k.terminal_cost(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE)
+    fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
     fs[F_TERM_NORM] = write_qp_values(
         fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
         ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
@@ -237,7 +238,8 @@ def _solve_warm(ws):
 def start_plan(ws, x):
     """The terminal law rolled out from x and clipped to U, duals of unused slacks, zero primal
     warm start, no plan (as RTIController._start_plan)."""
-    ws.kern.rollout_terminal_law(ws.kind, x, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.xs, ws.us)
+    ws.kern.rollout_terminal_law_work(ws.kind, x, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.xs, ws.us,
+                                      ws.work)
     ws.y[:] = 0.0
     for r in range(ws.row_slack, ws.y.shape[0]):
         ws.y[r] = -ws.c / ws.E_row[r]
@@ -297,7 +299,7 @@ def _fall_back(ws, x, restart):
         return
     if restart or not (_all_finite(ws.xs) and _all_finite(ws.us)):
         start_plan(ws, x)
-    ws.kern.terminal_law(ws.kind, x, ws.K, ws.p, ws.u_law)
+    ws.kern.terminal_law_work(ws.kind, x, ws.K, ws.p, ws.u_law, ws.work)
     if not _all_finite(ws.u_law):
         ws.u_law[:] = 0.0
     for j in range(nu):
@@ -313,7 +315,7 @@ def prepare(ws, presolve):
     ist = ws.istate
     shifted = ist[I_SHIFT_PENDING] != 0
     if shifted:
-        ws.kern.shift_trajectory(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max)
+        ws.kern.shift_trajectory_work(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.work)
         for r in range(ws.y_ws.shape[0]):
             ws.y_ws[r] = ws.y[ws.dual_shift[r]] * ws.dual_shift_ratio[r]
         for c in range(ws.col_s0, ws.z_ws.shape[0] - 2):
@@ -327,7 +329,7 @@ def prepare(ws, presolve):
     ist[I_PRESOLVE_ITERATIONS] = 0
     if presolve and ist[I_HAS_PLAN]:
         if shifted:
-            ws.kern.rk4_simulate(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred)
+            ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
         else:
             _copy(ws.x_pred, ws.xs[0])
         if _finite_sum(ws.x_pred):

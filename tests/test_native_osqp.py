@@ -155,48 +155,45 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
 # -- allocation ---------------------------------------------------------------------------------
 @native
 def test_no_per_step_allocation_and_complete_records():
-    """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each): no Python memory kept
-    per step (tracemalloc) and no allocation in the controller's own compiled code (Numba's NRT
-    statistics: the generated model kernels' scratch arrays are counted separately); every step
-    recorded."""
+    """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, split into prepare and
+    feedback): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
+    no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
+    step), and every step recorded."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp, record_capacity=1000)
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
-    lin_allocs = _nrt_allocs(lambda: (ctrl.lin.evaluate(ctrl.xs, ctrl.us, ocp.h),
-                                      ocp.model.kernels.terminal_cost(ctrl.kind, ctrl.xs[-1], ctrl.P, ocp.model.p,
-                                                                      ctrl.dE, ctrl.HE),
-                                      ocp.model.kernels.shift_trajectory(ctrl.kind, ctrl.xs.copy(), ctrl.us.copy(),
-                                                                         ctrl.K, ocp.model.p, ocp.h, ocp.M,
-                                                                         ocp.u_min, ocp.u_max)))
-    x = STATES[1].copy()
+    ctrl.records.clear()
+    x = STATES[0].copy()
+    allocations = 0
     tracemalloc.start()
-    before, _ = tracemalloc.get_traced_memory()
-    fb_allocs, prep_allocs = 0, 0
     for k in range(1000):
         if k % 250 == 0:
             x = STATES[k // 250].copy()
-        prep_allocs += _nrt_allocs(ctrl.prepare)
-        fb_allocs += _nrt_allocs(lambda: ctrl.feedback(x))
+        if k == 200:
+            kept, _ = tracemalloc.get_traced_memory()
+        allocations += _nrt_allocations(ctrl.prepare)
+        allocations += _nrt_allocations(lambda: ctrl.feedback(x))
         x = _plant(ocp, x, ctrl.u_apply)
-    after, _ = tracemalloc.get_traced_memory()
+    growth = tracemalloc.get_traced_memory()[0] - kept
     tracemalloc.stop()
-    assert after - before < 2000  # bytes, over 1000 steps
-    assert fb_allocs == 0
-    assert prep_allocs == 1000 * lin_allocs
+    assert allocations == 0
+    assert growth < 800  # bytes
     rec = ctrl.records
     assert rec.count == 1000
     for name in ("prepare_ns", "feedback_ns", "osqp_solve_ns", "iterations"):
         assert np.all(rec.view(name) > 0), name
     assert np.all(rec.view("status") == 1) and np.all(np.isfinite(rec.view("plan_xN")))
+    np.testing.assert_array_equal(rec.view("plan_xN")[-1], ctrl.xs[-1])
 
 
-def _nrt_allocs(fn) -> int:
+def _nrt_allocations(fn) -> int:
+    """NRT allocations made while fn() runs (statistics switched on for the call)."""
     enabled = nrt.memsys_stats_enabled()
     nrt.memsys_enable_stats()
-    a0 = nrt.memsys_get_stats_alloc()
+    before = nrt.memsys_get_stats_alloc()
     fn()
-    n = nrt.memsys_get_stats_alloc() - a0
+    n = nrt.memsys_get_stats_alloc() - before
     if not enabled:
         nrt.memsys_disable_stats()
     return n

@@ -572,8 +572,9 @@ def terminal_output_jac(kind, x, p, y, dx):
 
 
 @nb.njit(cache=True, inline='always')
-def terminal_law(kind, x, K, p, u):
-    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19)."""
+def terminal_law_work(kind, x, K, p, u, work):
+    """Terminal feedback k(x) -> u (nu,): kind 0 u = K x; kind 1 u = u(x, K Phi(x)), (19);
+    work (>= NX + NU,) scratch (kind 1)."""
     if kind == 0:
         for i in range(NU):
             acc = 0.0
@@ -581,9 +582,9 @@ def terminal_law(kind, x, K, p, u):
                 acc += K[i, j] * x[j]
             u[i] = acc
     elif kind == 1:
-        z = np.empty(NX)
+        z = work[:NX]
         _terminal_output_fl(x, p, z)
-        v = np.empty(NU)
+        v = work[NX:NX + NU]
         for i in range(NU):
             acc = 0.0
             for j in range(NX):
@@ -592,6 +593,12 @@ def terminal_law(kind, x, K, p, u):
         fl_control(x, v, p, u)
     else:
         raise ValueError('terminal_law: unsupported kind')
+
+
+@nb.njit(cache=True, inline='always')
+def terminal_law(kind, x, K, p, u):
+    """terminal_law_work with its own scratch (allocated for kind 1 only)."""
+    terminal_law_work(kind, x, K, p, u, np.empty(NX + NU) if kind == 1 else u)
 
 # ---------------------------------------------------------------------------------------------
 # Model-independent RK4 kernels (from codegen/templates/rk4_kernels.py.in).  They call the
@@ -603,7 +610,14 @@ def terminal_law(kind, x, K, p, u):
 #     q = sum_j sum_i c_i F(X_ji, u),  c = h/6 (1, 2, 2, 1),  X_ji the RK4 stage points.
 # Sensitivities are the exact derivatives of this RK4 map with respect to w = (x0, u)
 # (forward propagation through the stages), not finite differences.
+#
+# The trajectory kernels come in two forms: ``name_work(..., work)`` takes its scratch from the
+# caller (``work`` float64 (>= WORK,), no allocation: the compiled RTI phases) and ``name(...)``
+# allocates it per call.
 # ---------------------------------------------------------------------------------------------
+
+#: Scratch floats the largest ``*_work`` kernel needs.
+WORK = max(4 * NX + 4 * NX * NW + NX + NX * NW + NY + NY * NW, 5 * NX, NX + NX * NX, NX + NU)
 
 
 @nb.njit(cache=True, inline='always')
@@ -715,13 +729,26 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
     and Gauss-Newton Hessians, hsub (N, M, nh), Jhsub (N, M, nh, nw) path values and sensitivities,
     defects (N, nx) = x_end(k) - xs[k+1].  Returns the total stage cost.
     """
+    return linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
+                              np.empty(WORK))
+
+
+@nb.njit(cache=True)
+def linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects, work):
+    """linearize_all with the caller's scratch work (WORK,)."""
     N = us.shape[0]
-    work_k = np.empty((4, NX))
-    work_dk = np.empty((4, NX, NW))
-    work_X = np.empty(NX)
-    work_D = np.empty((NX, NW))
-    work_y = np.empty(NY)
-    work_dy = np.empty((NY, NW))
+    o = 0
+    work_k = work[o:o + 4 * NX].reshape((4, NX))
+    o += 4 * NX
+    work_dk = work[o:o + 4 * NX * NW].reshape((4, NX, NW))
+    o += 4 * NX * NW
+    work_X = work[o:o + NX]
+    o += NX
+    work_D = work[o:o + NX * NW].reshape((NX, NW))
+    o += NX * NW
+    work_y = work[o:o + NY]
+    o += NY
+    work_dy = work[o:o + NY * NW].reshape((NY, NW))
     total = 0.0
     for kk in range(N):
         q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk], g[kk], H[kk],
@@ -735,11 +762,17 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
 @nb.njit(cache=True)
 def rk4_simulate(x0, u, p, h, M, out):
     """Plain RK4 (no sensitivities): M steps of size h from x0 with constant u -> out (nx,)."""
-    k1 = np.empty(NX)
-    k2 = np.empty(NX)
-    k3 = np.empty(NX)
-    k4 = np.empty(NX)
-    X = np.empty(NX)
+    rk4_simulate_work(x0, u, p, h, M, out, np.empty(WORK))
+
+
+@nb.njit(cache=True)
+def rk4_simulate_work(x0, u, p, h, M, out, work):
+    """rk4_simulate with the caller's scratch work (WORK,)."""
+    k1 = work[:NX]
+    k2 = work[NX:2 * NX]
+    k3 = work[2 * NX:3 * NX]
+    k4 = work[3 * NX:4 * NX]
+    X = work[4 * NX:5 * NX]
     for i in range(NX):
         out[i] = x0[i]
     for _ in range(M):
@@ -761,8 +794,14 @@ def rk4_simulate(x0, u, p, h, M, out):
 def terminal_cost(kind, x, P, p, dE, HE):
     """E(x) = y'Py with y the terminal output (22b); dE (nx,) its gradient, HE (nx, nx) the
     Gauss-Newton Hessian 2 J'PJ.  Returns E."""
-    y = np.empty(NX)
-    J = np.empty((NX, NX))
+    return terminal_cost_work(kind, x, P, p, dE, HE, np.empty(WORK))
+
+
+@nb.njit(cache=True)
+def terminal_cost_work(kind, x, P, p, dE, HE, work):
+    """terminal_cost with the caller's scratch work (WORK,)."""
+    y = work[:NX]
+    J = work[NX:NX + NX * NX].reshape((NX, NX))
     terminal_output_jac(kind, x, p, y, J)
     E = 0.0
     for i in range(NX):
@@ -843,26 +882,38 @@ def terminal_law_batch(kind, X, K, p, out):
 
 
 @nb.njit(cache=True, inline='always')
-def _law_interval(kind, x, K, p, h, M, u_min, u_max, u_out, x_out):
+def _law_interval(kind, x, K, p, h, M, u_min, u_max, u_out, x_out, work):
     """u_out = k(x) clipped to [u_min, u_max]; x_out = RK4 over one interval from x under u_out."""
-    terminal_law(kind, x, K, p, u_out)
+    terminal_law_work(kind, x, K, p, u_out, work)
     for i in range(NU):
         u_out[i] = min(max(u_out[i], u_min[i]), u_max[i])
-    rk4_simulate(x, u_out, p, h, M, x_out)
+    rk4_simulate_work(x, u_out, p, h, M, x_out, work)
 
 
 @nb.njit(cache=True)
 def rollout_terminal_law(kind, x0, K, p, h, M, u_min, u_max, xs, us):
     """Initial guess: xs (N+1, nx), us (N, nu) from x0 under the terminal law clipped to U."""
+    rollout_terminal_law_work(kind, x0, K, p, h, M, u_min, u_max, xs, us, np.empty(WORK))
+
+
+@nb.njit(cache=True)
+def rollout_terminal_law_work(kind, x0, K, p, h, M, u_min, u_max, xs, us, work):
+    """rollout_terminal_law with the caller's scratch work (WORK,)."""
     for i in range(NX):
         xs[0, i] = x0[i]
     for k in range(us.shape[0]):
-        _law_interval(kind, xs[k], K, p, h, M, u_min, u_max, us[k], xs[k + 1])
+        _law_interval(kind, xs[k], K, p, h, M, u_min, u_max, us[k], xs[k + 1], work)
 
 
 @nb.njit(cache=True)
 def shift_trajectory(kind, xs, us, K, p, h, M, u_min, u_max):
     """Drop the first interval and append one under the terminal law clipped to U, as in (10)."""
+    shift_trajectory_work(kind, xs, us, K, p, h, M, u_min, u_max, np.empty(WORK))
+
+
+@nb.njit(cache=True)
+def shift_trajectory_work(kind, xs, us, K, p, h, M, u_min, u_max, work):
+    """shift_trajectory with the caller's scratch work (WORK,)."""
     N = us.shape[0]
     for k in range(N):
         for i in range(NX):
@@ -870,4 +921,4 @@ def shift_trajectory(kind, xs, us, K, p, h, M, u_min, u_max):
     for k in range(N - 1):
         for i in range(NU):
             us[k, i] = us[k + 1, i]
-    _law_interval(kind, xs[N - 1], K, p, h, M, u_min, u_max, us[N - 1], xs[N])
+    _law_interval(kind, xs[N - 1], K, p, h, M, u_min, u_max, us[N - 1], xs[N], work)
