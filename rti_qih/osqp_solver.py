@@ -1,4 +1,8 @@
-"""OSQP 1.x wrapper for the per-step update/solve of the RTI QP.
+"""OSQP 1.x wrapper for the per-step update/solve of the RTI QP, over OSQP's Python API.
+
+This is the Python implementation's solver (``RTIController(compiled=False)``, and the fallback
+when OSQP's C API cannot be driven directly); the compiled phases call the same C functions
+through rti_qih.osqp_native, which also provides these methods and the same settings.
 
 ``setup`` runs once with representative data; each step then calls one matrix-and-vector
 update (preparation phase: re-scaling and refactorisation happen here), one vector update

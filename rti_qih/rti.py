@@ -15,6 +15,12 @@ Per sample:
                 and solve; apply the full step; returns the first input.
   step(x)       both.
 
+By default each phase is one compiled call (rti_qih.rti_phases) on a workspace over this
+controller's arrays, calling OSQP's C API (rti_qih.osqp_native); the methods below are the Python
+implementation of the same phases (``compiled=False``, the fallback when OSQP's ABI check fails, and
+the start-up), with the same results bit for bit.  The controller's scalar state lives in two state
+vectors (``_fstate``, ``_istate``) shared by both.
+
 Fallback (docs/design.md §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
 infeasible, non-convex) or its solution is not finite, the applied input is the first input of
 the shifted previous plan, clipped to U, or the terminal law clipped to U when there is no
