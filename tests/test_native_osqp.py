@@ -10,7 +10,7 @@ from numba.core.runtime import _nrt_python as nrt
 from rti_qih import osqp_native
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.ocp import make_ocp
-from rti_qih.robot_example import robot_problem
+from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
 from rti_qih import terminal as T
 
@@ -26,12 +26,12 @@ def _plant(ocp, x, u):
     return out
 
 
-def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False):
+def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None):
     """Both implementations, fed the same state each step (the plant driven by the compiled one's input),
     from a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs
     are the same bit for bit; returns the two controllers (records of the last start)."""
-    c = RTIController(ocp, presolve=presolve, compiled=True)
-    p = RTIController(ocp, presolve=presolve, compiled=False)
+    c = RTIController(ocp, polytope, presolve=presolve, compiled=True)
+    p = RTIController(ocp, polytope, presolve=presolve, compiled=False)
     assert c.compiled and not p.compiled
     for x0 in x0s:
         x = np.array(x0, dtype=float)
@@ -63,6 +63,12 @@ def test_table1_loops_identical(controller, config, steps, presolve):
     """The four Table 1 closed loops in sequence on one controller pair (rho carried across the
     start-ups): the same inputs, statuses, ADMM and presolve iterations, slacks and plans, bit for bit."""
     c, _ = _lockstep(robot_problem(controller, config), STATES, steps, presolve=presolve, split=presolve)
+    assert np.all(c.records.view("status") == 1)
+
+
+@native
+def test_polytope_terminal_set_identical():
+    c, _ = _lockstep(robot_problem("A", "realtime"), STATES[2:], 20, polytope=terminal_polytope("A"))
     assert np.all(c.records.view("status") == 1)
 
 
