@@ -8,7 +8,7 @@ import pytest
 from numba.core.runtime import _nrt_python as nrt
 
 from rti_qih import osqp_native
-from rti_qih.models import cart_pendulum, robot_arm_cart
+from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
 from rti_qih.ocp import make_ocp
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
@@ -70,6 +70,17 @@ def test_table1_loops_identical(controller, config, steps, presolve):
 def test_polytope_terminal_set_identical():
     c, _ = _lockstep(robot_problem("A", "realtime"), STATES[2:], 20, polytope=terminal_polytope("A"))
     assert np.all(c.records.view("status") == 1)
+
+
+@native
+def test_model_without_path_constraints_identical():
+    """nh = 0 (Chen and Allgower's example): zero-size path arrays in the workspace."""
+    model = chen_allgower.model()
+    ocp = make_ocp(model, T.design_B(model, chen_allgower.Q, chen_allgower.R, chen_allgower.KAPPA), 0.1, 0.02, 15)
+    assert model.nh == 0
+    for presolve in (False, True):
+        c, _ = _lockstep(ocp, [np.array([0.4, -0.5])], 20, presolve=presolve)
+        assert np.all(c.records.view("status") == 1)
 
 
 @native
