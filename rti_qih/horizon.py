@@ -9,11 +9,13 @@ every start must agree before an N is declared infeasible.
 """
 from __future__ import annotations
 
+from typing import Callable, Iterable
+
 import numpy as np
 
 from rti_qih.model import Model
 from rti_qih.nlp import NLPResult, find_feasible
-from rti_qih.ocp import make_ocp
+from rti_qih.ocp import OCP, make_ocp
 from rti_qih.terminal import TerminalDesign
 from rti_qih.validation import as_finite_array, positive_float, positive_int
 
@@ -28,11 +30,9 @@ def _starts(ocp, previous: NLPResult | None):
         yield np.vstack([previous.u, previous.u[-1:]])[: ocp.N]
 
 
-def feasible_at(model: Model, terminal: TerminalDesign, x0, delta: float, h: float, N: int, *,
-                tol: float = 1e-6, previous: NLPResult | None = None) -> NLPResult:
-    """Phase-1 verdict for horizon N (delta [s], h [s]): the first feasible plan over the starts of
+def feasible(ocp: OCP, x0, *, tol: float = 1e-6, previous: NLPResult | None = None) -> NLPResult:
+    """Phase-1 verdict for the OCP from x0 (nx,): the first feasible plan over the starts of
     :func:`_starts`, else the least-violation result (status "infeasible" or "failed")."""
-    ocp = make_ocp(model, terminal, delta, h, N)
     worst = None
     for start in _starts(ocp, previous):
         res = find_feasible(ocp, x0, tol=tol, warm_start=start)
@@ -43,14 +43,32 @@ def feasible_at(model: Model, terminal: TerminalDesign, x0, delta: float, h: flo
     return worst
 
 
+def feasible_at(model: Model, terminal: TerminalDesign, x0, delta: float, h: float, N: int, *,
+                tol: float = 1e-6, previous: NLPResult | None = None) -> NLPResult:
+    """:func:`feasible` for the OCP of horizon N (delta [s], h [s])."""
+    return feasible(make_ocp(model, terminal, delta, h, N), x0, tol=tol, previous=previous)
+
+
+def shortest_feasible(ocp_of: Callable[[int], OCP], x0, horizons: Iterable[int], *, tol: float = 1e-6) -> int | None:
+    """The first N of ``horizons`` (increasing interval counts) whose OCP ``ocp_of(N)`` is feasible
+    from x0 (nx,), or None.  Every N is checked in turn (no monotonicity in N is assumed: the
+    discretised problem, with piecewise-constant inputs, need not inherit Remark 2 exactly); each
+    N is warm-started from the previous N's least-violation plan (:func:`_starts`)."""
+    previous = None
+    for N in horizons:
+        res = feasible(ocp_of(N), x0, tol=tol, previous=previous)
+        if res.feasible:
+            return N
+        previous = res
+    return None
+
+
 def minimal_horizon(model: Model, terminal: TerminalDesign, x0, delta: float, h: float, *, max_N: int = 40,
                     min_N: int = 1, tol: float = 1e-6) -> tuple[int | None, float | None]:
     """The smallest N in [min_N, max_N] for which Problem 1 is feasible at t = 0 from x0 (nx,)
     [deviation coordinates], with sampling time delta [s] and RK4 step h [s]; returns
-    (N, T_p = N delta [s]), or (None, None) when no N up to max_N is feasible.
-
-    Every N from min_N upwards is checked (no monotonicity in N is assumed: the discretised
-    problem, with piecewise-constant inputs, need not inherit Remark 2 exactly).
+    (N, T_p = N delta [s]), or (None, None) when no N up to max_N is feasible (every N from min_N
+    upwards is checked, :func:`shortest_feasible`).
     """
     x0 = as_finite_array(x0, "x0", (model.nx,))
     positive_float(delta, "delta")
@@ -58,10 +76,5 @@ def minimal_horizon(model: Model, terminal: TerminalDesign, x0, delta: float, h:
     max_N = positive_int(max_N, "max_N")
     if max_N < min_N:
         raise ValueError(f"max_N: expected max_N >= min_N = {min_N}, got {max_N}")
-    previous = None
-    for N in range(min_N, max_N + 1):
-        res = feasible_at(model, terminal, x0, delta, h, N, tol=tol, previous=previous)
-        if res.feasible:
-            return N, round(N * delta, 12)
-        previous = res
-    return None, None
+    N = shortest_feasible(lambda n: make_ocp(model, terminal, delta, h, n), x0, range(min_N, max_N + 1), tol=tol)
+    return (None, None) if N is None else (N, round(N * delta, 12))
