@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rti_qih.grid import parse_axis
 from rti_qih.latency import format_latency, phase_latency_us
 from rti_qih.validation import positive_float, positive_int
 
@@ -82,6 +83,17 @@ def _argument_type(check):
 
 _positive_float = _argument_type(lambda text: positive_float(text, "value"))
 _positive_int = _argument_type(lambda text: positive_int(int(text), "value"))
+
+
+def _finite_float(text: str) -> float:
+    """A finite number (argparse type of region's --dphi and --dr)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
 
 
 # -- output ----------------------------------------------------------------------------------
@@ -470,6 +482,56 @@ def _cmd_profile(args) -> None:
     _emit(args, js, format_profile(js))
 
 
+#: Largest grid of ``region`` without --resume (hours of NLPs: such a run should survive an interruption).
+REGION_MAX_POINTS = 2000
+
+
+def _cmd_region(args) -> None:
+    from rti_qih.ocp import configuration
+    from rti_qih.region import robot_region
+
+    delta = configuration(args.config)["delta"]
+    n_max = round(args.max_horizon / delta)
+    if n_max < 1 or abs(n_max * delta - args.max_horizon) > 1e-9:
+        raise CliError(f"--max-horizon: expected a multiple of delta = {delta:g} s ({args.config} configuration), "
+                       f"got {args.max_horizon:g}")
+    if args.r.start <= 0.0:
+        raise CliError(f"--r: expected arm radii > 0 m, got START {args.r.start:g}")
+    points = args.phi.n * args.r.n
+    if points > REGION_MAX_POINTS and args.resume is None:
+        raise CliError(f"--phi, --r: {args.phi.n} x {args.r.n} = {points} points, more than {REGION_MAX_POINTS} "
+                       f"without --resume FILE")
+    plot = None if args.plot is None else Path(args.plot)
+    if plot is not None and not plot.parent.is_dir():
+        raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
+    payload = robot_region(args.controller, args.config, args.phi.values, args.r.values, dphi=args.dphi, dr=args.dr,
+                           max_horizon_s=args.max_horizon, workers=args.workers, scheduler=args.scheduler,
+                           resume=args.resume, progress=not args.json)
+    if plot is not None:
+        from rti_qih.plots import save_region_maps
+
+        try:
+            save_region_maps([payload], plot)
+        except OSError as exc:
+            raise CliError(f"--plot: cannot write {str(plot)!r}: {exc.strerror or exc}") from None
+    fmt = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731
+    lines = [f"shortest feasible horizon T_p [s] at t = 0: controller {args.controller}, {args.config} configuration, "
+             f"phi' = {payload['dphi']:g} rad/s, r' = {payload['dr']:g} m/s; '-': none up to {args.max_horizon:g} s"]
+    if len(payload["r"]) <= 16 and len(payload["phi_deg"]) <= 60:
+        lines.append(f"{'phi deg  r m':>13}" + "".join(f"{v:>7g}" for v in payload["r"]))
+        lines += [f"{p:>13g}" + "".join(f"{fmt(v):>7}" for v in row)
+                  for p, row in zip(payload["phi_deg"], payload["min_horizon_s"])]
+    else:
+        lines.append(f"({len(payload['phi_deg'])} x {len(payload['r'])} grid: see --json or --plot)")
+    lines += ["feasible fraction of the grid per T_p: "
+              + ", ".join(f"{T} s {f:.3f}" for T, f in payload["feasible_fraction"].items()),
+              f"{payload['points']} points, {payload['wall_time_s']:.1f} s, {payload['workers']} workers "
+              f"({payload['engine']}{'' if payload['scheduler'] is None else ', ' + payload['scheduler']})"
+              + ("" if args.resume is None else f", results in {args.resume}")
+              + ("" if plot is None else f"; plot {plot}")]
+    _emit(args, payload, "\n".join(lines))
+
+
 # -- parser ----------------------------------------------------------------------------------
 def _add_problem(p, controller_help="controller: A (feedback-linearisation terminal ingredients) or B "
                                     "(Jacobian linearisation, kappa = 0.48)") -> None:
@@ -614,6 +676,37 @@ def build_parser() -> argparse.ArgumentParser:
                       help="PNG of latency over the closed loops with active constraints "
                            "(default rti_qih_latency_timeseries.png)")
     prof.add_argument("--no-plot", action="store_true", help="do not write the PNGs")
+
+    reg = _verb(sub, _cmd_region, "region",
+                help="minimal-horizon map over initial states (phi, r): the region of attraction per horizon",
+                description="The shortest feasible horizon T_p (a multiple of delta up to --max-horizon) of "
+                            "Problem 1 at t = 0 from every grid state (phi [deg], --dphi, r [m], --dr), by the "
+                            "reference NLP's feasibility verdict; computed by local processes (default: all "
+                            "cores; --workers 1: in this process) or a Dask cluster (--scheduler). JSON keys: "
+                            "controller, config, phi_deg, r, dphi, dr, min_horizon_s [i_phi][j_r] (null: none "
+                            "up to the maximum), max_horizon_s, feasible_fraction {T_p: fraction of the grid "
+                            "with a shortest horizon <= T_p}, points, wall_time_s, workers, engine (local or "
+                            "dask), scheduler. A progress bar on a terminal (stderr), none with --json.")
+    _add_problem(reg)
+    grid_axis = _argument_type(lambda text: parse_axis(text, "value"))
+    reg.add_argument("--phi", type=grid_axis, required=True, metavar="START:STOP:STEP",
+                     help="grid of phi [deg] (physical angle, the bound is 0..270); STOP is included when on the "
+                          "grid: 0:270:270 is {0, 270}")
+    reg.add_argument("--r", type=grid_axis, required=True, metavar="START:STOP:STEP", help="grid of r [m], r > 0")
+    reg.add_argument("--dphi", type=_finite_float, default=0.0, metavar="V", help="phi' [rad/s] of every state (default 0)")
+    reg.add_argument("--dr", type=_finite_float, default=0.0, metavar="V", help="r' [m/s] of every state (default 0)")
+    reg.add_argument("--max-horizon", type=_positive_float, default=4.0, metavar="S",
+                     help="longest horizon tried [s], a multiple of delta (default 4)")
+    engine = reg.add_mutually_exclusive_group()
+    engine.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                        help="local processes (default: all cores)")
+    engine.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="Dask scheduler, e.g. tcp://host:8786 (needs the [dask] extra; rti_qih on the workers)")
+    reg.add_argument("--resume", default=None, metavar="FILE",
+                     help=f"append every finished point to FILE (one JSON line each) and skip the points already "
+                          f"in it; a file of another grid or problem is refused; required above "
+                          f"{REGION_MAX_POINTS} points")
+    reg.add_argument("--plot", default=None, metavar="PATH", help="PNG heatmap of the map")
     return parser
 
 

@@ -92,3 +92,74 @@ def save_profiles(runs: Sequence[Run], path, title: str | None = None, colors: S
     path = Path(path)
     profile_figure(runs, title, colors).savefig(path, dpi=dpi)
     return path
+
+
+# -- minimal-horizon maps (rti_qih.region) -------------------------------------------------
+def _cell_edges(centres: np.ndarray) -> np.ndarray:
+    """Cell edges (n+1,) around grid centres (n,): midpoints, the outer cells as wide as their neighbour."""
+    c = np.asarray(centres, dtype=float)
+    if c.size == 1:
+        return np.array([c[0] - 0.5, c[0] + 0.5])
+    mid = 0.5 * (c[1:] + c[:-1])
+    return np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+
+
+def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> Figure:
+    """Heatmaps of minimal-horizon maps side by side, one panel per map.
+
+    maps: dicts as returned by :func:`rti_qih.region.robot_region` (keys controller, config,
+    phi_deg, r, dphi, dr, min_horizon_s [i_phi][j_r], max_horizon_s, feasible_fraction (its keys
+    are the candidate horizons)); one shared, discrete colour scale of the
+    shortest feasible horizon [s], grey where no horizon up to max_horizon_s is feasible.  Marked:
+    the state constraint 0 <= phi <= 270 deg (24b) (dotted lines), the Table 1 states (numbered;
+    filled when their velocities are the map's, hollow otherwise) and, when mark_horizon_s is
+    given, the boundary of the states feasible within that horizon (white line).
+    """
+    import matplotlib as mpl
+
+    maps = list(maps)
+    if not maps:
+        raise ValueError("maps: expected at least one map")
+    fig = Figure(figsize=(5.2 * len(maps) + 1.0, 4.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
+    vmax = max(m["max_horizon_s"] for m in maps)
+    horizons = sorted({float(T) for m in maps for T in m["feasible_fraction"]})
+    step = horizons[0]
+    edges = np.concatenate([[0.5 * step], 0.5 * (np.array(horizons[1:]) + np.array(horizons[:-1])), [vmax + 0.5 * step]])
+    cmap = mpl.colormaps["viridis"].resampled(len(horizons)).with_extremes(bad="0.75")
+    norm = mpl.colors.BoundaryNorm(edges, len(horizons))
+    mesh = None
+    for ax, m in zip(axes, maps):
+        phi, r = np.asarray(m["phi_deg"], float), np.asarray(m["r"], float)
+        T = np.array([[np.nan if v is None else v for v in row] for row in m["min_horizon_s"]], dtype=float)
+        mesh = ax.pcolormesh(_cell_edges(phi), _cell_edges(r), np.ma.masked_invalid(T.T), cmap=cmap, norm=norm)
+        if mark_horizon_s is not None and phi.size > 1 and r.size > 1:
+            inside = np.nan_to_num(T, nan=np.inf) <= mark_horizon_s + 1e-9
+            if inside.any() and not inside.all():
+                ax.contour(phi, r, inside.T.astype(float), levels=[0.5], colors="white", linewidths=1.2)
+        for b in (robot_arm_cart.PHI_MIN_DEG, robot_arm_cart.PHI_MAX_DEG):
+            ax.axvline(b, color="k", linestyle=":", linewidth=1.2)
+        for k, (p, dp, rr, dr) in enumerate(robot_arm_cart.TABLE1_STATES, start=1):
+            at_rest = dp == m["dphi"] and dr == m["dr"]
+            ax.plot(p, rr, "o", markersize=7, markeredgecolor="red", markeredgewidth=1.5,
+                    markerfacecolor="red" if at_rest else "none", clip_on=False)
+            ax.annotate(str(k), (p, rr), textcoords="offset points", xytext=(5, 4), color="red", fontsize=9)
+        ax.set_xlabel("phi [deg]")
+        ax.set_title(f"controller {m['controller']}, {m['config']} configuration")
+    axes[0].set_ylabel("r [m]")
+    ticks = horizons if len(horizons) <= 12 else horizons[1::2]
+    cbar = fig.colorbar(mesh, ax=list(axes), shrink=0.9, ticks=ticks)
+    cbar.set_label(f"shortest feasible T_p [s] (grey: none up to {vmax:g} s)")
+    first = maps[0]
+    note = f"phi' = {first['dphi']:g} rad/s, r' = {first['dr']:g} m/s; dotted: 0 <= phi <= 270 deg\nred: Table 1 states"
+    if mark_horizon_s is not None:
+        note += f"; white: boundary of T_p <= {mark_horizon_s:g} s"
+    fig.suptitle(note, fontsize=9)
+    return fig
+
+
+def save_region_maps(maps: Sequence[dict], path, dpi: int = 100, **options) -> Path:
+    """Write :func:`region_figure` of the maps to ``path`` (format from the suffix)."""
+    path = Path(path)
+    region_figure(maps, **options).savefig(path, dpi=dpi)
+    return path
