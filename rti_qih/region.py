@@ -122,7 +122,8 @@ def _horizon(N: int, delta: float) -> float:
 
 def _chunk(factory: Callable[[float], OCP], delta: float, n_max: int, tol: float,
            items: list[tuple[int, list[float]]]) -> list[tuple[int, int | None]]:
-    """The task of every engine: [(index, shortest feasible N or None)] for [(index, x0)]."""
+    """The task of every engine: [(index, shortest feasible N or None)] for [(index, x0)].  A worker
+    process whose parent has died exits before its next point instead of finishing the chunk."""
     ocps: dict[int, OCP] = {}
 
     def ocp_of(N: int) -> OCP:
@@ -130,7 +131,13 @@ def _chunk(factory: Callable[[float], OCP], delta: float, n_max: int, tol: float
             ocps[N] = factory(_horizon(N, delta))
         return ocps[N]
 
-    return [(i, shortest_feasible(ocp_of, np.asarray(x0), range(1, n_max + 1), tol=tol)) for i, x0 in items]
+    parent = multiprocessing.parent_process()  # None in the main process
+    out = []
+    for i, x0 in items:
+        if parent is not None and not parent.is_alive():  # the coordinator was killed: stop, nothing to deliver
+            os._exit(1)
+        out.append((i, shortest_feasible(ocp_of, np.asarray(x0), range(1, n_max + 1), tol=tol)))
+    return out
 
 
 def _fingerprint(ocp: OCP) -> str:
