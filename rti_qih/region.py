@@ -25,7 +25,8 @@ Engines (:func:`minimal_horizon_map`):
 The factory (horizon [s] -> OCP) goes to the workers by pickling for local processes
 (``pickle``: a module-level function, a ``functools.partial`` of one, or an instance of a module-level
 class such as :class:`RobotProblem`) and by Dask's cloudpickle on a cluster; the OCP itself
-(model kernels are modules) is built on the worker.
+(model kernels are modules) is built on the worker.  Spawned processes import the caller's main
+module, so a script that maps with workers > 1 keeps its work under ``if __name__ == "__main__":``.
 
 Resume (``resume=PATH``, :class:`rti_qih.resume_log.ResumeLog`): every point is appended to the
 file as its chunk arrives, one line per point; a later call with the same file computes only the
@@ -57,7 +58,7 @@ from rti_qih.validation import as_finite_array, positive_float, positive_int
 #: Version of the resume file's format and of the per-point semantics it records.
 RESUME_FORMAT = "rti_qih.region/1"
 #: Largest number of points per task of the parallel engines.
-MAX_CHUNK = 16
+MAX_CHUNK = 8
 #: Tasks per worker aimed at (load balance: points near the boundary of the region cost most).
 CHUNKS_PER_WORKER = 4
 
@@ -212,7 +213,7 @@ def minimal_horizon_map(factory: Callable[[float], OCP], states, max_horizon_s: 
     append-only result file (module docstring); label: JSON-ready facts about the problem written
     into its header (e.g. the controller), so that a mismatch is reported by name.  progress: a
     tqdm progress bar on stderr (shown on a terminal only).  chunk_size: points per task (default:
-    about four tasks per worker, at most 16 points).
+    about four tasks per worker, at most MAX_CHUNK = 8 points).
     """
     t_start = time.perf_counter()
     max_horizon_s = positive_float(max_horizon_s, "max_horizon_s")
