@@ -109,7 +109,7 @@ def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> F
 
     maps: dicts as returned by :func:`rti_qih.region.robot_region` (keys controller, config,
     phi_deg, r, dphi, dr, min_horizon_s [i_phi][j_r], max_horizon_s, feasible_fraction (its keys
-    are the candidate horizons)); one shared, discrete colour scale of the
+    are the candidate horizons)); one shared, discrete colour scale (up to the longest horizon found) of the
     shortest feasible horizon [s], grey where no horizon up to max_horizon_s is feasible.  Marked:
     the state constraint 0 <= phi <= 270 deg (24b) (dotted lines), the Table 1 states (numbered;
     filled when their velocities are the map's, hollow otherwise) and, when mark_horizon_s is
@@ -123,9 +123,12 @@ def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> F
     fig = Figure(figsize=(5.2 * len(maps) + 1.0, 4.4), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
     vmax = max(m["max_horizon_s"] for m in maps)
-    horizons = sorted({float(T) for m in maps for T in m["feasible_fraction"]})
+    found = [v for m in maps for row in m["min_horizon_s"] for v in row if v is not None]
+    top = max(found, default=vmax)  # the colours span the horizons that occur
+    horizons = sorted({float(T) for m in maps for T in m["feasible_fraction"] if float(T) <= top + 1e-9})
     step = horizons[0]
-    edges = np.concatenate([[0.5 * step], 0.5 * (np.array(horizons[1:]) + np.array(horizons[:-1])), [vmax + 0.5 * step]])
+    edges = np.concatenate([[0.5 * step], 0.5 * (np.array(horizons[1:]) + np.array(horizons[:-1])),
+                            [horizons[-1] + 0.5 * step]])
     cmap = mpl.colormaps["viridis"].resampled(len(horizons)).with_extremes(bad="0.75")
     norm = mpl.colors.BoundaryNorm(edges, len(horizons))
     mesh = None
