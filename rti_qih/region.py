@@ -229,8 +229,7 @@ def minimal_horizon_map(factory: Callable[[float], OCP], states, max_horizon_s: 
     if states.ndim != 2 or states.shape[0] < 1:
         raise ValueError(f"states: expected an array (n, {probe.model.nx}) with n >= 1, got shape {states.shape}")
     n = states.shape[0]
-    engine, address, client, close_client, n_workers = _engine(workers, scheduler)
-    if n_workers > 1 or engine == "dask":
+    if scheduler is not None or (local_cores() if workers is None else workers) != 1:
         try:
             pickle.dumps(factory)
         except Exception as exc:  # noqa: BLE001 - any pickling failure is the user's factory
@@ -243,14 +242,16 @@ def minimal_horizon_map(factory: Callable[[float], OCP], states, max_horizon_s: 
               "problem_sha256": _fingerprint(probe), "max_horizon_s": max_horizon_s, "delta": delta, "tol": tol,
               **(label or {})}
     log = ResumeLog(resume, header) if resume is not None else None
+    client = close_client = None
     try:
+        engine, address, client, close_client, n_workers = _engine(workers, scheduler)
         if log is not None:
             for i, rec in log.done.items():
                 result[i] = np.nan if rec["N"] is None else _horizon(rec["N"], delta)
         todo = [i for i in range(n) if log is None or i not in log.done]
         if chunk_size is None:
             chunk_size = 1 if engine == "local" and n_workers == 1 else \
-                max(1, min(MAX_CHUNK, math.ceil(len(todo) / (CHUNKS_PER_WORKER * n_workers))))
+                max(1, min(MAX_CHUNK, math.ceil(len(todo) / (CHUNKS_PER_WORKER * max(1, n_workers)))))
         chunk_size = positive_int(chunk_size, "chunk_size")
         chunks = [[(i, states[i].tolist()) for i in todo[k:k + chunk_size]] for k in range(0, len(todo), chunk_size)]
         task = partial(_chunk, factory, delta, n_max, tol)
