@@ -11,9 +11,11 @@ One grid of the robot example (default: controller B, realtime configuration, ph
     and terminal designs are inside the time, as in every real call);
   * ``dask_cold`` / ``dask``: a LocalCluster with one single-threaded worker process per core on
     loopback TCP: the first call (workers import rti_qih and compute the terminal designs), then
-    warm workers; the cluster's own start-up is reported separately.
-serial, local and dask run --repeats times, interleaved (serial, local, dask, serial, ...), so that a
-change of the machine's load hits all of them; per engine the fastest and the median wall time [s],
+    warm workers; the cluster's own start-up is reported separately.  The cluster (its scheduler
+    runs in this process) is closed before the next in-process run: on a loaded machine the
+    scheduler's thread, holding the GIL while descheduled, slowed the in-process map several-fold.
+Each engine runs --repeats times, interleaved (serial, local, dask, serial, ...), so that a change
+of the machine's load hits all of them; per engine the fastest and the median wall time [s],
 points/s and points/s per worker of the fastest, the speed-up min(serial) / min(engine), and whether
 every map equals the serial one (it must).  The load average is recorded: on a shared machine the
 ratios, not the absolute times, are the comparable quantity.  Prints one JSON object (also to --out).
@@ -65,23 +67,23 @@ def main(argv=None) -> dict:
     run = lambda **kw: robot_region(args.controller, args.config, phi, r, max_horizon_s=args.max_horizon, **kw)  # noqa: E731
     load_before = os.getloadavg()
     robot_region(args.controller, args.config, phi[:1], r[:1], max_horizon_s=args.max_horizon, workers=1)
-    runs = {"serial": [], "local": [], "dask": []}
-    t0 = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        cluster_start = time.perf_counter() - t0
-        cold = run(scheduler=client)
-        for _ in range(args.repeats):
-            runs["serial"].append(run(workers=1))
-            runs["local"].append(run(workers=workers))
+    runs = {"serial": [], "local": [], "dask_cold": [], "dask": []}
+    cluster_start = []
+    for _ in range(args.repeats):
+        runs["serial"].append(run(workers=1))
+        runs["local"].append(run(workers=workers))
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            cluster_start.append(time.perf_counter() - t0)
+            runs["dask_cold"].append(run(scheduler=client))
             runs["dask"].append(run(scheduler=client))
-    rows = [entry("serial", runs["serial"], runs["serial"]), entry("local", runs["local"], runs["serial"]),
-            entry("dask_cold", [cold], runs["serial"]), entry("dask", runs["dask"], runs["serial"])]
+    rows = [entry(name, r, runs["serial"]) for name, r in runs.items()]
     serial = runs["serial"][0]
     report = {
         "controller": args.controller, "config": args.config, "phi_deg": args.phi, "r": args.r,
         "max_horizon_s": args.max_horizon, "points": serial["points"], "cores": local_cores(),
-        "workers": workers, "repeats": args.repeats, "dask_cluster_start_s": cluster_start, "engines": rows,
+        "workers": workers, "repeats": args.repeats, "dask_cluster_start_s": min(cluster_start), "engines": rows,
         "feasible_fraction": serial["feasible_fraction"],
         "load_average_before": load_before, "load_average_after": os.getloadavg(),
         "serial_s_per_point": rows[0]["wall_time_s_min"] / serial["points"],
