@@ -28,6 +28,13 @@ class such as :class:`RobotProblem`) and by Dask's cloudpickle on a cluster; the
 (model kernels are modules) is built on the worker.  Spawned processes import the caller's main
 module, so a script that maps with workers > 1 keeps its work under ``if __name__ == "__main__":``.
 
+BLAS threads: SLSQP's subproblems are small dense least-squares problems, for which a
+multi-threaded BLAS only adds synchronisation; on a loaded machine it is ruinous (measured on 2
+shared cores: 21 points in 30-36 s with OpenBLAS's default 2 threads against 2.7-3.5 s with 1).
+The map therefore runs with single-threaded BLAS in every engine (threadpoolctl): in this process
+for the duration of the call, in worker processes for their lifetime.  The same thread count in
+every engine also keeps their floating-point operations identical.
+
 Resume (``resume=PATH``, :class:`rti_qih.resume_log.ResumeLog`): every point is appended to the
 file as its chunk arrives, one line per point; a later call with the same file computes only the
 points not in it, and a file of another problem or grid is refused.  A point counts as finished
@@ -48,6 +55,7 @@ from functools import partial
 from typing import Callable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from rti_qih.horizon import shortest_feasible
 from rti_qih.ocp import OCP, configuration
@@ -59,6 +67,8 @@ from rti_qih.validation import as_finite_array, positive_float, positive_int
 RESUME_FORMAT = "rti_qih.region/1"
 #: Largest number of points per task of the parallel engines.
 MAX_CHUNK = 8
+#: Significant digits of the numbers that identify a problem in the resume file's header.
+FINGERPRINT_DIGITS = 10
 #: Tasks per worker aimed at (load balance: points near the boundary of the region cost most).
 CHUNKS_PER_WORKER = 4
 
@@ -121,10 +131,15 @@ def _horizon(N: int, delta: float) -> float:
     return round(N * delta, 12)
 
 
+#: True once this worker process has set its BLAS libraries to one thread (:func:`_chunk`).
+_WORKER_BLAS_SINGLE = False
+
+
 def _chunk(factory: Callable[[float], OCP], delta: float, n_max: int, tol: float,
            items: list[tuple[int, list[float]]]) -> list[tuple[int, int | None]]:
     """The task of every engine: [(index, shortest feasible N or None)] for [(index, x0)].  A worker
-    process whose parent has died exits before its next point instead of finishing the chunk."""
+    process whose parent has died exits before its next point instead of finishing the chunk.
+    In a worker process, BLAS runs single-threaded (module docstring, "BLAS threads")."""
     ocps: dict[int, OCP] = {}
 
     def ocp_of(N: int) -> OCP:
@@ -132,7 +147,11 @@ def _chunk(factory: Callable[[float], OCP], delta: float, n_max: int, tol: float
             ocps[N] = factory(_horizon(N, delta))
         return ocps[N]
 
+    global _WORKER_BLAS_SINGLE
     parent = multiprocessing.parent_process()  # None in the main process
+    if parent is not None and not _WORKER_BLAS_SINGLE:  # a worker process: for its lifetime (see _blas)
+        threadpool_limits(limits=1, user_api="blas")
+        _WORKER_BLAS_SINGLE = True
     out = []
     for i, x0 in items:
         if parent is not None and not parent.is_alive():  # the coordinator was killed: stop, nothing to deliver
@@ -143,14 +162,16 @@ def _chunk(factory: Callable[[float], OCP], delta: float, n_max: int, tol: float
 
 def _fingerprint(ocp: OCP) -> str:
     """SHA-256 over everything of the OCP that decides feasibility (model, terminal ingredients,
-    grid, bounds)."""
-    h = hashlib.sha256()
+    grid, bounds), numbers to FINGERPRINT_DIGITS significant digits: the terminal level and P come
+    out of an optimisation whose last bits depend on the BLAS library and its thread count, and
+    a resumed run must recognise its own problem."""
     t = ocp.terminal
-    h.update(f"{ocp.model.name}|{int(t.kind)}|{t.alpha.hex()}|{ocp.delta.hex()}|{ocp.h.hex()}|{ocp.N}|"
-             f"{ocp.path_on_grid}".encode())
+    numbers = [float(t.alpha), ocp.delta, ocp.h]
     for arr in (ocp.model.p, t.P, t.K, ocp.u_min, ocp.u_max, ocp.h_min, ocp.h_max):
-        h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
-    return h.hexdigest()
+        numbers.extend(np.asarray(arr, dtype=float).ravel().tolist())
+    text = "|".join([ocp.model.name, str(int(t.kind)), str(ocp.N), str(ocp.path_on_grid)]
+                    + [f"{v:.{FINGERPRINT_DIGITS}g}" for v in numbers])
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _engine(workers, scheduler):
@@ -263,7 +284,7 @@ def minimal_horizon_map(factory: Callable[[float], OCP], states, max_horizon_s: 
             results = _run_local(task, chunks, min(n_workers, max(1, len(chunks))))
         from tqdm import tqdm
 
-        with tqdm(total=n, initial=n - len(todo), unit="point", file=sys.stderr, dynamic_ncols=True,
+        with threadpool_limits(limits=1, user_api="blas"), tqdm(total=n, initial=n - len(todo), unit="point", file=sys.stderr, dynamic_ncols=True,
                   disable=None if progress else True, desc="minimal horizons") as bar:
             for done in results:
                 for i, N in done:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from rti_qih import cli
 from rti_qih.grid import parse_axis
@@ -38,6 +39,14 @@ REGION_KEYS = {"controller", "config", "phi_deg", "r", "dphi", "dr", "min_horizo
 #: The comparison grid: phi {0, 45, ..., 270} deg x r {0.3, 0.65, 1.0} m at rest, T_p up to 1 s.
 GRID = ["--phi", "0:270:45", "--r", "0.3:1:0.35", "--max-horizon", "1"]
 GRID_PHI, GRID_R = np.arange(0.0, 271.0, 45.0), np.array([0.3, 0.65, 1.0])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_threaded_blas():
+    """The references (minimal_horizon in this process) with single-threaded BLAS, as the map
+    computes (rti_qih.region, "BLAS threads"): the same arithmetic, and 10x faster on a loaded machine."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def run_main(argv, stderr=None):
