@@ -2,9 +2,9 @@
 from one worker in this process to local processes on all cores and to a Dask LocalCluster of local
 worker processes.
 
-One grid of the robot example (default: controller B, realtime configuration, phi 0:270:45 x r
-0.3:1:0.35 at rest, T_p up to 2 s: 21 points whose cost ranges from one NLP (inside Omega) to about
-25 (a shortest horizon of 1.6 s)) is mapped by each engine:
+One grid of the robot example (default: controller B, realtime configuration, the README figure's
+phi 0:270:10 x r 0.2:1.2:0.1 at rest, T_p up to 2 s: 308 points whose cost ranges from one NLP
+(inside Omega) to about 25 (a shortest horizon of 1.6 s)) is mapped by each engine:
   * ``serial``: workers=1, in this process (the baseline; its Numba kernels and terminal designs are
     loaded by an untimed one-point map first);
   * ``local``: local processes on all cores, a fresh process pool per call (so its start-up, imports
@@ -20,7 +20,7 @@ points/s and points/s per worker of the fastest, the speed-up min(serial) / min(
 every map equals the serial one (it must).  The load average is recorded: on a shared machine the
 ratios, not the absolute times, are the comparable quantity.  Prints one JSON object (also to --out).
 
-    python scripts/bench_region.py [--controller B] [--config realtime] [--phi 0:270:45] [--r 0.3:1:0.35]
+    python scripts/bench_region.py [--controller B] [--config realtime] [--phi 0:270:10] [--r 0.2:1.2:0.1]
         [--max-horizon 2] [--workers N] [--repeats 2] [--out bench_region.json]
 """
 from __future__ import annotations
@@ -53,8 +53,8 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--controller", default="B", choices=("A", "B"))
     parser.add_argument("--config", default="realtime", choices=("paper", "realtime"))
-    parser.add_argument("--phi", default="0:270:45")
-    parser.add_argument("--r", default="0.3:1:0.35")
+    parser.add_argument("--phi", default="0:270:10")
+    parser.add_argument("--r", default="0.2:1.2:0.1")
     parser.add_argument("--max-horizon", type=float, default=2.0)
     parser.add_argument("--workers", type=int, default=None, help="local processes and Dask workers (default: all cores)")
     parser.add_argument("--repeats", type=int, default=2)
