@@ -151,7 +151,13 @@ class StepRecords:
     recovering), presolve_iterations the ADMM iterations of the prepare's presolve (0: none).
     """
 
+    #: The most steps a record holds (about (nx + 11) 8-byte values a step: 1.2 GB for nx = 4).
+    MAX_CAPACITY = 10_000_000
+
     def __init__(self, capacity: int, nx: int):
+        capacity = positive_int(capacity, "record_capacity")
+        if capacity > self.MAX_CAPACITY:
+            raise ValueError(f"record_capacity: at most {self.MAX_CAPACITY} steps, got {capacity}")
         self.capacity = capacity
         self.count = 0
         self.prepare_ns = np.zeros(capacity, dtype=np.int64)
@@ -594,7 +600,7 @@ class RTIController:
         dE, HE = np.empty(self.model.nx), np.empty((self.model.nx, self.model.nx))
         level = self.model.kernels.terminal_cost(self.kind, xs[o.N], self.P, self.model.p, dE, HE)
         hs = lin.hsub[:, lay.grid - 1, :]
-        path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2)).sum())
+        path = float(np.maximum(np.maximum(hs - o.h_max, o.h_min - hs), 0.0).max(axis=(1, 2), initial=0.0).sum())
         if lay.linearised_ellipsoid:
             term = max(level - o.terminal.alpha, 0.0) / max(float(np.linalg.norm(dE)), 1e-12)
         else:
