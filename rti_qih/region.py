@@ -1,7 +1,7 @@
 """Minimal-horizon maps over initial states: where Problem 1 is feasible at t = 0, and from which horizon.
 
 The feasible set of the quasi-infinite-horizon problem at horizon T_p is the controller's region of
-attraction (Section 3: feasibility at t = 0 implies feasibility and convergence for all t), so the
+attraction (Theorem 1: D, the set of states from which Problem 1 is feasible at t = 0), so the
 map x0 -> shortest feasible T_p shows the paper's claim (controller A's terminal ingredients allow
 shorter horizons than B's) over a whole set of initial states instead of the four of Table 1.
 
