@@ -6,7 +6,9 @@ polytope, ellipsoid, ...), so the machine's noise falls on both alike.  Every st
 feedback are timed with time.perf_counter_ns (RTIController.records).  Reported per terminal set:
 total latency p50 / p99 / max [us], OSQP iterations, the largest predicted terminal level E(x_N) /
 alpha of any plan, the closed-loop costs, the within-step re-selections of the polytope's facets;
-and the ratios polytope / ellipsoid of the p50 and p99 latency.  With ``--carried 4,8,16`` the
+and the ratios polytope / ellipsoid of the p50 and p99 latency.  Both run the Python implementation
+of the phases (the fine polytope is not in the compiled phases yet; the ellipsoid's compiled
+phases are faster still, scripts/bench_rti.py).  With ``--carried 4,8,16`` the
 polytope runs once per facet count (the trade-off table of docs/polytope.md).
 
 Prints one JSON object.  Usage:
@@ -48,7 +50,7 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg)
     states = robot_arm_cart.table1_states()
-    ctrls = {"ellipsoid": RTIController(ocp, "ellipsoid")}
+    ctrls = {"ellipsoid": RTIController(ocp, "ellipsoid", compiled=False)}  # like with like: both Python phases
     for k in carried:
         ctrls[f"polytope_{k}"] = RTIController(ocp, fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=k))
     for c in ctrls.values():  # warm-up: compilation, caches
