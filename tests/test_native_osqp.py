@@ -160,13 +160,13 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
     monkeypatch.setattr(osqp_native, "abi_problem", lambda header=None: "OSQPSettings.rho: simulated mismatch")
     ocp = robot_problem("A", "realtime")
     with pytest.warns(RuntimeWarning, match=r"OSQP's C API not usable \(OSQPSettings.rho: simulated mismatch\)"):
-        ctrl = RTIController(ocp)
+        ctrl = RTIController(ocp, "ellipsoid")  # the compiled phases cover the ellipsoid row (not the fine polytope)
     assert not ctrl.compiled
     ctrl.reset(STATES[0])
     u = ctrl.step(STATES[0])
     assert ctrl.records.status_names() == ["solved"] and np.all((u >= ocp.u_min) & (u <= ocp.u_max))
     with pytest.raises(RuntimeError, match="simulated mismatch"):
-        RTIController(ocp, compiled=True)
+        RTIController(ocp, "ellipsoid", compiled=True)
 
 
 # -- allocation ---------------------------------------------------------------------------------
@@ -177,7 +177,7 @@ def test_no_per_step_allocation_and_complete_records():
     no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
     step), and every step recorded."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, record_capacity=1000)
+    ctrl = RTIController(ocp, "ellipsoid", record_capacity=1000)  # the compiled phases' terminal row
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
     ctrl.records.clear()
