@@ -117,13 +117,15 @@ class Profile:
 
 
 class _Timers:
-    """Wraps the pieces of one controller's step on the instance; accumulates ns per step."""
+    """Wraps the pieces of one controller's step on the instance; accumulates ns per step.
 
-    def __init__(self, ctrl: RTIController):
+    clock: the timer read around each wrapped call [ns] (time.perf_counter_ns; a test injects a fake one)."""
+
+    def __init__(self, ctrl: RTIController, clock=time.perf_counter_ns):
         self.acc = [0] * 6
         self.calls = [0] * 6
         self.solve_own = [0.0]  # [ns], OSQP's own solve times of the step's solves
-        acc, calls, own, clock = self.acc, self.calls, self.solve_own, time.perf_counter_ns
+        acc, calls, own = self.acc, self.calls, self.solve_own
         solver, lin = ctrl.solver, ctrl.lin
 
         def wrap(fn, idx):
@@ -183,10 +185,13 @@ def _wrapper_cost_ns(samples: int = 20000) -> tuple[float, float]:
 
 
 class _Instrumented:
-    """Controller protocol for simulate(): steps the wrapped controller, stores the breakdown per step."""
+    """Controller protocol for simulate(): steps the wrapped controller, stores the breakdown per step.
 
-    def __init__(self, ctrl: RTIController, K: int, wrap_total: float, wrap_inside: float):
-        self.ctrl, self.timers = ctrl, _Timers(ctrl)
+    wrap_total, wrap_inside: :func:`_wrapper_cost_ns` [ns]; clock: the pieces' timer (:class:`_Timers`)."""
+
+    def __init__(self, ctrl: RTIController, K: int, wrap_total: float, wrap_inside: float,
+                 clock=time.perf_counter_ns):
+        self.ctrl, self.timers = ctrl, _Timers(ctrl, clock)
         self.rows = np.zeros((K, len(PIECES)))
         self.k = 0
         self.wrap_total, self.wrap_inside = wrap_total, wrap_inside

@@ -203,13 +203,15 @@ class StepRecords:
 
 @dataclass
 class StartupReport:
-    """The start-up SQP at the initial state: iterations, final step size, wall time [s], status."""
+    """The start-up SQP at the initial state: iterations, final step size, wall time [s], status,
+    OSQP iterations in all, and the QP solves retried with a fixed rho (STARTUP_RETRY_RHO)."""
 
     iterations: int
     step_norm: float
     time_s: float
     converged: bool
     qp_iterations: int
+    qp_retries: int = 0
 
 
 class RTIController:
@@ -522,6 +524,7 @@ class RTIController:
         self.solver.update_settings(**startup_settings)
         self.solver.reset_rho()
         recovering = False
+        retries = 0
         self._weights[:] = [1.0, 1.0]
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
@@ -544,6 +547,7 @@ class RTIController:
                     self.solver.update_settings(adaptive_rho=False, rho=rho)
                     info = self._solve_at(x0)
                     qp_iters += info.iterations
+                    retries += 1
                     if info.status_val == SOLVED:
                         break
                 self.solver.update_settings(**fixed)
@@ -559,7 +563,7 @@ class RTIController:
         self.solver.update_settings(**run_settings)
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
-        self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters)
+        self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters, retries)
         self.records.clear()
         return self.startup
 

@@ -57,33 +57,50 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
 
 
 def test_final_state_decays_as_the_terminal_law_predicts():
-    """A-realtime from Table 1 state 1: inside Omega the exact NMPC of controller A is the
+    """A-realtime from each Table 1 state: inside Omega the exact NMPC of controller A is the
     continuous-time law v = K z of (19) up to the piecewise-constant inputs, so x(10 s) is close to
-    expm((A + B K) 4 s) x(6 s) of the linear system (26); within 25 % in norm (the hold over
-    delta = 0.2 s).  A first-principles check of FINAL_STATE_BOUND rather than a tuned number."""
+    expm((A + B K) 4 s) x(6 s) of the linear system (26).  Measured: +0.26 .. +0.31 % in norm (the
+    zero-order hold of the same law, a discrete-time prediction, is 14 % below: the NMPC is not
+    the held law); asserted within 2 %.  A first-principles check of FINAL_STATE_BOUND."""
     from scipy.linalg import expm
 
     ocp = robot_problem("A", "realtime")
-    result = simulate(RTIController(ocp, None), ocp, STATES[0], 10.0)
     A, B = ocp.model.linear_z_system()
     i6, i10 = int(round(6.0 / ocp.delta)), int(round(10.0 / ocp.delta))
-    predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
-    assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.25)
-    assert np.linalg.norm(predicted) > 1e-2  # the bound 1e-2 of a faster controller is out of reach
+    for x0 in STATES:
+        result = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
+        assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.02)
+        assert np.linalg.norm(result.x[i10]) > 1e-2  # a bound of 1e-2 (a faster controller's) is out of reach
 
 
 def test_sqp_at_a_fixed_state_converges_and_is_a_fixed_point():
-    """reset() iterates prepare/feedback at x0 (SQP on the QP path); a further iteration at the
-    same state moves the plan by less than 1e-7 (the QP path's fixed point)."""
+    """reset() iterates prepare/feedback at x0 (SQP on the QP path).  Converged to tol 1e-12: the
+    plan satisfies the RK4 dynamics (defects against the plain RK4 kernel <= 1e-12; measured 9e-16)
+    and a further iteration at the same state moves it by less than 1e-9 (measured 4e-11, the
+    real-time OSQP's accuracy from a warm start at the solution).  Stopped after 3 SQP iterations
+    the same further iteration moves the plan by more than 1e-3 (the check can fail)."""
     ocp = robot_problem("A", "paper")
-    ctrl = RTIController(ocp, None)
-    report = ctrl.reset(STATES[2])
+    x0 = STATES[2]
+
+    def further_move(**reset_options):
+        ctrl = RTIController(ocp, None)
+        report = ctrl.reset(x0, **reset_options)
+        xs0, us0 = ctrl.plan
+        ctrl.prepare()
+        ctrl._solve_at(x0)
+        xs1, us1 = ctrl.plan
+        return report, xs0, us0, max(np.abs(us1 - us0).max(), np.abs(xs1 - xs0).max())
+
+    report, xs, us, move = further_move(tol=1e-12)
     assert report.converged and report.iterations < 100
-    xs0, us0 = ctrl.plan
-    ctrl.prepare()
-    ctrl._solve_at(STATES[2])
-    xs1, us1 = ctrl.plan
-    assert np.abs(us1 - us0).max() < 1e-7 and np.abs(xs1 - xs0).max() < 1e-7
+    nxt = np.empty(ocp.model.nx)
+    for k in range(ocp.N):
+        ocp.model.kernels.rk4_simulate(xs[k], us[k], ocp.model.p, ocp.h, ocp.M, nxt)
+        np.testing.assert_allclose(nxt, xs[k + 1], rtol=0, atol=1e-12)
+    assert move < 1e-9
+    report, _, _, move = further_move(max_iterations=3)
+    assert not report.converged and move > 1e-3
 
 
 def test_polytopic_terminal_set_keeps_the_prediction_inside_the_polytope():
@@ -163,15 +180,17 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
 
 
 def test_startup_retries_a_qp_that_adaptive_rho_does_not_solve():
-    """With lower exact-penalty weights (path 100, terminal 1000; still above the multipliers of
-    this problem) the start-up QP at SQP iteration 7 from Table 1 state 1 (A-paper) is not solved
-    by OSQP with adaptive rho (it drives rho to ~500); the retry with a fixed rho solves it and the
-    start-up converges to the same optimum as with the default weights."""
-    ocp = robot_problem("A", "paper", slack_l1=100.0, slack_l2=1.0, terminal_slack_l1=1e3, terminal_slack_l2=10.0)
+    """Start-up QP settings with a fixed rho = 1e-4 (far below what these QPs need) and 1000
+    iterations: OSQP does not solve some of the start-up QPs (A-paper, Table 1 state 1); each is
+    retried with the fixed rho values of STARTUP_RETRY_RHO, the report counts the retries, and
+    the start-up converges to the optimum of the default start-up.  Without the retry the same
+    start-up stops unconverged at its first unsolved QP."""
+    ocp = robot_problem("A", "paper")
     ctrl = RTIController(ocp, None)
-    report = ctrl.reset(STATES[0])
+    report = ctrl.reset(STATES[0], qp_settings={"adaptive_rho": False, "rho": 1e-4, "max_iter": 1000})
+    assert report.qp_retries >= 1
     assert report.converged
-    reference = RTIController(robot_problem("A", "paper"), None)
+    reference = RTIController(ocp, None)
     assert reference.reset(STATES[0]).converged
     np.testing.assert_allclose(ctrl.plan[1], reference.plan[1], rtol=0, atol=1e-5 * 40.0)
     assert ctrl.solver.current_settings(["adaptive_rho"])["adaptive_rho"] == 1  # restored after the retry

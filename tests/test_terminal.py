@@ -5,6 +5,7 @@ import types
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq, minimize
 
 from rti_qih import terminal as T
 from rti_qih.cli_terminal import KAPPA_B, format_terminal_report, terminal_report
@@ -18,11 +19,54 @@ P_A_PAPER = np.array([[2.1960, 2.1613, 0, 0], [2.1613, 4.7463, 0, 0],
 P_B_PAPER = np.array([[44.9619, 48.8059, 0, 0], [48.8059, 96.0076, 0, 0],
                       [0, 0, 2.0011, 0.6200], [0, 0, 0.6200, 0.4978]])
 
-#: alpha_A: min over the six conditions (u1, u2, h1 each side) of min E(x) s.t. the condition reaches
-#: its bound (SLSQP from 12 starts per condition after 4096 rays x 48 radial points, seed 0).
-ALPHA_A = 2.9715936468913
-#: alpha_B: the decrease condition x'P phi(x) <= kappa x'P x binds (alpha_1 = 4.2352273849, |u2| <= 10).
-ALPHA_B = 2.1901220279
+
+
+def closed_form_level(bound, k, P):
+    """The largest level of {x'Px <= alpha} on which the linear condition |k'x| <= bound holds:
+    bound^2 / (k' P^-1 k) (the maximum of k'x over the ellipsoid is sqrt(alpha k'P^-1 k))."""
+    return bound ** 2 / float(k @ np.linalg.solve(P, k))
+
+
+def ray_level(g, P, n_dirs=2000, n_s=400, seed=0):
+    """(alpha, x*) for a condition g(x) <= 0 (g batch (n, nx) -> (n,)) on ellipsoids x'Px <= alpha.
+
+    A different algorithm from the library's (dense sampling, then SLSQP on min E s.t. the
+    condition reaches its bound): along each ray x = s d (d'Pd = 1) the first crossing of g = 0
+    by a scan of s in (0, 4] and Brent's root finder, so the ray's level is s^2; the smallest
+    level over the rays by Nelder-Mead on the direction from the best of n_dirs random rays."""
+    s = np.linspace(0.0, 4.0, n_s + 1)[1:]
+
+    def unit(v):
+        return v / np.sqrt(v @ P @ v)
+
+    def level(v):
+        d = unit(v)
+        hit = np.flatnonzero(g(s[:, None] * d) > 0)
+        if hit.size == 0:
+            return np.inf
+        i = hit[0]
+        root = brentq(lambda t: g((t * d)[None])[0], s[i - 1] if i else 0.0, s[i], xtol=1e-15, rtol=1e-15)
+        return root * root
+
+    V = np.random.default_rng(seed).standard_normal((n_dirs, P.shape[0]))
+    D = V / np.sqrt(np.einsum("ni,ij,nj->n", V, P, V))[:, None]
+    crossed = g((s[None, :, None] * D[:, None, :]).reshape(-1, P.shape[0])).reshape(n_dirs, n_s) > 0
+    coarse = np.where(crossed.any(axis=1), s[np.argmax(crossed, axis=1)], np.inf)
+    res = minimize(level, V[np.argmin(coarse)], method="Nelder-Mead",
+                   options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 1500})
+    return float(res.fun), np.sqrt(res.fun) * unit(res.x)
+
+
+def decrease_margin(model, design):
+    """g(x) = x'P phi(x) - kappa x'Px, phi(x) = f(x, Kx) - (A + BK) x: the decrease condition of
+    controller B (reference [6]) written out from f and its Jacobians at the origin."""
+    A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
+    AK = A + B @ design.K
+
+    def g(X):
+        phi = model.f(X, X @ design.K.T) - X @ AK.T
+        return np.einsum("ni,ij,nj->n", X, design.P, phi - design.kappa * X)
+    return g
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +77,18 @@ def dA(robot):
 @pytest.fixture(scope="module")
 def dB(robot):
     return T.design_B(robot, rac.Q, rac.R, KAPPA_B)
+
+
+@pytest.fixture(scope="module")
+def alpha_A(dA):
+    """alpha_A from the closed form of the binding |u2| <= 10 (docstring of the next test)."""
+    return closed_form_level(10.0, dA.K[1], dA.P)
+
+
+@pytest.fixture(scope="module")
+def alpha_B(robot, dB):
+    """(alpha_B, x*) of the decrease condition by :func:`ray_level` (independent of the library)."""
+    return ray_level(decrease_margin(robot, dB), dB.P)
 
 
 def in_region(model, design, n, seed, alpha=None):
@@ -71,52 +127,56 @@ def test_P_B_solves_the_shifted_lyapunov_equation(robot, dB):
 
 
 # -- the levels -------------------------------------------------------------------------
-def test_alpha_A_just_below_3_with_u2_binding(robot, dA):
+def test_alpha_A_just_below_3_with_u2_binding(robot, dA, alpha_A):
     """alpha_A = 2.97159364689 (paper: 3.0), binding |u2| <= 10 on both sides equally.
 
-    Method: for each condition (u1, u2 each side, h1 = x1 each side) minimise E(x) = x'P_A x subject
-    to the condition reaching its bound (SLSQP, 12 deterministic starts per condition from a dense
-    sampling of 4096 rays x 48 radial points, seed 0); alpha = the smallest.  The argmin has
-    x1 = x2 = 0, where the nonlinear term -rho m x2^2 r of (27b) vanishes, so alpha_A equals the
-    linear value 10^2 / (k2' P^-1 k2) of u2 = k2 x; it is the global minimum since that term only
-    grows the level away from x2 = 0.  Next conditions: |u1| <= 20 at 5.1363, |x1| <= 135 deg at 6.7279.
+    References, independent of the library's search: the linear conditions h1 = x1 in +-135 deg by
+    the closed form bound^2 / (e1' P^-1 e1); u2 by the closed form 10^2 / (k2' P^-1 k2) of u2 = k2 x
+    (the argmin has x1 = x2 = 0, where the nonlinear term -rho m x2^2 r of (27b) vanishes; that term
+    only grows the level away from x2 = 0), and each input condition of the nonlinear law (19) by
+    :func:`ray_level` (a different algorithm).  Next conditions: |u1| <= 20 at 5.1363, |x1| <= 135
+    deg at 6.7279.  The dense sampling the library reports is an upper bound within 5 %.
     """
-    assert dA.alpha == pytest.approx(ALPHA_A, rel=1e-9)
+    h1 = closed_form_level(np.radians(135), np.eye(4)[0], dA.P)
+    law = [lambda X, i=i, sg=sg, b=b: sg * dA.law(robot, X)[:, i] - b
+           for i, sg, b in ((0, 1, 20.0), (0, -1, 20.0), (1, 1, 10.0), (1, -1, 10.0))]
+    rays = [ray_level(g, dA.P)[0] for g in law]
+    ref = {"u1 <= 20": rays[0], "u1 >= -20": rays[1], "u2 <= 10": rays[2], "u2 >= -10": rays[3],
+           "h1 <= 2.35619": h1, "h1 >= -2.35619": h1}
+    by = dA.extra["alpha_by_condition"]
+    assert set(by) == set(ref)
+    for name, value in ref.items():
+        assert by[name] == pytest.approx(value, rel=1e-9), name
+        assert value <= dA.extra["alpha_sampled"][name] <= 1.05 * value, name
+    assert rays[2] == pytest.approx(alpha_A, rel=1e-9) and rays[3] == pytest.approx(alpha_A, rel=1e-9)
+    assert dA.alpha == pytest.approx(alpha_A, rel=1e-9)
     assert 2.9 < dA.alpha < 3.0
     assert dA.binding_constraint == "|u2| <= 10"
-    k2 = dA.K[1]
-    assert dA.alpha == pytest.approx(100.0 / (k2 @ np.linalg.solve(dA.P, k2)), rel=1e-9)
     x = dA.argmin
     assert dA.level(robot, x) == pytest.approx(dA.alpha, rel=1e-9)
     assert abs(dA.law(robot, x)[1]) == pytest.approx(10.0, abs=1e-7)
-    by = dA.extra["alpha_by_condition"]
-    assert by["u1 <= 20"] == pytest.approx(5.13634357, rel=1e-7)
-    assert by["h1 <= 2.35619"] == pytest.approx(np.radians(135) ** 2 / np.linalg.inv(dA.P)[0, 0], rel=1e-9)
-    # dense sampling cross-checks the optimisation: an upper bound, within its resolution
-    for name, sampled in dA.extra["alpha_sampled"].items():
-        assert by[name] <= sampled <= 1.05 * by[name]
-    assert dA.alpha_seconds > 0
+    assert np.abs(x[:2]).max() < 1e-6  # where the closed form is exact
 
 
-def test_alpha_B_close_to_2_1_with_decrease_binding(robot, dB):
+def test_alpha_B_close_to_2_1_with_decrease_binding(robot, dB, alpha_B):
     """alpha_B = 2.1901220279 (paper: 2.1), binding the decrease condition x'P phi(x) <= kappa x'P x
-    at x* = +-(0.08844, -0.15611, 0.70908, -1.56033) up to the sign of (x1, x2); alpha_1 = 4.2352273849
-    (|u2| <= 10 for u = K x; |u1| <= 20 and |x1| <= 135 deg are far beyond).  Method as for A with the
-    dimensionless margin -(4)/E = 2 (kappa - x'P phi / x'P x); repeated with 32768 rays and 64 starts
-    for three seeds it gives the same value to 1e-12.
+    at x* = +-(0.08844, -0.15611, 0.70908, -1.56033) up to the sign of (x1, x2); alpha_1 = 4.2352273849,
+    the closed form of |u2| <= 10 for u = K x (|u1| <= 20 and |x1| <= 135 deg are far beyond).
+    Reference: :func:`ray_level` on the decrease condition written out from f (:func:`decrease_margin`).
     """
-    assert dB.alpha == pytest.approx(ALPHA_B, rel=1e-8)
+    level, x_ref = alpha_B
+    assert dB.alpha == pytest.approx(level, rel=1e-9)
     assert abs(dB.alpha - 2.1) / 2.1 < 0.05
     assert dB.binding_constraint == T.DECREASE
-    assert dB.extra["alpha_1"] == pytest.approx(4.2352273849, rel=1e-8)
-    assert dB.alpha < dB.extra["alpha_1"]
+    linear = [closed_form_level(b, k, dB.P) for b, k in ((20.0, dB.K[0]), (10.0, dB.K[1]),
+                                                         (np.radians(135), np.eye(4)[0]))]
+    assert dB.extra["alpha_1"] == pytest.approx(min(linear), rel=1e-9)
+    assert min(linear) == pytest.approx(linear[1], rel=0) and dB.alpha < min(linear)
     x = dB.argmin
     assert dB.level(robot, x) == pytest.approx(dB.alpha, rel=1e-9)
-    assert np.abs(x) == pytest.approx([0.08844, 0.15611, 0.70908, 1.56033], abs=1e-4)
-    # on the boundary of the decrease condition: x'P phi(x) = kappa x'P x
-    A, B = robot.jacobians(np.zeros(4), np.zeros(2))
-    phi = robot.f(x, dB.K @ x) - (A + B @ dB.K) @ x
-    assert x @ dB.P @ phi == pytest.approx(dB.kappa * (x @ dB.P @ x), rel=1e-7)
+    flips = [s * x_ref for s in (np.ones(4), -np.ones(4), np.array([-1, -1, 1, 1.0]), np.array([1, 1, -1, -1.0]))]
+    assert min(np.abs(x - f).max() for f in flips) < 1e-5
+    assert decrease_margin(robot, dB)(x[None])[0] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_levels_are_deterministic(robot, dA):
@@ -196,15 +256,15 @@ def test_decrease_residual_is_the_derivative_along_the_flow(robot, dA, dB):
 
 
 # -- bounds overrides and other models ---------------------------------------------------
-def test_bounds_overrides(robot):
+def test_bounds_overrides(robot, alpha_B):
     d = T.design_A(robot, rac.Q, rac.R, u_min=[-20, -5], u_max=[20, 5])
-    assert d.alpha == pytest.approx(ALPHA_A / 4, rel=1e-9)
+    assert d.alpha == pytest.approx(closed_form_level(5.0, d.K[1], d.P), rel=1e-9)
     assert d.binding_constraint == "|u2| <= 5"
     d = T.design_A(robot, rac.Q, rac.R, h_max=[0.5])
     assert d.binding_constraint == "h1 <= 0.5"
     assert d.alpha == pytest.approx(0.25 / np.linalg.inv(d.P)[0, 0], rel=1e-9)
     d = T.design_B(robot, rac.Q, rac.R, KAPPA_B, u_min=[-np.inf, -np.inf], u_max=[np.inf, np.inf])
-    assert d.alpha == pytest.approx(ALPHA_B, rel=1e-8)
+    assert d.alpha == pytest.approx(alpha_B[0], rel=1e-9)  # the decrease condition alone binds
     assert "alpha_1" in d.extra
 
 
@@ -283,13 +343,13 @@ def test_origin_not_an_equilibrium():
 
 # -- the `terminal` report --------------------------------------------------------------
 @pytest.mark.parametrize("controller", ["A", "B"])
-def test_terminal_report(controller):
+def test_terminal_report(controller, alpha_A, alpha_B):
     d = terminal_report(controller, 12)
     assert set(d) == {"controller", "P", "K", "alpha", "kappa", "polytope", "binding_constraint", "alpha_seconds"}
     assert set(d["polytope"]) == {"facets", "volume_ratio"}
     assert d["controller"] == controller and d["polytope"]["facets"] == 12
     assert 0 < d["polytope"]["volume_ratio"] < 1
-    assert d["alpha"] == pytest.approx(ALPHA_A if controller == "A" else ALPHA_B, rel=1e-8)
+    assert d["alpha"] == pytest.approx(alpha_A if controller == "A" else alpha_B[0], rel=1e-9)
     assert d["kappa"] == (None if controller == "A" else KAPPA_B)
     assert np.array(d["P"]).shape == (4, 4) and np.array(d["K"]).shape == (2, 4)
     text = format_terminal_report(d)
