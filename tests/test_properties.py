@@ -1,8 +1,10 @@
 """Property-based tests of the RTI controller (hypothesis, derandomised: the same examples every run).
 
-1. For random states in X with bounded velocities, every input the RTI returns is finite and
-   inside U -- at start-up, over the first steps of a closed loop, and when the solver is forced
-   to fail (the fallback input).
+1. For random states in X with bounded velocities, every input the RTI returns is finite,
+   inside U and the first input of the plan it comes from -- over the first steps of a closed
+   loop (solved wherever Problem 1 is feasible at t = 0), and when the solver is forced to fail
+   (the fallback input).  Each conditional check counts the examples it ran on and asserts a
+   minimum, so a check that stops running fails instead of passing vacuously.
 2. For random states from which Problem 1 is feasible at t = 0 (phase 1 of the reference NLP
    finds a feasible plan), the RTI closed loop (controller A, realtime configuration, 10 s)
    solves every QP, enters Omega and converges to a neighbourhood of the origin.
@@ -14,12 +16,13 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.nlp import find_feasible
+from rti_qih.osqp_solver import REALTIME_SETTINGS
 from rti_qih.robot_example import robot_problem
 from rti_qih.rti import RTIController
 
@@ -47,41 +50,81 @@ def inside_U(u, ocp) -> bool:
     return bool(np.all(np.isfinite(u)) and np.all(u >= ocp.u_min) and np.all(u <= ocp.u_max))
 
 
-@settings(max_examples=150, **SETTINGS)
-@given(x0=states(max_speed=3.0))
-def test_rti_input_is_finite_and_inside_U_for_states_in_X(ocp, ctrl, x0):
-    """Start-up plus 5 closed-loop steps on the nominal plant: every input finite and in U, every
-    step's status recorded (solved, or a fallback that is itself in U)."""
-    ctrl.reset(x0)
-    x = x0.copy()
-    p = ocp.model.p
-    for _ in range(5):
-        u = ctrl.step(x)
-        assert inside_U(u, ocp), (x0, u)
-        nxt = np.empty(4)
-        ocp.model.kernels.rk4_simulate(x, u, p, ocp.h, ocp.M, nxt)
-        x = nxt
-    names = ctrl.records.status_names()
-    assert len(names) == 5
-    assert set(names) <= {"solved", "fallback_shifted_plan", "fallback_terminal_law"}
+def test_rti_input_is_finite_and_inside_U_for_states_in_X(ocp, ctrl):
+    """Start-up plus 5 closed-loop steps on the nominal plant from 150 states in X: every input is
+    finite, inside U and exactly the first input of the step's plan clipped to U -- the solved QP's
+    (its projection into U recorded, within OSQP's primal tolerance eps_abs + eps_rel |A z|_inf of the
+    scaled QP, divided by the input rows' scaling E_in) or, for a fallback to the shifted plan, the
+    previous plan's second input (the start-up plan's first at the first step); from states where Problem 1 is feasible at t = 0
+    (phase 1 of the reference NLP) every step is solved.  At least 100 examples are feasible."""
+    E_in = ctrl.scaling.E[ctrl.layout.row_in:ctrl.layout.row_path]
+    _, A_scaled = ctrl.layout.matrices()
+    feasible_examples = []
+
+    def primal_tolerance():
+        A_scaled.data[:] = ctrl.Ax_s
+        Az = np.abs(A_scaled @ ctrl.solver.solution()[0]).max()
+        return (REALTIME_SETTINGS["eps_abs"] + REALTIME_SETTINGS["eps_rel"] * Az) / E_in.min()
+
+    @settings(max_examples=150, **SETTINGS)
+    @given(x0=states(max_speed=3.0))
+    def run(x0):
+        feasible = find_feasible(ocp, x0).status == "feasible"
+        event("feasible at t = 0" if feasible else "not feasible at t = 0")
+        feasible_examples.append(feasible)
+        ctrl.reset(x0)
+        x = x0.copy()
+        for k in range(5):
+            planned = ctrl.us[1 if k else 0].copy()  # becomes the first input once the step shifts the plan
+            u = ctrl.step(x)
+            assert inside_U(u, ocp), (x0, u)
+            status = ctrl.records.status_names()[-1]
+            if status == "solved":
+                np.testing.assert_array_equal(u, np.clip(ctrl.us[0], ocp.u_min, ocp.u_max))
+                projection = ctrl.records.view("projection")[-1]
+                assert projection == np.abs(u - ctrl.us[0]).max() and projection <= primal_tolerance()
+            else:
+                assert not feasible, (x0, status)
+                if status == "fallback_shifted_plan":
+                    np.testing.assert_array_equal(u, np.clip(planned, ocp.u_min, ocp.u_max))
+            x = _plant_step(ocp, x, u)
+
+    run()
+    assert sum(feasible_examples) >= 100  # measured 133 of 150
 
 
-@settings(max_examples=60, **SETTINGS)
-@given(x0=states(max_speed=3.0), max_iter=st.integers(1, 4))
-def test_fallback_input_is_finite_and_inside_U(ocp, ctrl, x0, max_iter):
-    """OSQP stopped after 1-4 iterations: the fallback input is the shifted plan clipped to U."""
-    ctrl.reset(x0)
-    ctrl.step(x0)
-    shifted_first = np.clip(ctrl.plan[1][1], ocp.u_min, ocp.u_max)
-    solved = ctrl.records.status_names()[-1] == "solved"
-    ctrl.solver.update_settings(max_iter=max_iter)
-    try:
-        u = ctrl.step(x0)
-    finally:
-        ctrl.solver.update_settings(max_iter=4000)
-    assert inside_U(u, ocp)
-    if ctrl.records.status_names()[-1] == "fallback_shifted_plan" and solved:
-        np.testing.assert_allclose(u, shifted_first, rtol=0, atol=1e-12)
+def _plant_step(ocp, x, u):
+    nxt = np.empty(ocp.model.nx)
+    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.h, ocp.M, nxt)
+    return nxt
+
+
+def test_fallback_input_is_finite_and_inside_U(ocp, ctrl):
+    """OSQP stopped after 1-4 iterations: the fallback input is the shifted plan clipped to U.
+    The comparison runs only where the previous step was solved and this one fell back to the
+    shifted plan; it must run in at least 40 of the 60 examples."""
+    compared = []
+
+    @settings(max_examples=60, **SETTINGS)
+    @given(x0=states(max_speed=3.0), max_iter=st.integers(1, 4))
+    def run(x0, max_iter):
+        ctrl.reset(x0)
+        ctrl.step(x0)
+        shifted_first = np.clip(ctrl.plan[1][1], ocp.u_min, ocp.u_max)
+        solved = ctrl.records.status_names()[-1] == "solved"
+        ctrl.solver.update_settings(max_iter=max_iter)
+        try:
+            u = ctrl.step(x0)
+        finally:
+            ctrl.solver.update_settings(max_iter=4000)
+        assert inside_U(u, ocp)
+        if ctrl.records.status_names()[-1] == "fallback_shifted_plan" and solved:
+            event("shifted-plan fallback compared")
+            compared.append(True)
+            np.testing.assert_allclose(u, shifted_first, rtol=0, atol=1e-12)
+
+    run()
+    assert len(compared) >= 40  # measured 50 of 60
 
 
 @settings(max_examples=30, **SETTINGS)

@@ -292,13 +292,53 @@ def test_cli_error_subprocess(argv, fragment):
 # ==============================================================================================
 # 2. Infeasible or hard states at run time
 # ==============================================================================================
-def check_loop(ctrl, res, ocp):
-    """Every input finite and inside U; one status per step, each solved or a documented fallback."""
+class CheckedInputs:
+    """Controller wrapper (the protocol of simulate) asserting the documented input of every step
+    (rti.py, "Fallback"), from the plan as it was before the step: solved -- the solved plan's first
+    input clipped to U, the projection recorded; fallback_shifted_plan -- the previous plan's second
+    input clipped to U (its first at the first step after reset: that plan starts at x0);
+    fallback_terminal_law -- the terminal law at the measured state clipped to U.  Any other
+    status fails."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.k = ctrl, 0
+
+    def reset(self, x0):
+        self.k = 0
+        return self.ctrl.reset(x0)
+
+    def step(self, x):
+        c, o = self.ctrl, self.ctrl.ocp
+        planned = c.us[1 if self.k else 0].copy()
+        u = c.step(x)
+        status = c.records.status_names()[-1]
+        if status == "solved":
+            expected = np.clip(c.us[0], o.u_min, o.u_max)
+            assert c.records.view("projection")[-1] == np.abs(expected - c.us[0]).max()
+        elif status == "fallback_shifted_plan":
+            expected = np.clip(planned, o.u_min, o.u_max)
+        elif status == "fallback_terminal_law":
+            law = o.terminal.law(o.model, np.asarray(x, float))
+            expected = np.clip(law if np.all(np.isfinite(law)) else np.zeros_like(law), o.u_min, o.u_max)
+        else:
+            raise AssertionError(f"step {self.k}: undocumented status {status!r}")
+        np.testing.assert_array_equal(u, expected, err_msg=f"step {self.k} ({status})")
+        self.k += 1
+        return u
+
+
+def checked_loop(ctrl, ocp, x0, duration, **options):
+    """simulate() with every step's input checked (:class:`CheckedInputs`); the result, and the
+    step status counts (one status per step)."""
+    res = simulate(CheckedInputs(ctrl), ocp, x0, duration, **options)
+    return res, step_counts(ctrl, res)
+
+
+def step_counts(ctrl, res) -> Counter:
+    """Finite states and inputs, one recorded status per step; the status counts."""
     assert np.all(np.isfinite(res.u)) and np.all(np.isfinite(res.x))
-    assert res.max_input_violation == 0.0 and inside_U(res.u, ocp)
     names = ctrl.records.status_names()
     assert len(names) == res.u.shape[0]
-    assert set(names) <= {"solved"} | FALLBACKS
     return Counter(names)
 
 
@@ -318,8 +358,7 @@ def test_state_beyond_the_bound_every_step_solved_and_recovered(ocp, phys):
     x0 = dev(*phys)
     initial = max(abs(x0[0]) - X1_MAX, 0.0)
     ctrl = RTIController(ocp)
-    res = simulate(ctrl, ocp, x0, 6.0, plant_substeps=40)
-    counts = check_loop(ctrl, res, ocp)
+    res, counts = checked_loop(ctrl, ocp, x0, 6.0, plant_substeps=40)
     assert counts == {"solved": res.u.shape[0]}
     assert res.max_state_violation <= initial + 1e-6
     k_back = int(np.flatnonzero(np.abs(res.x[:, 0]) <= X1_MAX)[0])
@@ -378,20 +417,20 @@ def test_state_infeasible_at_the_horizon(ocp, phys):
     assert ref.status == "infeasible" and ref.violated_constraint.startswith("terminal: E(x_N) - alpha = ")
     assert np.all(np.isfinite(ref.u)) and inside_U(ref.u, ocp)
     ctrl = RTIController(ocp)
-    res = simulate(ctrl, ocp, x0, 4.0, plant_substeps=40)
-    check_loop(ctrl, res, ocp)
+    res, _ = checked_loop(ctrl, ocp, x0, 4.0, plant_substeps=40)
+    assert res.max_input_violation == 0.0
     assert res.max_state_violation > 0.1  # unavoidable here (stopping distance at |u1| = 20 Nm)
 
 
 @pytest.mark.parametrize("x", [[0.0, 8.0, 0.0, 0.0], [0.0, 0.0, 0.0, 20.0], [0.0, 1e3, 0.0, 0.0],
                                [1e3, 0.0, 0.0, 0.0], [0.0, 0.0, -10.0, 0.0], [0.0, 1e200, 0.0, 0.0]])
 def test_large_finite_states_give_finite_inputs_in_U(ocp, x):
-    ctrl = RTIController(ocp)
+    """Three steps at a huge state: each input is the documented one (:class:`CheckedInputs`)."""
+    checked = CheckedInputs(RTIController(ocp))
     x = np.array(x)
-    ctrl.reset(x)
+    checked.reset(x)
     for _ in range(3):
-        assert inside_U(ctrl.step(x), ocp)
-    assert set(ctrl.records.status_names()) <= {"solved"} | FALLBACKS
+        assert inside_U(checked.step(x), ocp)
 
 
 def test_input_stays_finite_when_the_plan_is_not_finite(ocp):
@@ -425,8 +464,9 @@ class FailingSteps:
             if self.time_limit is not None:
                 c.solver.set_time_limit(self.time_limit)
             c.solver.update_settings(**self.bad)
+            # the fallback: the previous plan's second input (captured before prepare() shifts it)
+            self.expected[self.k] = np.clip(c.us[1 if self.k else 0], c.ocp.u_min, c.ocp.u_max)
             c.prepare()  # its presolve fails as well, so the feedback solves from the usual warm start
-            self.expected[self.k] = np.clip(c.us[0], c.ocp.u_min, c.ocp.u_max)  # the shifted plan's first input
             u = c.feedback(x)
             c.solver.update_settings(**good)
         else:
@@ -450,7 +490,7 @@ def test_forced_solver_failures_fall_back_are_counted_and_recover(ocp, bad, time
     wrapped = FailingSteps(RTIController(ocp), fail, bad, time_limit)
     res = simulate(wrapped, ocp, STATES[2], 4.0, plant_substeps=40)
     ctrl = wrapped.ctrl
-    counts = check_loop(ctrl, res, ocp)
+    counts = step_counts(ctrl, res)
     names = ctrl.records.status_names()
     osqp = [STATUS_NAMES[int(s)] for s in ctrl.records.view("osqp_status")]
     assert counts == {"solved": 17, "fallback_shifted_plan": 3}
@@ -475,7 +515,8 @@ def test_fallback_longer_than_the_horizon_stays_in_U_and_recovers(ocp):
     fail = range(2, 2 + 2 * N)
     wrapped = FailingSteps(RTIController(ocp), fail, {"max_iter": 1})
     res = simulate(wrapped, ocp, STATES[3], 6.0, plant_substeps=40)
-    counts = check_loop(wrapped.ctrl, res, ocp)
+    counts = step_counts(wrapped.ctrl, res)
+    assert inside_U(res.u, ocp)
     assert counts["fallback_shifted_plan"] == 2 * N
     names = wrapped.ctrl.records.status_names()
     assert names[2 + 2 * N] == "solved" and res.terminal_reached
@@ -500,10 +541,10 @@ def test_mismatch_and_noise_loop_bounded_and_near_the_origin(ocp, m_scale, J_sca
     plant = robot_arm_cart.model(m=m_scale, J=J_scale * J)
     for i, x0 in enumerate(STATES):
         ctrl = RTIController(ocp)
-        res = simulate(ctrl, ocp, x0, 10.0, plant=plant, plant_substeps=40,
+        res, counts = checked_loop(ctrl, ocp, x0, 10.0, plant=plant, plant_substeps=40,
                        input_disturbance=uniform_hook(np.array([1.0, 0.5]), 2 * i),
                        measurement_noise=uniform_hook(np.array([math.radians(0.2), 0.01, 0.001, 0.01]), 2 * i + 1))
-        check_loop(ctrl, res, ocp)
+        assert counts == {"solved": 50}
         assert res.max_state_violation <= 1e-3
         assert res.terminal_reached
         assert np.linalg.norm(res.x[-11:], axis=1).max() <= 0.25
@@ -519,8 +560,7 @@ def test_constraint_tightening_restores_the_state_bound_under_mismatch():
 
     def violation(ocp):
         ctrl = RTIController(ocp)
-        res = simulate(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
-        check_loop(ctrl, res, ocp)
+        res, _ = checked_loop(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
         assert res.terminal_reached
         return float(np.max(np.abs(res.x_fine[:, 0])) - X1_MAX)
 
