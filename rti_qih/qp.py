@@ -23,7 +23,8 @@ Rows of A (l <= A z <= u), in this order:
              every grid point, with N instead of N M rows (OSQP's cost per iteration and per
              factorisation grows with the rows).
     term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d)), or
-             (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
+             dE' dx_N / |dE| - s_T <= (alpha - E) / |dE| at xbar_N   (linearised ellipsoid, one row:
+             a unit normal like a polytope facet, its slack in the same units)
     slack    s >= 0
 Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
       + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + sum over slacks of l1 s + 1/2 l2 s^2.

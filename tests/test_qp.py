@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 import rti_qih
-from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
@@ -112,35 +111,104 @@ def test_qp_rows_reproduce_the_linearisation_computed_independently(controller, 
     assert np.linalg.eigvalsh(P).min() > -1e-10  # the Gauss-Newton Hessian is positive semidefinite
 
 
-def test_sparsity_pattern_is_fixed_and_covers_every_nonzero_over_a_closed_loop():
-    """Over closed loops from all Table 1 states (1000 steps in all, A-realtime) the QP handed to
-    OSQP keeps the pattern it was set up with: every nonzero the assembly writes lies inside it, and
-    the unscaled values at each step agree with an independent dense assembly from the interval
-    sensitivities (`integrate` per interval)."""
+def _independent_A(ctrl, path_l1, term_l1):
+    """Dense constraint matrix (m, n) of the QP at the controller's trajectory, assembled without
+    the layout's positions or the QP kernels: dynamics rows from `integrate` per interval, path
+    rows from central differences of h along the plain RK4 substeps (the critical grid point per
+    interval, or every grid point; its slack coefficient sigma / l1 softens the nearer bound),
+    the terminal row from central differences of E (a unit normal dE / |dE|, slack coefficient
+    -1 / l1), identities elsewhere.
+    Row and column offsets follow the variable and row order documented in rti_qih.qp."""
+    ocp, lay, model = ctrl.ocp, ctrl.layout, ctrl.model
+    nx, nu, nh, N, M = model.nx, model.nu, model.nh, ocp.N, ocp.M
+    nw = nx + nu
+    A = np.zeros((lay.m, lay.n))
+    A[:nx, :nx] = np.eye(nx)
+    row_dyn, row_in = nx, nx + N * nx
+    row_path = row_in + N * nu
+    G = lay.G
+    row_term = row_path + N * G * nh
+    col_s0 = N * nw + nx
+    for k in range(N):
+        cx, cu = k * nw, k * nw + nx
+        _, Ak, Bk = rti_qih.integrate(model, ctrl.xs[k], ctrl.us[k], ocp.delta, M)
+        r = row_dyn + k * nx
+        A[r:r + nx, cx:cx + nx], A[r:r + nx, cu:cu + nu] = -Ak, -Bk
+        A[r:r + nx, cx + nw:cx + nw + nx] = np.eye(nx)
+        A[row_in + k * nu:row_in + (k + 1) * nu, cu:cu + nu] = np.eye(nu)
+        w0 = np.concatenate([ctrl.xs[k], ctrl.us[k]])
+        points = [w0] + [w0 + e for e in 1e-6 * np.eye(nw)] + [w0 - e for e in 1e-6 * np.eye(nw)]
+        hs = np.empty((len(points), M, nh))  # h at grid points 1..M of each perturbed start
+        for p, w in enumerate(points):
+            x = w[:nx].copy()
+            for j in range(M):
+                nxt = np.empty(nx)
+                model.kernels.rk4_simulate(x, w[nx:], model.p, ocp.h, 1, nxt)
+                x = nxt
+                hs[p, j] = model.path(x)
+        grad = (hs[1:nw + 1] - hs[nw + 1:]) / 2e-6  # (nw, M, nh)
+        for i in range(nh):
+            values = hs[0, :, i]
+            margins = np.minimum(values - ocp.h_min[i], ocp.h_max[i] - values)
+            chosen = [int(np.argmin(margins))] if G == 1 else range(M)
+            for gi, j in enumerate(chosen):
+                r = row_path + (k * G + gi) * nh + i
+                A[r, cx:cx + nw] = grad[:, j, i]
+                sigma = 1.0 if values[j] - ocp.h_min[i] <= ocp.h_max[i] - values[j] else -1.0
+                A[r, col_s0 + k] = sigma / path_l1
+    xN = ctrl.xs[-1]
+    gradE = np.array([(ocp.terminal.level(model, xN + e) - ocp.terminal.level(model, xN - e)) / 2e-6
+                      for e in 1e-6 * np.eye(nx)])
+    norm = np.linalg.norm(gradE)
+    A[row_term, N * nw:N * nw + nx] = gradE / norm
+    A[row_term, col_s0 + N] = -1.0 / term_l1
+    A[row_term + 1:, col_s0:] = np.eye(N + 1)
+    return A
+
+
+@pytest.mark.parametrize("path_rows", ["critical", "all"])
+def test_sparsity_pattern_is_fixed_and_covers_every_nonzero_over_a_closed_loop(path_rows):
+    """At every step of closed loops from the four Table 1 states and from phi = 280 deg (beyond
+    the bound: recovery weights), A-realtime, the QP handed to OSQP keeps the pattern it was set up
+    with, and an independent dense assembly (:func:`_independent_A`) of the step's linearisation
+    has every nonzero inside that pattern and the values the assembly wrote (dynamics and
+    identities to 1e-12, difference-based rows to 1e-6).  path_rows="all": the state-2 loop."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None)
-    lay, nx, nu = ctrl.layout, ocp.model.nx, ocp.model.nu
+    ctrl = RTIController(ocp, None, path_rows=path_rows)
+    lay = ctrl.layout
     indices, indptr = lay.A_indices.copy(), lay.A_indptr.copy()
     pattern = np.zeros((lay.m, lay.n), dtype=bool)
     for c in range(lay.n):
         pattern[indices[indptr[c]:indptr[c + 1]], c] = True
-    steps = 0
+    fd_rows = np.zeros(lay.m, dtype=bool)
+    fd_rows[lay.row_path:lay.row_slack] = True  # rows from differences
     states = robot_arm_cart.table1_states()
-    while steps < 1000:
-        for x0 in states:
-            simulate(ctrl, ocp, x0, 10.0)
-            steps += ctrl.records.count
+    runs = [(x0, 20) for x0 in states] + [(robot_arm_cart.to_deviation([280.0, 0.0, 0.635, 0.0]), 15)]
+    if path_rows == "all":
+        runs = [(states[1], 20)]
+    steps, recovery_steps = 0, 0
+    for x0, K in runs:
+        ctrl.reset(x0)
+        x = x0.copy()
+        for _ in range(K):
             ctrl.prepare()
+            path_l1, term_l1 = ctrl._weights
+            recovery_steps += path_l1 < ocp.slack_l1
             _, _, A, _, _ = _unscaled(ctrl)
-            assert not np.any(A[~pattern]), "a nonzero outside the fixed pattern"
-            k = ocp.N - 1
-            _, Ak, Bk = rti_qih.integrate(ocp.model, ctrl.xs[k], ctrl.us[k], ocp.delta, ocp.M)
-            rows = slice(lay.row_dyn + k * nx, lay.row_dyn + (k + 1) * nx)
-            np.testing.assert_allclose(-A[rows, lay.col_x(k):lay.col_x(k) + nx], Ak, rtol=1e-12, atol=1e-14)
-            np.testing.assert_allclose(-A[rows, lay.col_u(k):lay.col_u(k) + nu], Bk, rtol=1e-12, atol=1e-14)
+            ref = _independent_A(ctrl, path_l1, term_l1)
+            outside = (ref != 0) & ~pattern
+            assert not outside.any(), f"nonzeros outside the pattern at {np.argwhere(outside)[:3].tolist()}"
+            np.testing.assert_allclose(A[~fd_rows], ref[~fd_rows], rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(A[fd_rows], ref[fd_rows], rtol=1e-6, atol=1e-8)
+            u = ctrl.feedback(x)
+            nxt = np.empty(4)
+            ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.h, ocp.M, nxt)
+            x = nxt
+            steps += 1
+    assert steps == sum(K for _, K in runs)
+    assert path_rows == "all" or recovery_steps >= 1
     np.testing.assert_array_equal(lay.A_indices, indices)
     np.testing.assert_array_equal(lay.A_indptr, indptr)
-    assert steps >= 1000
 
 
 def test_per_step_python_allocation_does_not_grow():
