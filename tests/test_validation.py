@@ -26,6 +26,7 @@ from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
 from rti_qih.ocp import make_ocp
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
+from reference_values import TABLE1_MIN_HORIZON_S
 
 STATES = robot_arm_cart.table1_states()
 T0_NLP_TOL = 1e-10
@@ -265,6 +266,9 @@ def _closed_loops(controller: str, config: str, index: int) -> dict:
 #: (fraction of range)).  Measured maxima over the four states: A-realtime 1.09e-2 / 5.4e-3,
 #: A-paper 4.4e-3 / 1.3e-3, B-paper 3.9e-4 / 8.0e-5; bounds about 2-4x the maxima.
 CL_BOUNDS = {("A", "realtime"): (2.5e-2, 1.5e-2), ("A", "paper"): (1e-2, 4e-3), ("B", "paper"): (1e-3, 3e-4)}
+#: Largest excess of the terminal level of the RTI plans' nonlinear rollouts over alpha, relative
+#: (measured maxima over the four states: A-realtime 0.177, A-paper 0.0175, B-paper 0.0041; bounds 2x).
+ROLLOUT_EXCESS = {("A", "realtime"): 0.35, ("A", "paper"): 0.035, ("B", "paper"): 0.01}
 
 
 @pytest.mark.parametrize("index", range(4))
@@ -286,8 +290,10 @@ def test_closed_loop_rti_matches_nlp(controller, config, index):
     smooth optimal feedback up to the RTI's one-step linearisation error, and the remaining
     input gap is the response to the state difference accumulated before entry, which decays
     with the closed loop.  Also: both respect U and X on the fine plant grid (the soft constraints
-    of the RTI are never active here: max violation 0), every RTI step is "solved", and
-    ``terminal_levels()`` equals E at the recorded plans' last node.
+    of the RTI are never active here: max violation 0), every RTI step is "solved", the records
+    hold each step's plan end node, the rollout levels stay within ROLLOUT_EXCESS of alpha, at most
+    alpha / 2 once inside Omega (measured <= 0.40 alpha), and over the last 10 steps the plan's
+    nodes and its rollout agree to 1e-5 alpha in level (measured <= 1.1e-6: the defects closed).
     """
     d = _closed_loops(controller, config, index)
     ocp, r_rti, r_nlp = d["ocp"], d["r_rti"], d["r_nlp"]
@@ -306,8 +312,11 @@ def test_closed_loop_rti_matches_nlp(controller, config, index):
     assert all(r["status"] == "optimal" for r in d["nlp"].records)
     assert r_rti.max_state_violation == 0.0 and r_rti.max_input_violation == 0.0
     assert r_nlp.max_state_violation == 0.0 and r_nlp.max_input_violation == 0.0
-    np.testing.assert_allclose(node, ocp.terminal.level(ocp.model, np.array([xs[-1] for xs, _ in d["rti"].plans])),
-                               rtol=1e-12)
+    # the records hold each step's plan: its last node, exactly
+    np.testing.assert_array_equal(d["rti"].records.view("plan_xN"), np.array([xs[-1] for xs, _ in d["rti"].plans]))
+    assert roll.max() <= alpha * (1 + ROLLOUT_EXCESS[(controller, config)])
+    assert roll[k_in:].max() <= 0.5 * alpha  # inside Omega the plans end well inside it
+    assert np.abs(roll - node)[-10:].max() <= 1e-5 * alpha  # the defects have closed
     assert abs(gap) <= cost_bound
     assert du_in <= input_bound
 
@@ -400,21 +409,17 @@ def test_lemma2_A_residual_is_the_hold_excess(index):
 # ---------------------------------------------------------------------------------------------
 
 def test_table1_short_run():
-    """table1 on one state and 1 s: the keys the CLI relies on, the paper's numbers, consistent ratios
-    and totals, and the minimal horizons of state 1 (0.9 s for A, 1.6 s for B: measured, see
-    docs/validation.md; shorter than the paper's 1 s / 2 s, which are the maxima over the states)."""
-    from rti_qih.reproduction import PAPER_CPU_S, format_table1, table1
+    """table1 on one state and 1 s: the plant respects X on every closed loop (max violation 0),
+    and the minimal horizons of state 1 are the ones checked by bisection with the reference NLP
+    in tests/test_horizon.py (0.9 s for A, 1.6 s for B; shorter than the paper's 1 s / 2 s, which
+    are the maxima over the states).  The paper's CPU times and their ratios are copied constants
+    and the implementation's arithmetic, so they are not asserted here; the text table is."""
+    from rti_qih.reproduction import format_table1, table1
 
     d = table1([0], duration=1.0)
     (row,) = d["rows"]
-    assert row["paper_cpu_s"] == {"A": PAPER_CPU_S["A"][0], "B": PAPER_CPU_S["B"][0]}
-    for c in ("A", "B"):
-        assert all(row["cpu_s"][c][s] > 0 for s in ("nlp", "rti"))
-    assert row["ratio_B_over_A"]["nlp"] == pytest.approx(row["cpu_s"]["B"]["nlp"] / row["cpu_s"]["A"]["nlp"])
-    assert row["ratio_B_over_A"]["paper"] == pytest.approx(2593.94 / 426.93)
-    assert d["totals"]["A"]["rti"] == pytest.approx(row["cpu_s"]["A"]["rti"])
-    assert d["paper_realtime_A_cpu_s"] == 9.0 and row["max_state_violation"] == 0.0
-    assert d["min_horizon_s"] == {"A": [0.9], "B": [1.6]}
+    assert row["max_state_violation"] == 0.0
+    assert d["min_horizon_s"] == {"A": [TABLE1_MIN_HORIZON_S["A"][0]], "B": [TABLE1_MIN_HORIZON_S["B"][0]]}
     text = format_table1(d)
     assert "(0, 0, 0.3, 0)" in text and "426.93" in text and "A: 0.9" in text
     with pytest.raises(ValueError):
