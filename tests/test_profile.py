@@ -3,15 +3,16 @@ consistency, active-constraint flags and the PNGs.  No timing assertions."""
 import contextlib
 import io
 import json
+import types
 
 import numpy as np
 import pytest
 
 from rti_qih import cli
 from rti_qih.models import robot_arm_cart
-from rti_qih.profiling import histogram_figure, profile_closed_loops, timeseries_figure
+from rti_qih.profiling import PIECES, _Instrumented, histogram_figure, profile_closed_loops, timeseries_figure
 from rti_qih.robot_example import robot_problem
-from rti_qih.rti import RTIController
+from rti_qih.rti import RTIController, StepRecords
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: The keys documented in `rti-qih profile --help` (and the README).
@@ -56,16 +57,90 @@ def test_profile_json_has_every_documented_key(profile_json):
     assert hist.read_bytes()[:8] == PNG_MAGIC and ts.read_bytes()[:8] == PNG_MAGIC
 
 
-def test_breakdown_pieces_do_not_double_count(profile_json):
-    """python_overhead is what the timed pieces leave of the step: a piece timed twice (e.g. the
-    linearisation kernel inside the QP data update) or an instrumentation cost subtracted too
-    often would make it negative.  Every piece is positive, and the timed pieces together stay
-    below the step total."""
-    b = profile_json[0]["breakdown_us"]
-    timed = BREAKDOWN_KEYS - {"total", "python_overhead"}
-    assert all(b[k]["mean"] > 0 for k in timed)
-    assert b["python_overhead"]["mean"] > 0
-    assert sum(b[k]["mean"] for k in timed) < b["total"]["mean"]
+class _FakeClock:
+    """A clock [ns] that advances only when told to, and by ``read_cost`` at each read (the
+    instrumentation's own cost: inside a wrapper's window once, outside once more)."""
+
+    def __init__(self, read_cost):
+        self.t, self.read_cost = 0, read_cost
+
+    def __call__(self):
+        t = self.t
+        self.t += self.read_cost
+        return t
+
+
+#: Known durations of the pieces of one fake step [ns].
+DUR = {"evaluate": 1000, "write": 200, "update_matrices": 300, "update_bounds": 50, "warm_start": 20,
+       "solve": 400, "osqp_own": 250, "python": 77}
+
+
+class _FakeController:
+    """The parts of an RTIController the instrumentation wraps, each advancing the fake clock by
+    its known duration; step() runs them as the controller does (linearise holding evaluate,
+    OSQP's updates, a solve) and records its own total in the controller's records."""
+
+    def __init__(self, clock, solves):
+        self.clock, self.solves = clock, solves
+        self.records = StepRecords(4, 1)
+        c = clock
+
+        class Lin:
+            def evaluate(self):
+                c.t += DUR["evaluate"]
+
+        class Solver:
+            def update_matrices(self):
+                c.t += DUR["update_matrices"]
+
+            def update_bounds(self):
+                c.t += DUR["update_bounds"]
+
+            def warm_start(self):
+                c.t += DUR["warm_start"]
+
+            def solve(self):
+                c.t += DUR["solve"]
+                return types.SimpleNamespace(solve_time_s=DUR["osqp_own"] * 1e-9)
+
+        self.lin, self.solver = Lin(), Solver()
+
+    def _linearise(self):
+        self.clock.t += DUR["write"]
+        self.lin.evaluate()
+
+    def step(self, x):
+        t0 = self.clock.t
+        self._linearise()
+        self.solver.update_matrices()
+        for _ in range(self.solves):
+            self.solver.update_bounds()
+            self.solver.warm_start()
+            self.solver.solve()
+        self.clock.t += DUR["python"]
+        self.records.append(self.clock.t - t0, 0, 1, 1, 1, 0, 0.0, 0.0, np.zeros(1), 1.0, 0)
+        return np.zeros(1)
+
+
+@pytest.mark.parametrize("read_cost, solves", [(0, 1), (7, 1), (7, 2)])
+def test_breakdown_is_exact_with_a_fake_clock(read_cost, solves):
+    """The breakdown of a step whose pieces take known times on an injected clock, with a known
+    cost per clock read (wrapper cost 2 reads per call, 1 of them inside the wrapper's window) and
+    one or two solves per step (the presolve's): every piece exactly, nothing double-counted (the
+    linearisation kernel runs inside the QP data update), the instrumentation removed."""
+    clock = _FakeClock(read_cost)
+    ctrl = _FakeController(clock, solves)
+    inst = _Instrumented(ctrl, 2, wrap_total=2 * read_cost, wrap_inside=read_cost, clock=clock)
+    for k in range(2):
+        inst.step(None)
+    expected = {"linearisation_kernel": DUR["evaluate"], "qp_data_update": DUR["write"],
+                "osqp_update_matrices": DUR["update_matrices"],
+                "osqp_update_bounds": solves * (DUR["update_bounds"] + DUR["warm_start"]),
+                "osqp_solve": solves * DUR["osqp_own"], "osqp_solve_call": solves * (DUR["solve"] - DUR["osqp_own"]),
+                "python_overhead": DUR["python"]}
+    expected["total"] = sum(expected.values())
+    for row in inst.rows:
+        assert dict(zip(PIECES, row)) == pytest.approx(expected, rel=0, abs=1e-9)  # OSQP reports seconds
 
 
 def test_active_flags_and_figures():
