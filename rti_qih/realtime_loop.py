@@ -48,7 +48,7 @@ from rti_qih.closed_loop import ClosedLoopResult, simulate
 from rti_qih.latency import percentiles_us, phase_latency_us
 from rti_qih.ocp import OCP
 from rti_qih.rti import RTIController
-from rti_qih.validation import positive_float
+from rti_qih.validation import forwarded_options, positive_float
 
 #: Reserve for the feedback phase's work outside OSQP before any sample was observed [s].
 INITIAL_RESERVE_S = 25e-6
@@ -235,6 +235,7 @@ def run_loop(ctrl: RTIController, ocp: OCP, x0, duration: float = 10.0, *, budge
     to :func:`rti_qih.closed_loop.simulate` (plant, plant_substeps, input_disturbance,
     measurement_noise).  OSQP's time limit is back at "none" afterwards.
     """
+    forwarded_options(simulate_options, simulate, "run_loop")
     budget_s = ocp.delta if budget_s is None else budget_s
     K = int(round(duration / ocp.delta))
     loop = BudgetedController(ctrl, budget_s, period_s=period_s, on_step=on_step, capacity=max(K, 1))

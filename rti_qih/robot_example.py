@@ -13,6 +13,7 @@ from rti_qih.ocp import OCP, configuration, make_ocp
 from rti_qih.polytope import Polytope, inner_polytope
 from rti_qih.models import robot_arm_cart
 from rti_qih.terminal import TerminalDesign, design_A, design_B
+from rti_qih.validation import forwarded_options
 
 KAPPA_B = 0.48
 CONTROLLERS = ("A", "B")
@@ -44,6 +45,7 @@ def robot_problem(controller: str = "A", config: str = "realtime", *, horizon: f
                   **ocp_options) -> OCP:
     """The OCP of the robot example; horizon [s] defaults to the paper's (1 s for A, 2 s for B);
     ocp_options go to :func:`rti_qih.ocp.make_ocp`."""
+    forwarded_options(ocp_options, make_ocp, "robot_problem")
     cfg = configuration(config)
     design = terminal_design(_check_controller(controller))
     try:

@@ -1,6 +1,7 @@
 """Argument checks shared by the public API: every error names the argument and the expected form."""
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -77,3 +78,14 @@ def symmetric_matrix(value, name: str, n: int, definite: str) -> np.ndarray:
     if definite == "semidefinite" and eig.min() < -tol:
         raise ValueError(f"{name}: expected a positive semidefinite matrix, smallest eigenvalue {eig.min():.3g}")
     return M
+
+
+def forwarded_options(options: dict, target, caller: str) -> dict:
+    """``options`` (keyword arguments a function forwards to ``target``), checked against target's
+    keyword-only parameters: TypeError naming the caller, the unknown names and the accepted ones."""
+    accepted = [p.name for p in inspect.signature(target).parameters.values() if p.kind == p.KEYWORD_ONLY]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise TypeError(f"{caller}: unexpected keyword argument(s) {unknown}; expected some of {accepted} "
+                        f"(the options of {target.__name__})")
+    return options

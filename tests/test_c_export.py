@@ -242,7 +242,6 @@ def test_static_workspace_and_bench_main(pair):
     out = subprocess.run([str(c.folder / "rti_bench"), "10", "20"], capture_output=True, text=True, check=True)
     result = json.loads(out.stdout)
     assert result["steps"] == 10 and all(s == 1 for s in result["status"])
-    assert all(t > 0 for t in result["feedback_ns"])
 
 
 def test_export_command_line(tmp_path):

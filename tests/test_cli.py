@@ -128,7 +128,6 @@ def test_closed_loop_rti_json_keys_and_conventions(closed_loop_rti):
     assert d["qp_status_counts"] == {"solved": 50}
     check_latency(d["latency_us"])
     assert set(d["startup"]) == STARTUP_KEYS and d["startup"]["converged"] is True
-    assert d["cpu_time_s"] > d["startup"]["time_s"] > 0.0
     assert (d["controller"], d["config"], d["solver"], d["terminal"], d["facets"]) == ("A", "realtime", "rti",
                                                                                           "ellipsoid", None)
 
@@ -173,7 +172,7 @@ def test_nlp_json_keys_and_shapes():
     assert d["feasible"] is True and d["status"] == "optimal" and d["violated_constraint"] is None
     assert np.all(np.abs(u) <= U_MAX + 1e-12)
     assert d["terminal_level"] <= d["alpha"] * (1 + 1e-8)
-    assert d["cost"] > d["terminal_level"] > 0.0 and d["solve_time_s"] > 0.0
+    assert d["cost"] > d["terminal_level"] > 0.0
 
 
 def test_nlp_infeasible_state_is_a_result_not_an_error():

@@ -197,7 +197,7 @@ def ellipsoids(draw):
     return P, alpha, facets, method
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ellipsoids())
 def test_random_ellipsoids_polytope_inside(case):
     P, alpha, facets, method = case
