@@ -1,6 +1,7 @@
 """The exported C controller (codegen/c_export.py) against the Python RTI, step by step."""
 import json
 import math
+import os
 import re
 import subprocess
 
@@ -13,7 +14,17 @@ from rti_qih.models import robot_arm_cart
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import FALLBACK_SHIFTED_PLAN, FALLBACK_TERMINAL_LAW, RTIController
 
-pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler (gcc or $CC) and make on this machine")
+
+@pytest.fixture(autouse=True, scope="module")
+def _c_compiler():
+    """Without a compiler the C export cannot be checked: skipped on a developer's machine, a
+    failure in CI (CI set, as CI services do), where the suite must check it."""
+    if compiler() is None:
+        message = "no C compiler (gcc or $CC) and make on this machine"
+        if os.environ.get("CI", "").strip().lower() not in ("", "0", "false"):
+            pytest.fail(f"{message}: CI must run the C export's tests")
+        pytest.skip(message)
+
 
 STATES = robot_arm_cart.table1_states()
 TOL = 1e-6  # inputs, relative to the bound range

@@ -1,9 +1,13 @@
 """The generator: committed modules in sync, specs validated, generality (a user's own model)."""
+import os
 from pathlib import Path
 
 import pytest
 
-sp = pytest.importorskip("sympy", reason="codegen tests need the 'codegen' extra (sympy)")
+if os.environ.get("CI", "").strip().lower() in ("", "0", "false"):
+    sp = pytest.importorskip("sympy", reason="codegen tests need the 'codegen' extra (sympy)")
+else:  # CI installs the test extra: a missing sympy is a broken install, not a reason to skip
+    import sympy as sp
 
 from codegen import FeedbackLinearisation, ModelSpec, generate_source, load_spec  # noqa: E402
 from codegen.specs import SPECS  # noqa: E402
