@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from reference_values import TABLE1_MIN_HORIZON_S
 from rti_qih import cli
 from rti_qih.closed_loop import simulate
 from rti_qih.latency import PERCENTILE_KEYS, format_latency, percentiles_us, phase_latency_us
@@ -371,8 +372,9 @@ def test_table1_json_has_the_documented_keys():
     status, stdout, _ = run_main(["table1", "--json"])
     assert status == 0
     d = json.loads(stdout)
-    assert {"rows", "totals", "min_horizon_s"} <= set(d)
-    assert len(d["rows"]) == 4 and len(d["min_horizon_s"]["A"]) == 4 and len(d["min_horizon_s"]["B"]) == 4
+    assert set(d) == TABLE1_KEYS and all(set(row) == TABLE1_ROW_KEYS for row in d["rows"])
+    assert len(d["rows"]) == 4
+    assert d["min_horizon_s"] == {c: list(v) for c, v in TABLE1_MIN_HORIZON_S.items()}
 
 
 def test_presolve_flag_gives_the_same_closed_loop(capsys):
@@ -385,3 +387,93 @@ def test_presolve_flag_gives_the_same_closed_loop(capsys):
         runs.append(json.loads(capsys.readouterr().out))
     assert runs[1]["qp_status_counts"] == {"solved": 20}
     assert abs(runs[1]["cost"] - runs[0]["cost"]) <= 1e-3 * runs[0]["cost"]
+
+
+# -- --json verb by verb, documented keys exactly -------------------------------------------------
+TABLE1_KEYS = {"duration_s", "nlp_tol", "rows", "totals", "paper_realtime_A_cpu_s", "paper_min_horizon_s",
+               "cpu_time_note", "min_horizon_s", "wall_time_s"}
+TABLE1_ROW_KEYS = {"index", "x0_physical", "x0", "cpu_s", "paper_cpu_s", "ratio_B_over_A", "realtime_A_cpu_s",
+                   "cost", "max_state_violation", "nlp_status_counts"}
+PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps",
+                "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
+                "terminal", "facets"}
+LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
+             "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
+             "cost_total", "states", "note"}
+LOOP_STATE_KEYS = {"x0_physical", "x0", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced",
+                   "status_counts", "latency_us", "osqp_time_limit_us", "osqp_iterations", "cost", "input_margin",
+                   "state_margin", "max_input_violation", "max_state_violation", "inputs_finite", "terminal_time",
+                   "startup_s"}
+
+
+def test_table1_json_keys_on_a_short_run(monkeypatch):
+    """`rti-qih table1 --json` with the study cut to Table 1 state 1 and 1 s
+    and the horizon search replaced by its known result (the search is tests/test_validation.py's
+    table1 test and tests/test_horizon.py's; the full run is the slow test below): the documented
+    keys of reproduction.table1 exactly."""
+    from rti_qih import reproduction
+
+    full = reproduction.table1
+    monkeypatch.setattr(reproduction, "table1", lambda horizons=True: full([0], duration=1.0, horizons=horizons))
+    monkeypatch.setattr(reproduction, "min_horizons", lambda states: {"A": [0.9], "B": [1.6]})
+    d = run_json(["table1"])
+    assert set(d) == TABLE1_KEYS
+    (row,) = d["rows"]
+    assert set(row) == TABLE1_ROW_KEYS and row["index"] == 0
+    assert set(row["cpu_s"]) == {"A", "B"} and all(set(v) == {"nlp", "rti"} for v in row["cpu_s"].values())
+    assert set(row["cost"]) == {"A", "B", "realtime_A"}
+    assert d["duration_s"] == 1.0 and row["max_state_violation"] == 0.0
+
+
+def test_fig1_json_has_only_the_plots(tmp_path):
+    out = tmp_path / "f.png"
+    d = run_json(["fig1", "--solver", "rti", "--state", "2", "--out", str(out)])
+    assert set(d) == {"plots"} and d["plots"] == [str(out), str(tmp_path / "f_all.png")]
+
+
+def test_loop_paced_json(tmp_path):
+    """loop --paced --json: the documented keys with the paced extras per state, mode and period."""
+    d = run_json(["loop", "--x0", "0,0,0.3,0", "--duration", "1", "--paced", "--period", "1ms"])
+    assert set(d) == LOOP_KEYS and d["mode"] == "paced" and d["period_s"] == pytest.approx(1e-3)
+    (state,) = d["states"]
+    assert set(state) == LOOP_STATE_KEYS | {"release_late_us", "overruns"}
+    assert set(state["release_late_us"]) == set(PERCENTILE_KEYS)
+    assert state["samples"] == 5 and 0 <= state["overruns"] <= 5
+
+
+POLY = ["--terminal", "polytope", "--facets", "16"]
+
+
+@pytest.mark.parametrize("extra", [POLY, ["--terminal", "ellipsoid", "--presolve"], POLY + ["--presolve"]],
+                         ids=["polytope", "presolve", "polytope-presolve"])
+def test_rti_options_on_every_verb(tmp_path, extra):
+    """--terminal polytope and --presolve on closed-loop, demo, loop and profile: the documented
+    keys exactly, the terminal set reported, one status per step, inputs in U.  With the presolve
+    the feedback continues from the presolve's iterates: at most 3 ADMM iterations (loop and
+    profile report them)."""
+    polytope = "polytope" in extra
+    terminal, facets = ("polytope", 16) if polytope else ("ellipsoid", None)
+    cl = run_json(["closed-loop", "--x0", "0,0,0.3,0", "--duration", "2", *extra])
+    assert set(cl) == CLOSED_LOOP_DESIGN_KEYS | CLOSED_LOOP_EXTRA_KEYS
+    assert (cl["terminal"], cl["facets"]) == (terminal, facets)
+    assert sum(cl["qp_status_counts"].values()) == 10 and np.all(np.abs(cl["u"]) <= U_MAX)
+    demo = run_json(["demo", "--duration", "0.4", "--no-plot", *extra])
+    assert set(demo) == DEMO_KEYS and (demo["terminal"], demo["facets"]) == (terminal, facets)
+    assert demo["steps"] == 8 and all(set(e) == DEMO_STATE_KEYS for e in demo["states"])
+    loop = run_json(["loop", "--x0", "0,0,0.3,0", "--duration", "1", *extra])
+    assert set(loop) == LOOP_KEYS and (loop["terminal"], loop["facets"]) == (terminal, facets)
+    assert set(loop["states"][0]) == LOOP_STATE_KEYS and loop["samples"] == 5
+    prof = run_json(["profile", "--x0", "0,0,0.3,0", "--duration", "1", "--no-plot", *extra])
+    assert set(prof) == PROFILE_KEYS and (prof["terminal"], prof["facets"]) == (terminal, facets)
+    assert prof["steps"] == 5 and prof["plots"] == {}
+    if "--presolve" in extra:
+        assert loop["states"][0]["osqp_iterations"]["max"] <= 3
+        assert prof["osqp_iterations"]["max"] <= 3
+
+
+def test_demo_no_plot_writes_nothing(tmp_path, monkeypatch):
+    """demo --no-plot --json: plot null, no PNG in the working directory, the keys exactly."""
+    monkeypatch.chdir(tmp_path)
+    d = run_json(["demo", "--duration", "0.4", "--no-plot", "--terminal", "ellipsoid"])
+    assert set(d) == DEMO_KEYS and d["plot"] is None
+    assert list(tmp_path.iterdir()) == []
