@@ -165,3 +165,43 @@ def test_cli_loop_errors_exit_2(argv):
     code, out, err = run_cli("loop", "--duration", "0.4", *argv)
     assert code == 2
     assert err.startswith("rti-qih: error:") and err.count("\n") == 1
+
+
+def test_presolve_inside_the_budgeted_loop(ocp):
+    """presolve=True under the budget: with delta per sample (the presolve's OSQP time limit, the
+    budget less the feedback reserve, does not bind) a presolve runs in every preparation and up to
+    the first fallback (normally the whole loop) the inputs are those of the unbudgeted presolve closed loop; with a 1 us budget
+    the presolve and the feedback stop at the smallest time limit and the loop runs open-loop on
+    the start-up plan, as without the presolve."""
+    x0 = robot_arm_cart.table1_states()[3]
+    ctrl = RTIController(ocp, presolve=True)
+    res = run_loop(ctrl, ocp, x0, 10.0)
+    s = res.steps
+    np.testing.assert_array_equal(s.fallback, s.missed | (np.array(s.status) != "solved"))
+    ref = simulate(RTIController(ocp, presolve=True), ocp, x0, 10.0)
+    first = int(np.argmax(s.fallback)) if s.fallback.any() else len(s.status)
+    np.testing.assert_allclose(res.closed_loop.u[:first], ref.u[:first], rtol=0, atol=1e-6)
+    assert np.all(ctrl.records.view("presolve_iterations") > 0)
+    assert ctrl.solver.settings["time_limit"] == NO_TIME_LIMIT_S  # restored after the loop
+    tight = run_loop(RTIController(ocp, presolve=True), ocp, x0, 10.0, budget_s=1e-6)
+    assert tight.steps.missed.all() and tight.steps.fallback.all()
+    np.testing.assert_allclose(tight.closed_loop.u, _open_loop_inputs(ocp, x0, 50), rtol=0, atol=1e-6)
+
+
+def test_budgeted_controller_capacity_overflow(ocp):
+    """The loop records `capacity` samples: one more step raises ValueError naming capacity (no
+    silent overwrite); steps() refuses records that do not hold the loop."""
+    loop = BudgetedController(RTIController(ocp), 0.2, capacity=2)
+    x0 = robot_arm_cart.table1_states()[0]
+    loop.reset(x0)
+    loop.step(x0)
+    loop.step(x0)
+    with pytest.raises(ValueError, match="capacity: 2 samples"):
+        loop.step(x0)
+    assert loop.count == 2 and len(loop.steps().status) == 2
+    short = BudgetedController(RTIController(ocp, record_capacity=1), 0.2, capacity=3)
+    short.reset(x0)
+    short.step(x0)
+    short.step(x0)
+    with pytest.raises(ValueError, match="record_capacity"):
+        short.steps()

@@ -8,7 +8,7 @@ from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.osqp_solver import REALTIME_SETTINGS, SOLVED
 from rti_qih.robot_example import robot_problem, terminal_polytope
-from rti_qih.rti import RTIController
+from rti_qih.rti import RTIController, StepRecords
 
 STATES = robot_arm_cart.table1_states()
 
@@ -20,7 +20,7 @@ STATES = robot_arm_cart.table1_states()
 FINAL_STATE_BOUND = {"A": 2.5e-2, "B": 1e-2}
 
 
-@pytest.fixture(scope="module", params=[("A", "realtime"), ("A", "paper"), ("B", "paper")],
+@pytest.fixture(scope="module", params=[("A", "realtime"), ("A", "paper"), ("B", "paper"), ("B", "realtime")],
                 ids=lambda p: "-".join(p))
 def closed_loops(request):
     controller, config = request.param
@@ -157,12 +157,12 @@ def test_bad_measured_state_is_rejected(x):
         ctrl.reset(x)
 
 
-@pytest.mark.parametrize("config", ["realtime", "paper"])
-def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
+@pytest.mark.parametrize("config, path_rows", [("realtime", "critical"), ("paper", "critical"), ("realtime", "all")])
+def test_startup_matches_the_nlp_where_the_state_bound_is_active(config, path_rows):
     """From (phi, phi', r, r') = (255 deg, 1.2, 0.635, 0) the arm runs into phi = 270 deg; with
     T_p = 2 s the optimal plan rides the bound at interior grid points.  The converged start-up with
-    one path row per interval at its critical grid point reaches the reference NLP optimum (which
-    constrains every grid point): cost to 1e-8 relative, inputs to 1e-5 of the bound range, and the
+    one path row per interval at its critical grid point, or with a row per grid point
+    (path_rows="all"), reaches the reference NLP optimum (which constrains every grid point): cost to 1e-8 relative, inputs to 1e-5 of the bound range, and the
     largest |x1| on the grid equals 135 deg to 1e-6 rad (the bound is active, not merely respected)."""
     from rti_qih.nlp import solve_nlp
 
@@ -170,7 +170,7 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
     x0 = robot_arm_cart.to_deviation([255.0, 1.2, 0.635, 0.0])
     ref = solve_nlp(ocp, x0, tol=1e-12)
     assert ref.status == "optimal"
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, None, path_rows=path_rows)
     assert ctrl.reset(x0).converged
     xs, us = ctrl.plan
     cost = ctrl.lin.evaluate(xs, us, ocp.h) + ocp.terminal.level(ocp.model, xs[-1])
@@ -211,3 +211,87 @@ def test_presolve_feedback_takes_a_few_iterations_and_the_same_closed_loop():
         assert ctrl.records.view("iterations").max() <= 3
         assert abs(res.cost - ref.cost) <= 1e-3 * ref.cost
         assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
+
+
+def test_path_rows_all_closed_loop_matches_the_critical_rows():
+    """path_rows="all" (a path row at every grid point) through reset and 10 s closed loops from
+    the Table 1 states, A-realtime: every step solved, U kept, X to 1e-3 rad, Omega entered, and
+    the closed loop of the default critical rows reproduced (the same constraint (6c) at the
+    fixed point): cost to 1e-4 relative, inputs to 1e-4 of the bound range (measured 1.9e-6 and
+    4.5e-5)."""
+    ocp = robot_problem("A", "realtime")
+    for x0 in STATES:
+        ctrl = RTIController(ocp, None, path_rows="all")
+        res = simulate(ctrl, ocp, x0, 10.0)
+        ref = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        assert ctrl.startup.converged and ctrl.layout.G == ocp.M
+        assert set(ctrl.records.status_names()) == {"solved"}
+        assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
+        assert res.terminal_reached
+        assert abs(res.cost - ref.cost) <= 1e-4 * ref.cost
+        assert np.abs(res.u - ref.u).max() <= 1e-4 * 40.0
+
+
+def test_records_ring_buffer_keeps_the_last_steps_in_order():
+    """StepRecords of capacity 7 over a 12-step loop hold exactly the last 7 steps of a controller
+    with room for all (same loop, deterministic), in step order; terminal_levels() follows."""
+    ocp = robot_problem("A", "realtime")
+    small, big = RTIController(ocp, None, record_capacity=7), RTIController(ocp, None)
+    simulate(small, ocp, STATES[2], 12 * ocp.delta)
+    simulate(big, ocp, STATES[2], 12 * ocp.delta)
+    assert small.records.count == big.records.count == 12
+    for name in ("status", "iterations", "slack", "plan_xN", "projection", "slack_l1"):
+        np.testing.assert_array_equal(small.records.view(name), big.records.view(name)[-7:], err_msg=name)
+    assert small.records.status_names() == big.records.status_names()[-7:]
+    np.testing.assert_array_equal(small.terminal_levels(), big.terminal_levels()[-7:])
+    # the ring itself: 5 appends into 3 slots
+    rec = StepRecords(3, 1)
+    for k in range(5):
+        rec.append(k, 10 * k, -1 if k % 2 else 1, 1, k, 0, 0.0, 0.0, np.array([float(k)]), 1.0, 0)
+    np.testing.assert_array_equal(rec.view("iterations"), [2, 3, 4])
+    np.testing.assert_array_equal(rec.view("plan_xN")[:, 0], [2.0, 3.0, 4.0])
+    assert rec.status_names() == ["solved", "fallback_shifted_plan", "solved"]
+
+
+def test_presolve_recovers_a_state_beyond_the_bound():
+    """presolve=True from phi = 280 deg at rest (10 deg beyond X): as without the presolve
+    (tests/test_reliability.py), every step solved, the recovery weight first and the exact one
+    restored, back inside X within 1 s, and the feedback of the presolved steps at most 3 ADMM
+    iterations once the weights are exact."""
+    ocp = robot_problem("A", "realtime")
+    x0 = robot_arm_cart.to_deviation([280.0, 0.0, 0.635, 0.0])
+    ctrl = RTIController(ocp, presolve=True)
+    res = simulate(ctrl, ocp, x0, 6.0, plant_substeps=40)
+    rec = ctrl.records
+    assert set(rec.status_names()) == {"solved"}
+    assert res.max_input_violation == 0.0 and res.max_state_violation <= abs(x0[0]) - robot_arm_cart.X1_MAX + 1e-6
+    weights = rec.view("slack_l1")
+    assert weights[0] == ocp.recovery_slack_l1 and np.all(weights[-10:] == ocp.slack_l1)
+    k_back = int(np.flatnonzero(np.abs(res.x[:, 0]) <= robot_arm_cart.X1_MAX)[0])
+    assert k_back <= 5
+    exact = weights == ocp.slack_l1
+    assert np.all(rec.view("presolve_iterations")[1:] > 0)
+    assert rec.view("iterations")[exact].max() <= 3
+    assert res.terminal_reached
+
+
+def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
+    """The presolve stopped after one ADMM iteration (unsolved): the feedback solves from the
+    usual warm start, the step is solved and its input is the one of a controller without the
+    presolve at the same plan and state (the same QP from the same warm start)."""
+    ocp = robot_problem("A", "realtime")
+    x = STATES[1]
+    pre, plain = RTIController(ocp, presolve=True), RTIController(ocp)
+    for c in (pre, plain):
+        c.reset(x)
+        c.step(x)
+    nxt = np.empty(4)
+    ocp.model.kernels.rk4_simulate(x, plain.u_apply, ocp.model.p, ocp.h, ocp.M, nxt)
+    pre.solver.update_settings(max_iter=1)
+    pre.prepare()
+    pre.solver.update_settings(max_iter=REALTIME_SETTINGS["max_iter"])
+    assert pre.records.count == 1 and not pre._presolved
+    u = pre.feedback(nxt)
+    assert pre.records.view("presolve_iterations")[-1] == 1
+    assert pre.records.status_names()[-1] == "solved"
+    np.testing.assert_allclose(u, plain.step(nxt), rtol=0, atol=1e-9)
