@@ -205,3 +205,37 @@ def test_budgeted_controller_capacity_overflow(ocp):
     short.step(x0)
     with pytest.raises(ValueError, match="record_capacity"):
         short.steps()
+
+
+class _TickingClock:
+    """perf_counter_ns that advances by ``tick`` ns at every read (sleep is a no-op): each timed
+    window of the loop (two reads) then lasts exactly one tick."""
+
+    def __init__(self, tick):
+        self.t, self.tick = 0, tick
+
+    def perf_counter_ns(self):
+        self.t += self.tick
+        return self.t
+
+    @staticmethod
+    def sleep(seconds):
+        return None
+
+
+@pytest.mark.parametrize("budget_us, missed", [(15.0, True), (25.0, False)])
+def test_a_miss_is_the_preparation_plus_the_feedback_window_over_budget(ocp, monkeypatch, budget_us, missed):
+    """On a fake clock where the preparation and the feedback window last 10 us each, a sample
+    misses exactly when their sum, 20 us, exceeds the budget (15 us: every sample; 25 us: none,
+    although each window alone fits in both)."""
+    import rti_qih.realtime_loop as rl
+
+    monkeypatch.setattr(rl, "time", _TickingClock(10_000))
+    loop = BudgetedController(RTIController(ocp), budget_us * 1e-6, capacity=3)
+    x0 = robot_arm_cart.table1_states()[0]
+    loop.reset(x0)
+    for _ in range(3):
+        loop.step(x0)
+    steps = loop.steps()
+    np.testing.assert_array_equal(steps.compute_ns, 20_000)
+    assert steps.missed.tolist() == [missed] * 3
