@@ -211,7 +211,8 @@ def test_levels_certified_by_sampling(robot, dA, dB, which, violated):
 @pytest.mark.slow
 @pytest.mark.parametrize("which", ["A", "B"])
 def test_levels_certified_by_a_million_samples(robot, dA, dB, which):
-    """10^6 samples (half on the boundary), seed 1: the worst margins at alpha are 0.00088 N for
+    """10^6 samples (half on the boundary), seed 1 (the CI form: test_levels_certified_by_sampling
+    with 2e5 samples and the closed forms of test_alpha_A_... / test_alpha_B_...): the worst margins at alpha are 0.00088 N for
     u2 >= -10 (A; (4) at -1.7e-15, round-off) and 2.6e-4 for the decrease condition (B); at
     1.01 alpha they are -0.049 N (A, u2 >= -10) and -0.0058 (B, decrease)."""
     d = dA if which == "A" else dB
