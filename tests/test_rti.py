@@ -1,6 +1,4 @@
 """The RTI controller in closed loop, its start-up SQP, fallbacks and argument checks."""
-import math
-
 import numpy as np
 import pytest
 

@@ -408,22 +408,27 @@ def test_lemma2_A_residual_is_the_hold_excess(index):
 # the reproduction functions (Table 1, Fig. 1) on short runs
 # ---------------------------------------------------------------------------------------------
 
-def test_table1_short_run():
+def test_table1_short_run(monkeypatch):
     """table1 on one state and 1 s: the plant respects X on every closed loop (max violation 0),
-    and the minimal horizons of state 1 are the ones checked by bisection with the reference NLP
-    in tests/test_horizon.py (0.9 s for A, 1.6 s for B; shorter than the paper's 1 s / 2 s, which
-    are the maxima over the states).  The paper's CPU times and their ratios are copied constants
-    and the implementation's arithmetic, so they are not asserted here; the text table is."""
-    from rti_qih.reproduction import format_table1, table1
+    and min_horizon_s is what the horizon study returns for the requested states (the study itself,
+    about 20 s per state, is checked in tests/test_horizon.py: TABLE1_MIN_HORIZON_S by bisection,
+    and in full by the slow `table1 --json` test).  The paper's CPU times and their ratios are
+    copied constants and the implementation's arithmetic, so they are not asserted; the text
+    table is."""
+    from rti_qih import reproduction
 
-    d = table1([0], duration=1.0)
+    asked = []
+    monkeypatch.setattr(reproduction, "min_horizons",
+                        lambda states: asked.append(list(states)) or {c: [v[i] for i in states]
+                                                                      for c, v in TABLE1_MIN_HORIZON_S.items()})
+    d = reproduction.table1([0], duration=1.0)
     (row,) = d["rows"]
     assert row["max_state_violation"] == 0.0
-    assert d["min_horizon_s"] == {"A": [TABLE1_MIN_HORIZON_S["A"][0]], "B": [TABLE1_MIN_HORIZON_S["B"][0]]}
-    text = format_table1(d)
+    assert asked == [[0]] and d["min_horizon_s"] == {"A": [0.9], "B": [1.6]}
+    text = reproduction.format_table1(d)
     assert "(0, 0, 0.3, 0)" in text and "426.93" in text and "A: 0.9" in text
     with pytest.raises(ValueError):
-        table1([4])
+        reproduction.table1([4])
 
 
 def test_fig1_writes_two_pngs(tmp_path):
