@@ -239,3 +239,41 @@ def test_a_miss_is_the_preparation_plus_the_feedback_window_over_budget(ocp, mon
     steps = loop.steps()
     np.testing.assert_array_equal(steps.compute_ns, 20_000)
     assert steps.missed.tolist() == [missed] * 3
+
+
+class _ScriptedClock:
+    """perf_counter_ns advancing by the next of ``increments`` [ns] at each read (then by 0)."""
+
+    def __init__(self, increments):
+        self.t, self.increments = 0, list(increments)
+
+    def perf_counter_ns(self):
+        self.t += self.increments.pop(0) if self.increments else 0
+        return self.t
+
+
+def test_a_late_solution_is_replaced_by_the_fallback(ocp, monkeypatch):
+    """A feedback window that lasts 2 s on the loop's clock against a 1 s budget, while OSQP (on
+    its own clock) has most of the budget and solves: the solution is late, so the loop sends the
+    fallback -- the first input of the plan before the step (the previous plan's second one after a
+    step) clipped to U -- and keeps the late solution as the next linearisation trajectory."""
+    import rti_qih.realtime_loop as rl
+
+    # reads: reset (start, end: 1 us); per step: feedback start, end (+2 s), preparation start, end (+1 us)
+    monkeypatch.setattr(rl, "time", _ScriptedClock([0, 1_000] + [0, 2_000_000_000, 0, 1_000] * 2))
+    ctrl = RTIController(ocp)
+    loop = BudgetedController(ctrl, 1.0, capacity=2)
+    x0 = robot_arm_cart.table1_states()[0]
+    loop.reset(x0)
+    x = x0 + np.array([0.05, 0.0, 0.0, 0.0])  # away from the start-up plan: the solution differs from it
+    ref = RTIController(ocp)  # the same steps without a budget: its plans are the late solutions
+    ref.reset(x0)
+    for k in range(2):
+        expected = np.clip(ref.us[1 if k else 0], ocp.u_min, ocp.u_max)
+        u = loop.step(x)
+        solution = ref.step(x)
+        assert ctrl.records.status_names()[-1] == "solved"
+        np.testing.assert_allclose(u, expected, rtol=0, atol=1e-9)
+        assert np.abs(solution - u).max() > 1e-3  # the late solution's input was not sent
+    steps = loop.steps()
+    assert steps.missed.all() and steps.late_solution.all() and steps.fallback.all()
