@@ -116,5 +116,5 @@ def test_minimal_horizon_table(robot, designs):
     every state but 0.2 s longer than needed on the delta grid (the same 1.8 s with the printed
     alpha_B = 2.1: the paper seems to have searched a coarser grid of horizons)."""
     table = {c: [minimal_horizon(robot, designs[c], x0, DELTA, H)[1] for x0 in STATES] for c in "AB"}
-    assert table == {"A": [0.9, 0.9, 1.0, 1.0], "B": [1.6, 1.6, 1.8, 1.8]}
+    assert table == {c: list(v) for c, v in TABLE1_MIN_HORIZON_S.items()}
     assert max(table["A"]) == 1.0 and max(table["B"]) <= 2.0
