@@ -118,11 +118,13 @@ FORWARDING = {
     "rti_qih.c_harness.CController.reset": (_c_reset_call, "reset()"),
     "rti_qih.model.Model": (lambda **bogus: rti_qih.model.Model(
         importlib.import_module("rti_qih.models.robot_arm_cart_kernels"), **bogus), "params"),
-    "rti_qih.models.robot_arm_cart.model": (_model_call("robot_arm_cart"), "params"),
-    "rti_qih.models.cart_pendulum.model": (_model_call("cart_pendulum"), "params"),
     "rti_qih.robot_example.robot_problem": (lambda **bogus: rti_qih.robot_example.robot_problem("A", **bogus),
                                             "robot_problem"),
     "rti_qih.realtime_loop.run_loop": (_robot_loop_call, "run_loop"),
+    # every shipped model's model(**params)
+    **{f"rti_qih.models.{info.name}.model": (_model_call(info.name), "params")
+       for info in pkgutil.iter_modules(importlib.import_module("rti_qih.models").__path__)
+       if not info.name.endswith("_kernels")},
 }
 
 
