@@ -284,6 +284,9 @@ class NativeQPSolver:
         if "rho" in settings:
             self._lib.osqp_update_rho(self._solverp, float(settings["rho"]))
         rest = {k: v for k, v in settings.items() if k != "rho"}
+        unknown = sorted(k for k in rest if not hasattr(self._settings, k))
+        if unknown:
+            raise ValueError(f"settings: unrecognized OSQP settings {unknown}")
         for key, value in rest.items():
             setattr(self._settings, key, type(getattr(self._settings, key))(value))
         if rest:

@@ -44,6 +44,8 @@ def _modules():
 def _excluded(obj) -> bool:
     if isinstance(obj, numba.core.registry.CPUDispatcher):
         return True
+    if inspect.isclass(obj) and issubclass(obj, numba.core.types.Type):  # Numba typing of compiled structures
+        return True
     if inspect.isclass(obj):
         return (issubclass(obj, BaseException) or getattr(obj, "_is_protocol", False)
                 or issubclass(obj, (ctypes.Structure, enum.Enum)) or obj is typing.Protocol)
@@ -92,10 +94,25 @@ def _model_call(module):
 
 
 def _solver_call(**bogus):
+    from rti_qih.osqp_solver import QPSolver
     from rti_qih.robot_example import robot_problem
     from rti_qih.rti import RTIController
 
-    return RTIController(robot_problem("A", "realtime")).solver.update_settings(**bogus)
+    solver = RTIController(robot_problem("A", "realtime"), compiled=False).solver
+    assert isinstance(solver, QPSolver)
+    return solver.update_settings(**bogus)
+
+
+def _native_solver_call(**bogus):
+    from rti_qih import osqp_native
+    from rti_qih.robot_example import robot_problem
+    from rti_qih.rti import RTIController
+
+    if osqp_native.abi_problem() is not None:
+        pytest.skip(f"OSQP's C API is not usable here: {osqp_native.abi_problem()}")
+    solver = RTIController(robot_problem("A", "realtime"), compiled=True).solver
+    assert isinstance(solver, osqp_native.NativeQPSolver)
+    return solver.update_settings(**bogus)
 
 
 def _c_reset_call(**bogus):
@@ -115,6 +132,11 @@ def _c_reset_call(**bogus):
 #: also name (the function the user called, or what the options are).
 FORWARDING = {
     "rti_qih.osqp_solver.QPSolver.update_settings": (_solver_call, "settings"),
+    "rti_qih.osqp_native.NativeQPSolver.update_settings": (_native_solver_call, "settings"),
+    "rti_qih.plots.save_region_maps": (lambda **bogus: rti_qih.plots.save_region_maps([], "unused.png", **bogus),
+                                       "region_figure"),
+    "rti_qih.region.robot_region": (lambda **bogus: rti_qih.region.robot_region("A", "realtime", [0.0], [0.5],
+                                                                                 **bogus), "minimal_horizon_map"),
     "rti_qih.c_harness.CController.reset": (_c_reset_call, "reset()"),
     "rti_qih.model.Model": (lambda **bogus: rti_qih.model.Model(
         importlib.import_module("rti_qih.models.robot_arm_cart_kernels"), **bogus), "params"),
