@@ -1,6 +1,4 @@
 """The RTI controller in closed loop, its start-up SQP, fallbacks and argument checks."""
-import math
-
 import numpy as np
 import pytest
 
@@ -8,7 +6,7 @@ from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.osqp_solver import REALTIME_SETTINGS, SOLVED
 from rti_qih.robot_example import robot_problem, terminal_polytope
-from rti_qih.rti import RTIController
+from rti_qih.rti import RTIController, StepRecords
 
 STATES = robot_arm_cart.table1_states()
 
@@ -20,7 +18,7 @@ STATES = robot_arm_cart.table1_states()
 FINAL_STATE_BOUND = {"A": 2.5e-2, "B": 1e-2}
 
 
-@pytest.fixture(scope="module", params=[("A", "realtime"), ("A", "paper"), ("B", "paper")],
+@pytest.fixture(scope="module", params=[("A", "realtime"), ("A", "paper"), ("B", "paper"), ("B", "realtime")],
                 ids=lambda p: "-".join(p))
 def closed_loops(request):
     controller, config = request.param
@@ -57,33 +55,50 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
 
 
 def test_final_state_decays_as_the_terminal_law_predicts():
-    """A-realtime from Table 1 state 1: inside Omega the exact NMPC of controller A is the
+    """A-realtime from each Table 1 state: inside Omega the exact NMPC of controller A is the
     continuous-time law v = K z of (19) up to the piecewise-constant inputs, so x(10 s) is close to
-    expm((A + B K) 4 s) x(6 s) of the linear system (26); within 25 % in norm (the hold over
-    delta = 0.2 s).  A first-principles check of FINAL_STATE_BOUND rather than a tuned number."""
+    expm((A + B K) 4 s) x(6 s) of the linear system (26).  Measured: +0.26 .. +0.31 % in norm (the
+    zero-order hold of the same law, a discrete-time prediction, is 14 % below: the NMPC is not
+    the held law); asserted within 2 %.  A first-principles check of FINAL_STATE_BOUND."""
     from scipy.linalg import expm
 
     ocp = robot_problem("A", "realtime")
-    result = simulate(RTIController(ocp, None), ocp, STATES[0], 10.0)
     A, B = ocp.model.linear_z_system()
     i6, i10 = int(round(6.0 / ocp.delta)), int(round(10.0 / ocp.delta))
-    predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
-    assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.25)
-    assert np.linalg.norm(predicted) > 1e-2  # the bound 1e-2 of a faster controller is out of reach
+    for x0 in STATES:
+        result = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
+        assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.02)
+        assert np.linalg.norm(result.x[i10]) > 1e-2  # a bound of 1e-2 (a faster controller's) is out of reach
 
 
 def test_sqp_at_a_fixed_state_converges_and_is_a_fixed_point():
-    """reset() iterates prepare/feedback at x0 (SQP on the QP path); a further iteration at the
-    same state moves the plan by less than 1e-7 (the QP path's fixed point)."""
+    """reset() iterates prepare/feedback at x0 (SQP on the QP path).  Converged to tol 1e-12: the
+    plan satisfies the RK4 dynamics (defects against the plain RK4 kernel <= 1e-12; measured 9e-16)
+    and a further iteration at the same state moves it by less than 1e-9 (measured 4e-11, the
+    real-time OSQP's accuracy from a warm start at the solution).  Stopped after 3 SQP iterations
+    the same further iteration moves the plan by more than 1e-3 (the check can fail)."""
     ocp = robot_problem("A", "paper")
-    ctrl = RTIController(ocp, None)
-    report = ctrl.reset(STATES[2])
+    x0 = STATES[2]
+
+    def further_move(**reset_options):
+        ctrl = RTIController(ocp, None)
+        report = ctrl.reset(x0, **reset_options)
+        xs0, us0 = ctrl.plan
+        ctrl.prepare()
+        ctrl._solve_at(x0)
+        xs1, us1 = ctrl.plan
+        return report, xs0, us0, max(np.abs(us1 - us0).max(), np.abs(xs1 - xs0).max())
+
+    report, xs, us, move = further_move(tol=1e-12)
     assert report.converged and report.iterations < 100
-    xs0, us0 = ctrl.plan
-    ctrl.prepare()
-    ctrl._solve_at(STATES[2])
-    xs1, us1 = ctrl.plan
-    assert np.abs(us1 - us0).max() < 1e-7 and np.abs(xs1 - xs0).max() < 1e-7
+    nxt = np.empty(ocp.model.nx)
+    for k in range(ocp.N):
+        ocp.model.kernels.rk4_simulate(xs[k], us[k], ocp.model.p, ocp.h, ocp.M, nxt)
+        np.testing.assert_allclose(nxt, xs[k + 1], rtol=0, atol=1e-12)
+    assert move < 1e-9
+    report, _, _, move = further_move(max_iterations=3)
+    assert not report.converged and move > 1e-3
 
 
 def test_polytopic_terminal_set_keeps_the_prediction_inside_the_polytope():
@@ -140,12 +155,12 @@ def test_bad_measured_state_is_rejected(x):
         ctrl.reset(x)
 
 
-@pytest.mark.parametrize("config", ["realtime", "paper"])
-def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
+@pytest.mark.parametrize("config, path_rows", [("realtime", "critical"), ("paper", "critical"), ("realtime", "all")])
+def test_startup_matches_the_nlp_where_the_state_bound_is_active(config, path_rows):
     """From (phi, phi', r, r') = (255 deg, 1.2, 0.635, 0) the arm runs into phi = 270 deg; with
     T_p = 2 s the optimal plan rides the bound at interior grid points.  The converged start-up with
-    one path row per interval at its critical grid point reaches the reference NLP optimum (which
-    constrains every grid point): cost to 1e-8 relative, inputs to 1e-5 of the bound range, and the
+    one path row per interval at its critical grid point, or with a row per grid point
+    (path_rows="all"), reaches the reference NLP optimum (which constrains every grid point): cost to 1e-8 relative, inputs to 1e-5 of the bound range, and the
     largest |x1| on the grid equals 135 deg to 1e-6 rad (the bound is active, not merely respected)."""
     from rti_qih.nlp import solve_nlp
 
@@ -153,7 +168,7 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
     x0 = robot_arm_cart.to_deviation([255.0, 1.2, 0.635, 0.0])
     ref = solve_nlp(ocp, x0, tol=1e-12)
     assert ref.status == "optimal"
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, None, path_rows=path_rows)
     assert ctrl.reset(x0).converged
     xs, us = ctrl.plan
     cost = ctrl.lin.evaluate(xs, us, ocp.h) + ocp.terminal.level(ocp.model, xs[-1])
@@ -163,15 +178,17 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config):
 
 
 def test_startup_retries_a_qp_that_adaptive_rho_does_not_solve():
-    """With lower exact-penalty weights (path 100, terminal 1000; still above the multipliers of
-    this problem) the start-up QP at SQP iteration 7 from Table 1 state 1 (A-paper) is not solved
-    by OSQP with adaptive rho (it drives rho to ~500); the retry with a fixed rho solves it and the
-    start-up converges to the same optimum as with the default weights."""
-    ocp = robot_problem("A", "paper", slack_l1=100.0, slack_l2=1.0, terminal_slack_l1=1e3, terminal_slack_l2=10.0)
+    """Start-up QP settings with a fixed rho = 1e-4 (far below what these QPs need) and 1000
+    iterations: OSQP does not solve some of the start-up QPs (A-paper, Table 1 state 1); each is
+    retried with the fixed rho values of STARTUP_RETRY_RHO, the report counts the retries, and
+    the start-up converges to the optimum of the default start-up.  Without the retry the same
+    start-up stops unconverged at its first unsolved QP."""
+    ocp = robot_problem("A", "paper")
     ctrl = RTIController(ocp, None)
-    report = ctrl.reset(STATES[0])
+    report = ctrl.reset(STATES[0], qp_settings={"adaptive_rho": False, "rho": 1e-4, "max_iter": 1000})
+    assert report.qp_retries >= 1
     assert report.converged
-    reference = RTIController(robot_problem("A", "paper"), None)
+    reference = RTIController(ocp, None)
     assert reference.reset(STATES[0]).converged
     np.testing.assert_allclose(ctrl.plan[1], reference.plan[1], rtol=0, atol=1e-5 * 40.0)
     assert ctrl.solver.current_settings(["adaptive_rho"])["adaptive_rho"] == 1  # restored after the retry
@@ -192,3 +209,87 @@ def test_presolve_feedback_takes_a_few_iterations_and_the_same_closed_loop():
         assert ctrl.records.view("iterations").max() <= 3
         assert abs(res.cost - ref.cost) <= 1e-3 * ref.cost
         assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
+
+
+def test_path_rows_all_closed_loop_matches_the_critical_rows():
+    """path_rows="all" (a path row at every grid point) through reset and 10 s closed loops from
+    the Table 1 states, A-realtime: every step solved, U kept, X to 1e-3 rad, Omega entered, and
+    the closed loop of the default critical rows reproduced (the same constraint (6c) at the
+    fixed point): cost to 1e-4 relative, inputs to 1e-4 of the bound range (measured 1.9e-6 and
+    4.5e-5)."""
+    ocp = robot_problem("A", "realtime")
+    for x0 in STATES:
+        ctrl = RTIController(ocp, None, path_rows="all")
+        res = simulate(ctrl, ocp, x0, 10.0)
+        ref = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        assert ctrl.startup.converged and ctrl.layout.G == ocp.M
+        assert set(ctrl.records.status_names()) == {"solved"}
+        assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
+        assert res.terminal_reached
+        assert abs(res.cost - ref.cost) <= 1e-4 * ref.cost
+        assert np.abs(res.u - ref.u).max() <= 1e-4 * 40.0
+
+
+def test_records_ring_buffer_keeps_the_last_steps_in_order():
+    """StepRecords of capacity 7 over a 12-step loop hold exactly the last 7 steps of a controller
+    with room for all (same loop, deterministic), in step order; terminal_levels() follows."""
+    ocp = robot_problem("A", "realtime")
+    small, big = RTIController(ocp, None, record_capacity=7), RTIController(ocp, None)
+    simulate(small, ocp, STATES[2], 12 * ocp.delta)
+    simulate(big, ocp, STATES[2], 12 * ocp.delta)
+    assert small.records.count == big.records.count == 12
+    for name in ("status", "iterations", "slack", "plan_xN", "projection", "slack_l1"):
+        np.testing.assert_array_equal(small.records.view(name), big.records.view(name)[-7:], err_msg=name)
+    assert small.records.status_names() == big.records.status_names()[-7:]
+    np.testing.assert_array_equal(small.terminal_levels(), big.terminal_levels()[-7:])
+    # the ring itself: 5 appends into 3 slots
+    rec = StepRecords(3, 1)
+    for k in range(5):
+        rec.append(k, 10 * k, -1 if k % 2 else 1, 1, k, 0, 0.0, 0.0, np.array([float(k)]), 1.0, 0)
+    np.testing.assert_array_equal(rec.view("iterations"), [2, 3, 4])
+    np.testing.assert_array_equal(rec.view("plan_xN")[:, 0], [2.0, 3.0, 4.0])
+    assert rec.status_names() == ["solved", "fallback_shifted_plan", "solved"]
+
+
+def test_presolve_recovers_a_state_beyond_the_bound():
+    """presolve=True from phi = 280 deg at rest (10 deg beyond X): as without the presolve
+    (tests/test_reliability.py), every step solved, the recovery weight first and the exact one
+    restored, back inside X within 1 s, and the feedback of the presolved steps at most 3 ADMM
+    iterations once the weights are exact."""
+    ocp = robot_problem("A", "realtime")
+    x0 = robot_arm_cart.to_deviation([280.0, 0.0, 0.635, 0.0])
+    ctrl = RTIController(ocp, presolve=True)
+    res = simulate(ctrl, ocp, x0, 6.0, plant_substeps=40)
+    rec = ctrl.records
+    assert set(rec.status_names()) == {"solved"}
+    assert res.max_input_violation == 0.0 and res.max_state_violation <= abs(x0[0]) - robot_arm_cart.X1_MAX + 1e-6
+    weights = rec.view("slack_l1")
+    assert weights[0] == ocp.recovery_slack_l1 and np.all(weights[-10:] == ocp.slack_l1)
+    k_back = int(np.flatnonzero(np.abs(res.x[:, 0]) <= robot_arm_cart.X1_MAX)[0])
+    assert k_back <= 5
+    exact = weights == ocp.slack_l1
+    assert np.all(rec.view("presolve_iterations")[1:] > 0)
+    assert rec.view("iterations")[exact].max() <= 3
+    assert res.terminal_reached
+
+
+def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
+    """The presolve stopped after one ADMM iteration (unsolved): the feedback solves from the
+    usual warm start, the step is solved and its input is the one of a controller without the
+    presolve at the same plan and state (the same QP from the same warm start)."""
+    ocp = robot_problem("A", "realtime")
+    x = STATES[1]
+    pre, plain = RTIController(ocp, presolve=True), RTIController(ocp)
+    for c in (pre, plain):
+        c.reset(x)
+        c.step(x)
+    nxt = np.empty(4)
+    ocp.model.kernels.rk4_simulate(x, plain.u_apply, ocp.model.p, ocp.h, ocp.M, nxt)
+    pre.solver.update_settings(max_iter=1)
+    pre.prepare()
+    pre.solver.update_settings(max_iter=REALTIME_SETTINGS["max_iter"])
+    assert pre.records.count == 1 and not pre._presolved
+    u = pre.feedback(nxt)
+    assert pre.records.view("presolve_iterations")[-1] == 1
+    assert pre.records.status_names()[-1] == "solved"
+    np.testing.assert_allclose(u, plain.step(nxt), rtol=0, atol=1e-9)
