@@ -22,16 +22,11 @@ Rows of A (l <= A z <= u), in this order:
              bound, hence every grid point does (it is the worst one): the same constraint (6c) at
              every grid point, with N instead of N M rows (OSQP's cost per iteration and per
              factorisation grows with the rows).
-<<<<<<< HEAD
     term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d): a fixed one,
              or the K facets of the fine polytope carried at this linearisation, rows rewritten
              in place by rti_qih.fine_polytope.select_facets), or
-             (dE' dx_N - s_T <= alpha - E) / |dE| at xbar_N         (linearised ellipsoid, one row)
-=======
-    term     H dx_N - s_T <= hpoly - H xbar_N                      (polytope inside (6d)), or
              dE' dx_N / |dE| - s_T <= (alpha - E) / |dE| at xbar_N   (linearised ellipsoid, one row:
              a unit normal like a polytope facet, its slack in the same units)
->>>>>>> main
     slack    s >= 0
 Cost: sum_k 1/2 [dx;du]' H_k [dx;du] + g_k'[dx;du] (Gauss-Newton of the RK4 quadrature of F)
       + 1/2 dx_N' H_E dx_N + dE' dx_N (Gauss-Newton of E) + sum over slacks of l1 s + 1/2 l2 s^2.

@@ -559,14 +559,8 @@ def test_constraint_tightening_restores_the_state_bound_under_mismatch():
     plant = robot_arm_cart.model(m=1.1, J=1.1 * J)
 
     def violation(ocp):
-<<<<<<< HEAD
         ctrl = RTIController(ocp, "ellipsoid")  # the study's figures are the linearised ellipsoid's
-        res = simulate(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
-        check_loop(ctrl, res, ocp)
-=======
-        ctrl = RTIController(ocp)
         res, _ = checked_loop(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
->>>>>>> main
         assert res.terminal_reached
         return float(np.max(np.abs(res.x_fine[:, 0])) - X1_MAX)
 
