@@ -110,7 +110,7 @@ def _native_solver_call(**bogus):
 
     if osqp_native.abi_problem() is not None:
         pytest.skip(f"OSQP's C API is not usable here: {osqp_native.abi_problem()}")
-    solver = RTIController(robot_problem("A", "realtime"), compiled=True).solver
+    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", compiled=True).solver
     assert isinstance(solver, osqp_native.NativeQPSolver)
     return solver.update_settings(**bogus)
 

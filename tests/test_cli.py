@@ -412,7 +412,7 @@ TABLE1_ROW_KEYS = {"index", "x0_physical", "x0", "cpu_s", "paper_cpu_s", "ratio_
                    "cost", "max_state_violation", "nlp_status_counts"}
 PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps",
                 "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
-                "terminal", "facets"}
+                "terminal", "facets", "terminal_rows"}
 LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
              "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
              "cost_total", "states", "note"}
@@ -481,8 +481,8 @@ def test_rti_options_on_every_verb(tmp_path, extra):
     assert set(loop["states"][0]) == LOOP_STATE_KEYS and loop["samples"] == 5
     prof = run_json(["profile", "--x0", "0,0,0.3,0", "--duration", "1", "--no-plot", *extra])
     assert set(prof) == PROFILE_KEYS and (prof["terminal"], prof["facets"]) == (terminal, facets)
-    assert prof["steps"] == 5 and prof["plots"] == {}
-    if "--presolve" in extra:
+    assert prof["steps"] == 5 and prof["plots"] == {} and prof["terminal_rows"] == (16 if polytope else 1)
+    if "--presolve" in extra and not polytope:  # the fine polytope's feedback can take more (docs/polytope.md)
         assert loop["states"][0]["osqp_iterations"]["max"] <= 3
         assert prof["osqp_iterations"]["max"] <= 3
 

@@ -279,7 +279,7 @@ def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
     presolve at the same plan and state (the same QP from the same warm start)."""
     ocp = robot_problem("A", "realtime")
     x = STATES[1]
-    pre, plain = RTIController(ocp, presolve=True), RTIController(ocp)
+    pre, plain = RTIController(ocp, "ellipsoid", presolve=True), RTIController(ocp, "ellipsoid")
     for c in (pre, plain):
         c.reset(x)
         c.step(x)
