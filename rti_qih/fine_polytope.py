@@ -67,6 +67,8 @@ LEVEL_TOL = 1e-9
 PROJECTION_LEVEL_TOL = 1e-2
 #: Projections of a terminal node onto its most violated facet per solution.
 PROJECTION_STEPS = 4
+#: Within a step, the facets are re-selected at the solution at most this often (rti_qih.rti).
+MAX_RESELECTIONS = 3
 #: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
 _EXACT_CERTIFICATE_LIMIT = 4_000_000
 _MAX_CELLS = 4096
@@ -448,6 +450,16 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
                 mass += ytmp[g]
     y_ws[row_term] += mass
     return lost
+
+
+@nb.njit(cache=True)
+def facet_multiplier(y, E_row, row_term, nf, c):
+    """Sum of the positive (unscaled) multipliers of the nf terminal rows from row_term: the scaled
+    duals y (m,) times E_row / c (qp.QPScaling)."""
+    total = 0.0
+    for f in range(nf):
+        total += max(y[row_term + f] * E_row[row_term + f] / c, 0.0)
+    return total
 
 
 @nb.njit(cache=True)

@@ -60,13 +60,14 @@ import numba as nb
 import numpy as np
 
 from rti_qih import osqp_native, rti_phases
-from rti_qih.fine_polytope import FinePolytope, check_solution, fine_polytope, select_facets
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, facet_multiplier, fine_polytope,
+                                   select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
-                                I_SHIFT_PENDING, I_STATUS, N_FSTATE, N_ISTATE)
+                                I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS, N_FSTATE, N_ISTATE)
 from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights, write_terminal_rows
 from rti_qih.validation import as_finite_array, positive_int
 
@@ -85,8 +86,6 @@ FLAT_DECAY = 0.1
 #: inputs, so the SQP's step stalls there instead of reaching the ellipsoid's 1e-8.
 FINE_STARTUP_TOL = 1e-5
 FINE_STARTUP_SETTLED = 3
-#: Within a step, the fine polytope's facets are re-selected at the solution at most this often.
-MAX_RESELECTIONS = 3
 
 #: Per-step status codes beyond OSQP's: the step used the fallback input.
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
@@ -108,16 +107,6 @@ def _shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
         y_ws[r] = y[src[r]] * ratio[r]
     for c in range(col_s0, z_ws.shape[0] - 2):
         z_ws[c] = z_ws[c + 1]
-
-
-@nb.njit(cache=True)
-def _facet_multiplier(y, E_row, row_term, nf, c):
-    """Sum of the positive (unscaled) multipliers of the nf terminal rows from row_term: the scaled
-    duals y (m,) times E_row / c (qp.QPScaling)."""
-    total = 0.0
-    for f in range(nf):
-        total += max(y[row_term + f] * E_row[row_term + f] / c, 0.0)
-    return total
 
 
 @nb.njit(cache=True)
@@ -343,6 +332,8 @@ class RTIController:
     _presolve_iterations = _Slot("_istate", I_PRESOLVE_ITERATIONS, int)
     _status = _Slot("_istate", I_STATUS, int)
     _prepare_ns = _Slot("_istate", I_PREPARE_NS, int)
+    _same_facets = _Slot("_istate", I_SAME_FACETS, int)  # linearisations carrying the last QP's active facets
+    _reselections = _Slot("_istate", I_RESELECTIONS, int)  # within-step reselections of the fine polytope's facets
 
     def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
                  settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
@@ -388,8 +379,8 @@ class RTIController:
         elif self.fine is not None:  # written by select_facets at every linearisation
             self.H_poly, self.h_poly = np.zeros((lay.nf, nx)), np.zeros(lay.nf)
         else:
-            self.H_poly = np.ascontiguousarray(polytope.H, dtype=float)
-            self.h_poly = np.ascontiguousarray(polytope.h, dtype=float)
+            self.H_poly = np.array(polytope.H, dtype=float, order="C")  # writable copies: the compiled phases'
+            self.h_poly = np.array(polytope.h, dtype=float, order="C")  # workspace holds one array type
         # the fine polytope's carried facets: ids (nf,), those of the QP the duals y come from, and
         # the terminal output at xbar_N with its Jacobian, work arrays of the selection
         self.facet_ids = np.zeros(lay.nf, dtype=np.int64)
@@ -400,9 +391,8 @@ class RTIController:
         self._sel_x, self._sel_y, self._sel_ids = np.zeros(nx), np.zeros(nx), np.zeros(lay.nf, dtype=np.int64)
         self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
         self._check_work = np.zeros(nx + 3)
-        self._same_facets = 0  # consecutive linearisations carrying the facets of the last solved QP
+        self._check_z, self._check_y = np.zeros(lay.n), np.zeros(lay.m)  # the solution checked (compiled path)
         self._in_startup = False
-        self._reselections = 0  # within-step reselections of the fine polytope's facets (cumulative)
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
         self.y = np.zeros(lay.m)
@@ -448,11 +438,6 @@ class RTIController:
         P, A = lay.matrices()
         P.data[:] = self.Px_s
         A.data[:] = self.Ax_s
-        if compiled and self.fine is not None:
-            raise RuntimeError("compiled: the fine polytope's facet selection is not in the compiled phases yet; "
-                               "use compiled=None or False (the Python implementation) or terminal='ellipsoid'")
-        if self.fine is not None:  # its selection and solution check run in the Python implementation
-            compiled = False
         problem = None if compiled is False else osqp_native.abi_problem()
         if compiled and problem is not None:
             raise RuntimeError(f"compiled: OSQP's C API cannot be driven directly ({problem})")
@@ -476,6 +461,12 @@ class RTIController:
         o, lay, lin, sc, m, s, rec = self.ocp, self.layout, self.lin, self.scaling, self.model, self.solver, self.records
         kind, h, M = int(self.kind), float(o.h), int(o.M)
         work = np.zeros(m.kernels.WORK)
+        if self.fine is not None:
+            geometry, igeometry = self.fine.geometry, self.fine.igeometry
+        else:  # never read: empty arrays of the same (read-only) types
+            geometry, igeometry = np.zeros(0), np.zeros(0, dtype=np.int64)
+            geometry.setflags(write=False)
+            igeometry.setflags(write=False)
         arg_types = {
             "linearize_all_work": (self.xs, self.us, m.p, h, M, kind, lin.W, lin.w_diag, lin.xsub, lin.Ssub, lin.q,
                                    lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, work),
@@ -485,6 +476,7 @@ class RTIController:
             "rollout_terminal_law_work": (kind, self.xs[0], self.K, m.p, h, M, o.u_min, o.u_max, self.xs, self.us,
                                           work),
             "terminal_law_work": (kind, self.xs[0], self.K, m.p, self.u_law, work),
+            "terminal_output_jac": (kind, self.xs[0], m.p, self._yN, self._JN),
         }
         arg_types = {name: tuple(nb.typeof(a) for a in args) for name, args in arg_types.items()}
         kern = rti_phases.make_kernels(m.kernels, arg_types)
@@ -511,7 +503,12 @@ class RTIController:
             "Ax_s": self.Ax_s, "q_s": self.q_s, "l_s": self.l_s, "u_s": self.u_s, "H_poly": self.H_poly,
             "h_poly": self.h_poly, "D": sc.D, "c": float(sc.c), "E_x0": self.E_x0, "D_x0": self.D_x0,
             "dual_shift_ratio": self.dual_shift_ratio, "z_ws": self.z_ws, "y": self.y, "y_ws": self.y_ws,
-            "fstate": self._fstate, "istate": self._istate,
+            "fstate": self._fstate, "istate": self._istate, "fine": self.fine is not None,
+            "geometry": geometry, "igeometry": igeometry, "facet_ids": self.facet_ids,
+            "y_facet_ids": self._y_facet_ids, "yN": self._yN, "JN": self._JN, "sel_work": self._sel_work,
+            "sel_iwork": self._sel_iwork, "sel_x": self._sel_x, "sel_y": self._sel_y, "sel_ids": self._sel_ids,
+            "top_id": self._top_id, "top_H": self._top_H, "top_h": self._top_h, "check_work": self._check_work,
+            "chk_z": self._check_z, "chk_y": self._check_y,
             "rec_count": rec.count_array, "rec_prepare_ns": rec.prepare_ns, "rec_status": rec.status,
             "rec_osqp_status": rec.osqp_status, "rec_iterations": rec.iterations,
             "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
@@ -732,7 +729,7 @@ class RTIController:
                 if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
                     self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
                 elif self.fine is not None:  # the carried facets' multipliers summed (unit normals, like the row)
-                    self._mu = _facet_multiplier(y, self._E_row, lay.row_term, lay.nf, sc.c) / self._term_norm
+                    self._mu = facet_multiplier(y, self._E_row, lay.row_term, lay.nf, sc.c) / self._term_norm
                 self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
                                                             self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
                                                             1.0 / self._weights[1], self.z_ws)

@@ -21,17 +21,20 @@ from numba import types
 from numba.experimental import structref
 
 from rti_qih import osqp_native as native
+from rti_qih.fine_polytope import MAX_RESELECTIONS, check_solution, facet_multiplier, select_facets
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
-from rti_qih.qp import write_qp_values, write_slack_weights
+from rti_qih.qp import write_qp_values, write_slack_weights, write_terminal_rows
 
 #: fstate indices: terminal multiplier, L1 weights in use (path, terminal), last measured state's
 #: path violation, the step's path L1 weight, largest slack, input projection, |dE|, terminal level.
 F_MU, F_W_PATH, F_W_TERM, F_VIOLATION, F_SOLVED_L1, F_SLACK, F_PROJECTION, F_TERM_NORM, F_LEVEL = range(9)
 N_FSTATE = 9
 #: istate indices: a plan exists, a shift is pending, the QP was presolved, presolve iterations,
-#: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns].
-I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS = range(6)
-N_ISTATE = 6
+#: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
+#: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative).
+(I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
+ I_RESELECTIONS) = range(8)
+N_ISTATE = 8
 
 
 
@@ -48,7 +51,7 @@ structref.define_boxing(KernelsType, Kernels)
 
 #: The model kernels the phases call: the forms taking their scratch from the caller (``ws.work``).
 KERNEL_NAMES = ("linearize_all_work", "terminal_cost_work", "shift_trajectory_work", "rk4_simulate_work",
-                "rollout_terminal_law_work", "terminal_law_work")
+                "rollout_terminal_law_work", "terminal_law_work", "terminal_output_jac")
 
 
 def make_kernels(kernels, arg_types: dict) -> Kernels:
@@ -62,7 +65,7 @@ def make_kernels(kernels, arg_types: dict) -> Kernels:
 
 
 def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simulate, rollout_terminal_law,
-                 terminal_law):
+                 terminal_law, terminal_output_jac):
     k = structref.new(ktype)
     k.linearize_all_work = linearize_all
     k.terminal_cost_work = terminal_cost
@@ -70,6 +73,7 @@ def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simu
     k.rk4_simulate_work = rk4_simulate
     k.rollout_terminal_law_work = rollout_terminal_law
     k.terminal_law_work = terminal_law
+    k.terminal_output_jac = terminal_output_jac
     return k
 
 
@@ -98,6 +102,8 @@ WORKSPACE_FIELDS = (
     "Px", "Ax", "q", "l", "u", "P_factor", "A_factor", "q_factor", "E_row", "Px_s", "Ax_s", "q_s", "l_s", "u_s",
     "H_poly", "h_poly", "D", "c", "E_x0", "D_x0", "dual_shift_ratio",
     "z_ws", "y", "y_ws", "fstate", "istate",
+    "fine", "geometry", "igeometry", "facet_ids", "y_facet_ids", "yN", "JN", "sel_work", "sel_iwork", "sel_x",
+    "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
     "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
 )
@@ -219,6 +225,8 @@ def linearise(ws):
                          ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
+    if ws.fine:
+        _select_carried_facets(ws)
     fs[F_TERM_NORM] = write_qp_values(
         fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
         ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
@@ -226,6 +234,52 @@ def linearise(ws):
         ws.pos_path, ws.pos_path_s, ws.pos_Pblk, ws.pos_Pterm, ws.pos_Pslack, ws.pos_term, ws.pos_term_s,
         ws.row_dyn, ws.row_in, ws.row_path, ws.row_term, ws.col_s0, ws.Px, ws.Ax, ws.q, ws.l, ws.u, ws.P_factor,
         ws.A_factor, ws.q_factor, ws.E_row, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+
+
+@nb.njit(cache=True)
+def _select_carried_facets(ws):
+    """The fine polytope's facets carried at the linearisation point (as RTIController._select_facets
+    and its count of linearisations carrying the active facets)."""
+    xN = ws.xs[ws.us.shape[0]]
+    ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
+    lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
+                         ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    if lost == 0:
+        ws.istate[I_SAME_FACETS] += 1
+    else:
+        ws.istate[I_SAME_FACETS] = 0
+
+
+@nb.njit(cache=True)
+def _check_terminal(ws):
+    """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
+    carried cap (as RTIController._check_terminal).  The solution to use is left in (chk_z, chk_y),
+    OSQP's status of the last solve in ws.osqp_status; returns (iterations, solve time [s]) summed."""
+    N = ws.us.shape[0]
+    c0 = N * (ws.xs.shape[1] + ws.us.shape[1])
+    xN = ws.xs[N]
+    iterations, solve_time = ws.osqp_iter[0], ws.osqp_time[0]
+    for attempt in range(MAX_RESELECTIONS + 1):
+        _copy(ws.chk_z, ws.sol_x)
+        _copy(ws.chk_y, ws.sol_y)
+        if not check_solution(ws.chk_z, ws.D, c0, xN, ws.yN, ws.JN, ws.geometry, ws.igeometry, ws.facet_ids,
+                              ws.sel_x, ws.sel_y, ws.top_H, ws.top_h, ws.top_id, ws.check_work,
+                              ws.sel_iwork) or attempt == MAX_RESELECTIONS:
+            break
+        _copy(ws.sel_ids, ws.facet_ids)
+        select_facets(ws.sel_y, ws.JN, ws.sel_x, ws.geometry, ws.igeometry, ws.sel_ids, ws.facet_ids, ws.H_poly,
+                      ws.h_poly, ws.chk_y, ws.row_term, ws.sel_work, ws.sel_iwork)
+        write_terminal_rows(ws.H_poly, ws.h_poly, xN, ws.pos_term, ws.row_term, ws.Ax, ws.u, ws.A_factor, ws.E_row,
+                            ws.Ax_s, ws.u_s)
+        native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+        native.warm_start(ws.solver, ws.chk_z, ws.chk_y)
+        native.solve(ws.solver)
+        iterations += ws.osqp_iter[0]
+        solve_time += ws.osqp_time[0]
+        ws.istate[I_RESELECTIONS] += 1
+        if ws.osqp_status[0] != SOLVED:
+            break
+    return iterations, solve_time
 
 
 @nb.njit(cache=True)
@@ -248,15 +302,19 @@ def start_plan(ws, x):
 
 
 @nb.njit(cache=True)
-def _apply_solution(ws):
-    """A solved QP's full step (as rti._apply_step); False when the solution is not finite."""
-    zhat, fs = ws.sol_x, ws.fstate
+def _apply_solution(ws, zhat, yhat):
+    """A solved QP's full step from its scaled solution (zhat (n,), yhat (m,)) (as rti._apply_step);
+    False when the solution is not finite."""
+    fs = ws.fstate
     if not _finite_sum(zhat):
         return False
-    _copy(ws.y, ws.sol_y)
+    _copy(ws.y, yhat)
+    _copy(ws.y_facet_ids, ws.facet_ids)
     if ws.linearised_ellipsoid:
         rt = ws.row_term
         fs[F_MU] = max(ws.y[rt] * ws.E_row[rt] / ws.c, 0.0) / fs[F_TERM_NORM]
+    elif ws.fine:  # the carried facets' multipliers summed
+        fs[F_MU] = facet_multiplier(ws.y, ws.E_row, ws.row_term, ws.facet_ids.shape[0], ws.c) / fs[F_TERM_NORM]
     N, nx, nu = ws.us.shape[0], ws.xs.shape[1], ws.us.shape[1]
     nw = nx + nu
     D = ws.D
@@ -337,7 +395,10 @@ def prepare(ws, presolve):
                 enter_recovery(ws)
             native.update_bounds(ws.solver, ws.l_s, ws.u_s)
             _solve_warm(ws)
-            ist[I_PRESOLVE_ITERATIONS] = ws.osqp_iter[0]
+            iterations = ws.osqp_iter[0]
+            if ws.fine and ws.osqp_status[0] == SOLVED:  # the cap follows the predicted state
+                iterations = _check_terminal(ws)[0]
+            ist[I_PRESOLVE_ITERATIONS] = iterations
             ist[I_PRESOLVED] = 1 if ws.osqp_status[0] == SOLVED else 0
 
 
@@ -366,8 +427,13 @@ def feedback(ws):
             native.solve(ws.solver)
     else:
         _solve_warm(ws)
-    status = ws.osqp_status[0]
-    solved = status == SOLVED and _apply_solution(ws)
+    status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
+    if ws.fine and status == SOLVED:
+        iterations, solve_time = _check_terminal(ws)
+        status = ws.osqp_status[0]
+        solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
+    else:
+        solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
     if solved:
         ist[I_STATUS] = status
         if not _at(ws, ws.exact_weights) and violation <= ws.recovery_threshold:
@@ -386,8 +452,8 @@ def feedback(ws):
     ws.rec_prepare_ns[i] = ist[I_PREPARE_NS]
     ws.rec_status[i] = ist[I_STATUS]
     ws.rec_osqp_status[i] = status
-    ws.rec_iterations[i] = ws.osqp_iter[0]
-    ws.rec_osqp_solve_ns[i] = int(ws.osqp_time[0] * 1e9)
+    ws.rec_iterations[i] = iterations
+    ws.rec_osqp_solve_ns[i] = int(solve_time * 1e9)
     ws.rec_slack[i] = fs[F_SLACK]
     ws.rec_projection[i] = fs[F_PROJECTION]
     _copy(ws.rec_plan_xN[i], ws.xs[ws.xs.shape[0] - 1])

@@ -49,10 +49,13 @@ def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytop
             else:
                 uc, up = c.step(x), p.step(x)
             np.testing.assert_array_equal(uc, up, err_msg=f"input at step {k} from {x0}")
+            np.testing.assert_array_equal(c.facet_ids, p.facet_ids, err_msg=f"carried facets at step {k}")
+            np.testing.assert_array_equal(c._y_facet_ids, p._y_facet_ids, err_msg=f"facets of the duals, step {k}")
             x = _plant(ocp, x, uc)
         for name in RECORDS:
             np.testing.assert_array_equal(c.records.view(name), p.records.view(name), err_msg=name)
         assert c.warm_state()["rho"] == p.warm_state()["rho"]
+        assert (c._mu, c._reselections, c._same_facets) == (p._mu, p._reselections, p._same_facets)
     return c, p
 
 
@@ -67,6 +70,23 @@ def test_table1_loops_identical(controller, config, steps, presolve):
 
 
 @native
+@pytest.mark.parametrize("controller, config, states, steps, presolve", [
+    ("A", "realtime", STATES, 30, False), ("A", "realtime", STATES, 30, True), ("B", "paper", STATES[:1], 40, False)])
+def test_fine_polytope_loops_identical(controller, config, states, steps, presolve):
+    """The default terminal set (the fine polytope: facet selection, solution check and reselection,
+    projection, facet-wise dual carry) compiled against Python on the Table 1 loops: the same inputs,
+    statuses, iterations, carried facets and plans, bit for bit; A-realtime reselects within steps."""
+    c, p = _lockstep(robot_problem(controller, config), states, steps, presolve=presolve, split=presolve,
+                     polytope="polytope")
+    assert c.fine is not None and np.all(c.records.view("status") == 1)
+    assert c._reselections > 0 or controller != "A"
+
+
+def test_default_controller_is_compiled():
+    assert RTIController(robot_problem("A", "realtime")).compiled == (osqp_native.abi_problem() is None)
+
+
+@native
 def test_polytope_terminal_set_identical():
     c, _ = _lockstep(robot_problem("A", "realtime"), STATES[2:], 20, polytope=terminal_polytope("A"))
     assert np.all(c.records.view("status") == 1)
@@ -78,8 +98,8 @@ def test_model_without_path_constraints_identical():
     model = chen_allgower.model()
     ocp = make_ocp(model, T.design_B(model, chen_allgower.Q, chen_allgower.R, chen_allgower.KAPPA), 0.1, 0.02, 15)
     assert model.nh == 0
-    for presolve in (False, True):
-        c, _ = _lockstep(ocp, [np.array([0.4, -0.5])], 20, presolve=presolve)
+    for presolve, terminal in ((False, None), (True, None), (False, "polytope"), (True, "polytope")):
+        c, _ = _lockstep(ocp, [np.array([0.4, -0.5])], 20, presolve=presolve, polytope=terminal)
         assert np.all(c.records.view("status") == 1)
 
 
@@ -90,26 +110,27 @@ def test_pendulum_identical():
     K, _ = T.lqr_gain(A, B, np.eye(4), np.eye(1))
     design = T.design_B(model, np.eye(4), np.eye(1), -0.5 * np.max(np.linalg.eigvals(A + B @ K).real))
     ocp = make_ocp(model, design, delta=0.1, h=0.02, N=10)
-    for presolve in (False, True):
-        c, _ = _lockstep(ocp, [np.array([0.1, 0.15, 0.0, 0.0])], 30, presolve=presolve)
+    for presolve, terminal in ((False, None), (True, None), (False, "polytope"), (True, "polytope")):
+        c, _ = _lockstep(ocp, [np.array([0.1, 0.15, 0.0, 0.0])], 30, presolve=presolve, polytope=terminal)
         assert np.all(c.records.view("status") == 1)
 
 
 @native
+@pytest.mark.parametrize("terminal", [None, "polytope"])
 @pytest.mark.parametrize("presolve", [False, True])
-def test_recovery_and_restart_identical(presolve):
+def test_recovery_and_restart_identical(presolve, terminal):
     """A start beyond the phi bound (recovery weights, then back to the exact ones) and a state pushed
     beyond it mid-run (A-realtime: the restart from the terminal law)."""
     ocp = robot_problem("A", "realtime")
     beyond = robot_arm_cart.to_deviation(np.array([280.0, 0.0, 0.635, 0.0]))
-    c, _ = _lockstep(ocp, [beyond], 15, presolve=presolve)
+    c, _ = _lockstep(ocp, [beyond], 15, presolve=presolve, polytope=terminal)
     w = c.records.view("slack_l1")
     assert w[0] == ocp.recovery_slack_l1 and w[-1] == ocp.slack_l1
 
     def kick(k, ctrl, x):
         return robot_arm_cart.to_deviation(np.array([290.0, 0.0, 0.635, 0.0])) if k == 5 else x
 
-    c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick)
+    c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick, polytope=terminal)
     assert "fallback_terminal_law" in c.records.status_names() or ocp.recovery_slack_l1 in c.records.view("slack_l1")
 
 
@@ -171,13 +192,15 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
 
 # -- allocation ---------------------------------------------------------------------------------
 @native
-def test_no_per_step_allocation_and_complete_records():
+@pytest.mark.parametrize("terminal", ["ellipsoid", "polytope"])
+def test_no_per_step_allocation_and_complete_records(terminal):
     """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, split into prepare and
-    feedback): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
+    feedback; the ellipsoid row and the fine polytope): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
     no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
     step), and every step recorded."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, "ellipsoid", record_capacity=1000)  # the compiled phases' terminal row
+    ctrl = RTIController(ocp, terminal, record_capacity=1000)
+    assert ctrl.compiled
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
     ctrl.records.clear()
@@ -200,7 +223,11 @@ def test_no_per_step_allocation_and_complete_records():
     assert rec.count == 1000
     for name in ("prepare_ns", "feedback_ns", "osqp_solve_ns", "iterations"):
         assert np.all(rec.view(name) > 0), name
-    assert np.all(rec.view("status") == 1) and np.all(np.isfinite(rec.view("plan_xN")))
+    status = rec.view("status")
+    unsolved = np.nonzero(status != 1)[0]  # the fine polytope: the shifted plan just after a jump to a new state
+    assert np.all(unsolved % 250 <= 2) and np.all(status[unsolved] == -1) and len(unsolved) <= (0 if terminal ==
+                                                                                              "ellipsoid" else 4)
+    assert np.all(np.isfinite(rec.view("plan_xN")))
     np.testing.assert_array_equal(rec.view("plan_xN")[-1], ctrl.xs[-1])
 
 
