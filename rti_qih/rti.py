@@ -314,9 +314,7 @@ class RTIController:
     (rti_qih.rti_phases, rti_qih.osqp_native) when OSQP's ABI check passes, else (with a one-line
     warning) the Python implementation over OSQP's Python API; True requires the compiled path
     (RuntimeError when it is unavailable); False selects the Python implementation.  Both give
-    the same inputs, statuses and iterations.  The fine polytope (the default terminal set) runs
-    the Python implementation: its selection is not in the compiled phases yet (compiled=True is
-    then a RuntimeError).
+    the same inputs, statuses and iterations (with the fine polytope also the same carried facets).
     """
 
     _mu = _Slot("_fstate", F_MU, float)

@@ -3,7 +3,9 @@
 :func:`prepare` and :func:`feedback` are the compiled forms of ``RTIController._prepare`` and
 ``RTIController._solve_at(x, recover=True)`` plus the record of the step: shift, linearisation,
 QP value write, OSQP matrix update, presolve, state embedding, warm start, ADMM, solution read,
-fallback, penalty-weight adaptation and the record all run without returning to Python.  OSQP is
+fallback, penalty-weight adaptation and the record all run without returning to Python; with the
+fine polytope also its facet selection, the solution check with its reselections and second solves,
+the projection of the terminal node and the facets' multiplier (rti_qih.fine_polytope's kernels).  OSQP is
 called through its C API (rti_qih.osqp_native); the model's kernels through first-class function
 values held in the workspace (typed by signature, so the phases are cached once for every model).
 

@@ -6,10 +6,11 @@ polytope, ellipsoid, ...), so the machine's noise falls on both alike.  Every st
 feedback are timed with time.perf_counter_ns (RTIController.records).  Reported per terminal set:
 total latency p50 / p99 / max [us], OSQP iterations, the largest predicted terminal level E(x_N) /
 alpha of any plan, the closed-loop costs, the within-step re-selections of the polytope's facets;
-and the ratios polytope / ellipsoid of the p50 and p99 latency.  Both run the Python implementation
-of the phases (the fine polytope is not in the compiled phases yet; the ellipsoid's compiled
-phases are faster still, scripts/bench_rti.py).  With ``--carried 4,8,16`` the
-polytope runs once per facet count (the trade-off table of docs/polytope.md).
+and the ratios to the ellipsoid of the p50 and p99 latency.  The ellipsoid and the polytope run the
+compiled phases (the default); ``polytope_8_python`` is the default polytope on the Python
+implementation of the phases (``compiled=False``), with its ratio to the compiled polytope.  With
+``--carried 4,8,16`` the compiled polytope runs once per facet count (the trade-off table of
+docs/polytope.md).
 
 Prints one JSON object.  Usage:
     python scripts/bench_terminal_set.py [--configs A-realtime,A-paper,B-paper] [--repeats 3] [--carried 8]
@@ -50,9 +51,10 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg)
     states = robot_arm_cart.table1_states()
-    ctrls = {"ellipsoid": RTIController(ocp, "ellipsoid", compiled=False)}  # like with like: both Python phases
+    ctrls = {"ellipsoid": RTIController(ocp, "ellipsoid")}
     for k in carried:
         ctrls[f"polytope_{k}"] = RTIController(ocp, fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=k))
+    ctrls["polytope_8_python"] = RTIController(ocp, "polytope", compiled=False)
     for c in ctrls.values():  # warm-up: compilation, caches
         _loops(c, ocp, states)
     acc = {name: [] for name in ctrls}
@@ -73,10 +75,16 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
             "closed_loop_cost": runs[0]["costs"],
             "reselections_per_round": runs[0]["reselections"],
         }
-    ell = out["terminal_sets"]["ellipsoid"]["latency_us"]
-    for name, d in out["terminal_sets"].items():
+    sets = out["terminal_sets"]
+    ell = sets["ellipsoid"]["latency_us"]
+    for name, d in sets.items():
+        d["compiled"] = ctrls[name].compiled
         if name != "ellipsoid":
             d["ratio_to_ellipsoid"] = {q: d["latency_us"][q] / ell[q] for q in ("p50", "p99")}
+    if "polytope_8" in sets:
+        compiled = sets["polytope_8"]["latency_us"]
+        sets["polytope_8_python"]["ratio_to_compiled_polytope"] = {
+            q: sets["polytope_8_python"]["latency_us"][q] / compiled[q] for q in ("p50", "p99")}
     return out
 
 

@@ -181,13 +181,13 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
     monkeypatch.setattr(osqp_native, "abi_problem", lambda header=None: "OSQPSettings.rho: simulated mismatch")
     ocp = robot_problem("A", "realtime")
     with pytest.warns(RuntimeWarning, match=r"OSQP's C API not usable \(OSQPSettings.rho: simulated mismatch\)"):
-        ctrl = RTIController(ocp, "ellipsoid")  # the compiled phases cover the ellipsoid row (not the fine polytope)
+        ctrl = RTIController(ocp)
     assert not ctrl.compiled
     ctrl.reset(STATES[0])
     u = ctrl.step(STATES[0])
     assert ctrl.records.status_names() == ["solved"] and np.all((u >= ocp.u_min) & (u <= ocp.u_max))
     with pytest.raises(RuntimeError, match="simulated mismatch"):
-        RTIController(ocp, "ellipsoid", compiled=True)
+        RTIController(ocp, compiled=True)
 
 
 # -- allocation ---------------------------------------------------------------------------------
