@@ -15,7 +15,8 @@ round of each is a warm-up).  A round runs the four Table 1 closed loops of 50 s
 variant, on one NumPy plant (RK4, 100 steps per sample, of the specification's dynamics), timed at
 the same boundary: state in, input out (``step``), or feedback alone and preparation (``split``).
 Variants: acados FC-HPIPM, PC-HPIPM (SPEED_ABS), FC-qpOASES (SQP_RTI, Cython interface; split:
-rti_phase 2 then 1); this project's RTIController default and with presolve; with ``--c`` the
+rti_phase 2 then 1); this project's RTIController default (fine polytope) and with the linearised-ellipsoid
+terminal row, each with and without presolve; with ``--c`` the
 exported C controller through rti_qih.c_harness.CController, and its timing main ``rti_bench``
 (pure C, clock_gettime) against acados' own ``time_tot`` per step.
 
@@ -145,7 +146,9 @@ def rti_worker(problem: dict, with_c: bool) -> None:
     from rti_qih.rti import RTIController
 
     ocp = robot_problem("A", "realtime")
-    ctrls = {"rti_qih default": RTIController(ocp), "rti_qih presolve": RTIController(ocp, presolve=True)}
+    ctrls = {"rti_qih default": RTIController(ocp), "rti_qih presolve": RTIController(ocp, presolve=True),
+             "rti_qih ellipsoid": RTIController(ocp, terminal="ellipsoid"),
+             "rti_qih ellipsoid presolve": RTIController(ocp, terminal="ellipsoid", presolve=True)}
     extra = None
     if with_c:
         from rti_qih.c_harness import CController, build
@@ -339,7 +342,12 @@ def summarise(acc: dict) -> tuple[dict, dict]:
         ratios = {"step_p50 default / best acados": summary["rti_qih default step"]["p50"] / best["p50"],
                   "step_p99 default / best acados": summary["rti_qih default step"]["p99"] / best["p99"],
                   "feedback_p50 default / best acados": summary["rti_qih default split"]["p50"] / best_fb,
-                  "feedback_p50 presolve / best acados": summary["rti_qih presolve split"]["p50"] / best_fb}
+                  "feedback_p50 presolve / best acados": summary["rti_qih presolve split"]["p50"] / best_fb,
+                  "step_p50 ellipsoid / best acados": summary["rti_qih ellipsoid step"]["p50"] / best["p50"],
+                  "step_p99 ellipsoid / best acados": summary["rti_qih ellipsoid step"]["p99"] / best["p99"],
+                  "feedback_p50 ellipsoid / best acados": summary["rti_qih ellipsoid split"]["p50"] / best_fb,
+                  "feedback_p50 ellipsoid presolve / best acados":
+                      summary["rti_qih ellipsoid presolve split"]["p50"] / best_fb}
         if "rti_qih C step" in summary:
             ratios["C step_p50 (CController) / best acados"] = summary["rti_qih C step"]["p50"] / best["p50"]
         if "rti_qih C rti_bench (pure C)" in summary:
