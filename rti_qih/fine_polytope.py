@@ -50,7 +50,8 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from rti_qih.validation import positive_float, positive_int, symmetric_matrix
+from rti_qih.polytope import check_ellipsoid_matrix
+from rti_qih.validation import positive_float, positive_int
 
 #: The level reached in every direction, as a fraction of alpha (c^2 >= this).
 DEFAULT_LEVEL = 0.9999
@@ -181,13 +182,7 @@ def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int = DEFAULT
     (``cells`` fixes G instead, and level is then what that grid certifies).  carried: facets per QP
     (K >= n).  Deterministic: the same inputs give the same polytope.
     """
-    try:
-        P = np.asarray(P, dtype=float)
-    except (TypeError, ValueError):
-        raise TypeError(f"P: expected a numeric (n, n) matrix, got {P!r}") from None
-    if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] < 2:
-        raise ValueError(f"P: expected a square (n, n) matrix with n >= 2, got shape {np.shape(P)}")
-    P = symmetric_matrix(P, "P", P.shape[0], "definite")
+    P = check_ellipsoid_matrix(P)
     alpha = positive_float(alpha, "alpha")
     n = P.shape[0]
     m = n - 1

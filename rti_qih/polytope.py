@@ -91,7 +91,7 @@ def roundness(P, alpha, polytope: Polytope) -> float:
     """Largest s with {x' P x <= s^2 alpha} inside the polytope: the fraction of the ellipsoid the polytope
     reaches in its worst direction (1 for the ellipsoid itself; the inradius/circumradius in the P-metric
     when the vertices touch).  s = min_i h_i / sqrt(alpha H_i P^-1 H_i')."""
-    P = _check_P(P)
+    P = check_ellipsoid_matrix(P)
     alpha = _check_alpha(alpha)
     support = np.sqrt(alpha * np.einsum("ij,ij->i", polytope.H, np.linalg.solve(P, polytope.H.T).T))
     return float(np.min(polytope.h / support))
@@ -114,7 +114,7 @@ def inner_polytope(P, alpha, facets=None, method=None, seed=0, mc_samples=DEFAUL
     "product" (block-diagonal P only).  seed: fixes the spread points and the Monte Carlo samples, so
     the same inputs give the identical polytope.  mc_samples: samples for the volume ratio.
     """
-    P = _check_P(P)
+    P = check_ellipsoid_matrix(P)
     alpha = _check_alpha(alpha)
     n = P.shape[0]
     method = DEFAULT_METHOD if method is None else method
@@ -162,7 +162,8 @@ def inner_polytope(P, alpha, facets=None, method=None, seed=0, mc_samples=DEFAUL
 
 # --- input checks ---------------------------------------------------------------------------------
 
-def _check_P(P) -> np.ndarray:
+def check_ellipsoid_matrix(P) -> np.ndarray:
+    """P as a float (n, n) symmetric positive-definite matrix, n >= 2; TypeError/ValueError naming P."""
     try:
         arr = np.asarray(P, dtype=float)
     except (TypeError, ValueError):

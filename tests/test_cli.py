@@ -30,11 +30,11 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 U_MAX = np.array([20.0, 10.0])
 X1_MAX = robot_arm_cart.X1_MAX
 
-CLOSED_LOOP_DESIGN_KEYS = {"t", "x", "u", "cost", "max_input_violation", "max_state_violation", "terminal_reached",
+CLOSED_LOOP_DOC_KEYS = {"t", "x", "u", "cost", "max_input_violation", "max_state_violation", "terminal_reached",
                            "qp_status_counts", "latency_us", "cpu_time_s"}
 CLOSED_LOOP_EXTRA_KEYS = {"controller", "config", "solver", "terminal", "facets", "terminal_time", "startup",
                           "terminal_levels", "alpha"}
-NLP_DESIGN_KEYS = {"feasible", "cost", "u", "x", "solve_time_s"}
+NLP_DOC_KEYS = {"feasible", "cost", "u", "x", "solve_time_s"}
 NLP_EXTRA_KEYS = {"status", "iterations", "terminal_level", "alpha", "max_violation", "violated_constraint",
                   "controller", "config"}
 TERMINAL_KEYS = {"controller", "P", "K", "alpha", "kappa", "polytope", "binding_constraint", "alpha_seconds"}
@@ -117,7 +117,7 @@ def closed_loop_rti():
 
 def test_closed_loop_rti_json_keys_and_conventions(closed_loop_rti):
     d = closed_loop_rti
-    assert set(d) == CLOSED_LOOP_DESIGN_KEYS | CLOSED_LOOP_EXTRA_KEYS
+    assert set(d) == CLOSED_LOOP_DOC_KEYS | CLOSED_LOOP_EXTRA_KEYS
     t, x, u = np.array(d["t"]), np.array(d["x"]), np.array(d["u"])
     assert t.shape == (51,) and t[0] == 0.0 and t[-1] == pytest.approx(10.0)
     assert x.shape == (51, 4) and u.shape == (50, 2)
@@ -153,7 +153,7 @@ def test_closed_loop_cost_is_the_library_closed_loop_cost(closed_loop_rti):
 def test_closed_loop_nlp_json(capsys):
     assert cli.main(["closed-loop", "--solver", "nlp", "--x0", "0,0,0.3,0", "--duration", "2", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert set(d) == CLOSED_LOOP_DESIGN_KEYS | CLOSED_LOOP_EXTRA_KEYS
+    assert set(d) == CLOSED_LOOP_DOC_KEYS | CLOSED_LOOP_EXTRA_KEYS
     assert np.array(d["u"]).shape == (10, 2) and np.all(np.abs(d["u"]) <= U_MAX + 1e-12)
     assert d["qp_status_counts"] == {"optimal": 10}  # the NLP's statuses
     check_latency(d["latency_us"], zero_prepare=True)
@@ -176,7 +176,7 @@ def test_closed_loop_polytope_and_human_summary(capsys):
 # -- nlp, terminal -----------------------------------------------------------------------------
 def test_nlp_json_keys_and_shapes():
     d = run_json(["nlp", "--controller", "A", "--config", "realtime", "--x0", "0,0,0.3,0"])
-    assert set(d) == NLP_DESIGN_KEYS | NLP_EXTRA_KEYS
+    assert set(d) == NLP_DOC_KEYS | NLP_EXTRA_KEYS
     u, x = np.array(d["u"]), np.array(d["x"])
     assert u.shape == (5, 2) and x.shape == (6, 4)  # N = 5 intervals, nodes 0..N
     np.testing.assert_allclose(x[0], robot_arm_cart.to_deviation([0, 0, 0.3, 0]), atol=1e-15)
@@ -470,7 +470,7 @@ def test_rti_options_on_every_verb(tmp_path, extra):
     polytope = "polytope" in extra
     terminal, facets = ("polytope", 16) if polytope else ("ellipsoid", None)
     cl = run_json(["closed-loop", "--x0", "0,0,0.3,0", "--duration", "2", *extra])
-    assert set(cl) == CLOSED_LOOP_DESIGN_KEYS | CLOSED_LOOP_EXTRA_KEYS
+    assert set(cl) == CLOSED_LOOP_DOC_KEYS | CLOSED_LOOP_EXTRA_KEYS
     assert (cl["terminal"], cl["facets"]) == (terminal, facets)
     assert sum(cl["qp_status_counts"].values()) == 10 and np.all(np.abs(cl["u"]) <= U_MAX)
     demo = run_json(["demo", "--duration", "0.4", "--no-plot", *extra])
