@@ -7,3 +7,13 @@
 #: the least reachable terminal level exceeds alpha).  The paper's horizons, 1 s and 2 s, are the
 #: largest values, A exactly and B 0.2 s above.
 TABLE1_MIN_HORIZON_S = {"A": (0.9, 0.9, 1.0, 1.0), "B": (1.6, 1.6, 1.8, 1.8)}
+
+#: The documented keys of the time-budgeted loop's JSON report (README, *Real-time loop*): the
+#: report and each initial state's entry.
+LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
+             "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
+             "cost_total", "states", "note"}
+LOOP_STATE_KEYS = {"x0_physical", "x0", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced",
+                   "status_counts", "latency_us", "osqp_time_limit_us", "osqp_iterations", "cost", "input_margin",
+                   "state_margin", "max_input_violation", "max_state_violation", "inputs_finite", "terminal_time",
+                   "startup_s"}

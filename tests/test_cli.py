@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reference_values import TABLE1_MIN_HORIZON_S
+from reference_values import LOOP_KEYS, LOOP_STATE_KEYS, TABLE1_MIN_HORIZON_S
 from rti_qih import cli
 from rti_qih.closed_loop import simulate
 from rti_qih.latency import PERCENTILE_KEYS, format_latency, percentiles_us, phase_latency_us
@@ -413,13 +413,6 @@ TABLE1_ROW_KEYS = {"index", "x0_physical", "x0", "cpu_s", "paper_cpu_s", "ratio_
 PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps",
                 "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
                 "terminal", "facets", "terminal_rows"}
-LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
-             "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
-             "cost_total", "states", "note"}
-LOOP_STATE_KEYS = {"x0_physical", "x0", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced",
-                   "status_counts", "latency_us", "osqp_time_limit_us", "osqp_iterations", "cost", "input_margin",
-                   "state_margin", "max_input_violation", "max_state_violation", "inputs_finite", "terminal_time",
-                   "startup_s"}
 
 
 def test_table1_json_keys_on_a_short_run(monkeypatch):

@@ -17,13 +17,7 @@ from rti_qih.realtime_loop import (MIN_TIME_LIMIT_S, NO_TIME_LIMIT_S, BudgetedCo
 from rti_qih.robot_example import robot_problem
 from rti_qih.rti import RTIController
 
-LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
-             "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",
-             "cost_total", "states", "note"}
-STATE_KEYS = {"x0_physical", "x0", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced",
-              "status_counts", "latency_us", "osqp_time_limit_us", "osqp_iterations", "cost", "input_margin",
-              "state_margin", "max_input_violation", "max_state_violation", "inputs_finite", "terminal_time",
-              "startup_s"}
+from reference_values import LOOP_KEYS, LOOP_STATE_KEYS
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +144,7 @@ def test_cli_loop_json(ocp):
     assert code == 0, err
     js = json.loads(out)
     assert set(js) == LOOP_KEYS
-    assert set(js["states"][0]) == STATE_KEYS
+    assert set(js["states"][0]) == LOOP_STATE_KEYS
     assert js["budget_s"] == pytest.approx(1e-6) and js["mode"] == "fast"
     assert js["deadline_misses"] == js["samples"] == 10
     code, out, err = run_cli("loop", "--x0", "0,0,0.3,0", "--duration", "1", "--paced", "--period", "1ms")
