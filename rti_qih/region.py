@@ -329,8 +329,7 @@ def robot_region(controller: str, config: str, phi_deg, r, *, dphi: float = 0.0,
     m = minimal_horizon_map(RobotProblem(controller, config), robot_arm_cart.to_deviation(phys), max_horizon_s,
                             label=label, **options)
     grid = m.min_horizon_s.reshape(phi_deg.size, r.size)
-    return {"controller": controller, "config": config, "phi_deg": phi_deg.tolist(), "r": r.tolist(),
-            "dphi": dphi, "dr": dr,
+    return {**label,
             "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],
             "max_horizon_s": m.max_horizon_s,
             "feasible_fraction": {f"{T:g}": f for T, f in m.feasible_fraction().items()},

@@ -70,8 +70,8 @@ def test_vertices_of_a_coarse_P_fine_lie_in_the_ball_and_the_ball_of_radius_c_in
     loose = math.cos(0.8 * math.acos(fp.offset))
     V = HalfspaceIntersection(np.hstack([D, -loose * np.ones((len(D), 1))]), np.zeros(n)).intersections
     assert np.linalg.norm(V, axis=1).max() > 1.0 + 1e-6
-    # the ball of radius c: every unit direction d has d'w <= |w| <= c on it
-    assert np.all(np.abs(D).sum(axis=1) > 0) and fp.level == pytest.approx(fp.offset ** 2)
+    # the ball of radius c lies inside P_fine because every facet normal is a unit vector (d'w <= |w|)
+    assert np.allclose(np.linalg.norm(D, axis=1), 1.0, rtol=0, atol=1e-12)
 
 
 def test_covering_of_the_default_polytope_on_dense_samples():

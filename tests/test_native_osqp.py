@@ -157,7 +157,7 @@ def test_nan_and_bad_state_rejected_on_the_compiled_path():
     ctrl = RTIController(robot_problem("A", "realtime"))
     ctrl.reset(STATES[0])
     for bad, match in ((np.array([np.nan, 0, 0, 0]), "finite"), (np.zeros(3), "shape"), ("x", "x")):
-        with pytest.raises((ValueError, TypeError), match="x"):
+        with pytest.raises((ValueError, TypeError), match=match):
             ctrl.step(bad)
     u = ctrl.step([float(v) for v in STATES[0]])  # a list goes through the slow path
     assert u.shape == (2,) and ctrl.records.count == 1
