@@ -125,7 +125,7 @@ def _settings_struct(S, lib, settings: dict):
     return s
 
 
-def _round_trip(lib, S, header_only: bool = False) -> str | None:
+def _round_trip(lib, S) -> str | None:
     """None when the parsed layout reads what the C library writes; else the first difference."""
     Settings = S["OSQPSettings"]
     raw = (ctypes.c_ubyte * (ctypes.sizeof(Settings) + 64))(*([0xA5] * (ctypes.sizeof(Settings) + 64)))
@@ -225,8 +225,8 @@ class NativeQPSolver:
     """The OSQP problem of :class:`rti_qih.osqp_solver.QPSolver`, set up through OSQP's C API.
 
     The same methods (the start-up and slow paths use them); compiled code calls OSQP on
-    :attr:`address` with the arrays of :meth:`views` (solution x (n,), y (m,), info status and
-    iterations (1,) int32, solve time (1,) [s], the settings' check_termination (1,) int32).
+    :attr:`address` with the array attributes x (n,) and y (m,) of the solution, status_val and
+    iterations (1,) int32 of the info, solve_time (1,) [s], and the settings' check_termination (1,) int32.
     Raises RuntimeError when :func:`abi_problem` reports a problem.
     """
 
@@ -264,7 +264,6 @@ class NativeQPSolver:
         Info, Sol, Set = S["OSQPInfo"], S["OSQPSolution"], S["OSQPSettings"]
         sol = Sol.from_address(solver.solution)
         self._live_settings = Set.from_address(solver.settings)
-        self._info = Info.from_address(solver.info)
         self.x = _view(sol.x, OSQP_FLOAT, self.n)
         self.y = _view(sol.y, OSQP_FLOAT, self.m)
         self.status_val = _view(solver.info + Info.status_val.offset, OSQP_INT, 1)
@@ -299,7 +298,13 @@ class NativeQPSolver:
         update_matrices(self.address, Px, Ax, q, l, u)
 
     def set_time_limit(self, seconds: float) -> None:
-        self.update_settings(time_limit=seconds)
+        """OSQP's time limit for the next solves [s]: one setting through osqp_update_settings,
+        without :meth:`update_settings`' keyword handling (the budgeted loop calls it every sample)."""
+        self._settings.time_limit = seconds
+        code = self._lib.osqp_update_settings(self._solverp, ctypes.byref(self._settings))
+        if code != 0:
+            raise ValueError(f"seconds: OSQP rejected time_limit = {seconds!r} (error {code})")
+        self.settings["time_limit"] = seconds
 
     def set_check_termination(self, interval: int) -> None:
         self.check_termination[0] = interval

@@ -550,7 +550,7 @@ class RTIController:
             self._prepare(self.presolve)
         else:
             t0 = time.perf_counter_ns()
-            rti_phases.prepare(self._ws, self.presolve)
+            rti_phases.prepare(self._ws)
             self._istate[I_PREPARE_NS] = time.perf_counter_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
@@ -706,11 +706,13 @@ class RTIController:
 
     @property
     def _at_exact(self) -> bool:
-        return bool(np.array_equal(self._weights, self._exact_weights))
+        w, v = self._weights, self._exact_weights  # (path, terminal) L1 weights, compared without temporaries
+        return bool(w[0] == v[0] and w[1] == v[1])
 
     @property
     def _at_recovery(self) -> bool:
-        return bool(np.array_equal(self._weights, self._recovery_weights))
+        w, v = self._weights, self._recovery_weights  # (path, terminal) L1 weights, compared without temporaries
+        return bool(w[0] == v[0] and w[1] == v[1])
 
     def _use_solution(self, info, x, recover: bool, solution=None) -> bool:
         """Apply a solved QP's step, else the fallback (sets ``u_apply``); True when solved.

@@ -369,7 +369,7 @@ def _fall_back(ws, x, restart):
 
 # -- the two phases -------------------------------------------------------------------------
 @nb.njit(cache=True)
-def prepare(ws, presolve):
+def prepare(ws):
     """Preparation phase (as RTIController._prepare): shift, linearise, OSQP matrix update and,
     with presolve and a plan, the solve at the predicted state."""
     ist = ws.istate
@@ -387,7 +387,7 @@ def prepare(ws, presolve):
     native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
     ist[I_PRESOLVE_ITERATIONS] = 0
-    if presolve and ist[I_HAS_PLAN]:
+    if ws.presolve and ist[I_HAS_PLAN]:
         if shifted:
             ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
         else:
