@@ -275,6 +275,10 @@ def _terminal_set(ocp: OCP, terminal):
                                                                                   np.ndarray):
         raise TypeError(f"terminal: expected 'polytope', 'ellipsoid', a FinePolytope or a Polytope (H x <= h), "
                         f"got {type(terminal).__name__}")
+    H, h = terminal.H, terminal.h
+    if H.ndim != 2 or H.shape[1] != ocp.model.nx or h.shape != (H.shape[0],):
+        raise ValueError(f"terminal: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
+                         f"got {H.shape} and {h.shape}")
     return terminal
 
 
@@ -339,14 +343,6 @@ class RTIController:
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         polytope = _terminal_set(ocp, terminal)
-        if polytope is not None and not isinstance(polytope, FinePolytope):
-            H = getattr(polytope, "H", None)
-            h = getattr(polytope, "h", None)
-            if not isinstance(H, np.ndarray) or not isinstance(h, np.ndarray):
-                raise TypeError(f"terminal: expected a Polytope (H x <= h), got {type(polytope).__name__}")
-            if H.ndim != 2 or H.shape[1] != ocp.model.nx or h.shape != (H.shape[0],):
-                raise ValueError(f"terminal: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
-                                 f"got {H.shape} and {h.shape}")
         record_capacity = positive_int(record_capacity, "record_capacity")
         if not isinstance(presolve, (bool, np.bool_)):
             raise TypeError(f"presolve: expected True or False, got {presolve!r}")
