@@ -159,34 +159,14 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
         raise CliError(f"--duration: at most {limit * ocp.delta:g} s ({limit} samples of {ocp.delta:g} s"
                        + (", the plant's fine-grid record within 2 GiB" if fine_grid else "") + f"), got {duration:g} s")
     if solver == "nlp":
-        return ocp, lambda: _LevelRecordingNLP(ocp, tol)
+        from rti_qih.nlp import NLPController
+
+        return ocp, lambda: NLPController(ocp, tol)
     from rti_qih.rti import RTIController
 
     term = terminal_set(controller, terminal, facets)
     capacity = max(20000, int(duration / ocp.delta) + 2)
     return ocp, lambda: RTIController(ocp, term, record_capacity=capacity, presolve=presolve)
-
-
-def _LevelRecordingNLP(ocp, tol):
-    """An NLPController that also keeps E(x_N) of every step's plan (``terminal_levels()``, NaN for a
-    step without a plan), like the RTI's records."""
-    from rti_qih.nlp import NLPController
-
-    class LevelRecordingNLP(NLPController):
-        def reset(self, x0=None) -> None:
-            super().reset(x0)
-            self.levels = []
-
-        def step(self, x) -> np.ndarray:
-            u = super().step(x)
-            end = self._x_end if self._plan is not None else None
-            self.levels.append(math.nan if end is None else float(self.ocp.terminal.level(self.ocp.model, end)))
-            return u
-
-        def terminal_levels(self) -> np.ndarray:
-            return np.array(self.levels)
-
-    return LevelRecordingNLP(ocp, tol)
 
 
 def _warm_up(make, ocp, x0) -> float:

@@ -458,8 +458,9 @@ class NLPController:
     to U) as in (10), and returns the first input u (nu,), always finite and inside U.
     When the solve does not return a feasible plan, the controller applies the shifted previous
     plan (the candidate of (10)), else the terminal law clipped to U.
-    ``records``: one dict per step {"status", "iterations", "solve_time_s", "cost"} ("status" is
-    the NLP's, or "fallback_shifted" / "fallback_terminal_law" when the fallback was applied);
+    ``records``: one dict per step {"status", "iterations", "solve_time_s", "cost", "terminal_level"}
+    ("status" is the NLP's, or "fallback_shifted" / "fallback_terminal_law" when the fallback was
+    applied; "terminal_level" E(x_N) of the plan applied, NaN without one);
     ``last``: the last :class:`NLPResult`.
     """
 
@@ -479,6 +480,10 @@ class NLPController:
         if x0 is not None:
             as_finite_array(x0, "x0", (self.ocp.model.nx,))
         self.records, self.last, self._plan, self._x_end = [], None, None, None
+
+    def terminal_levels(self) -> np.ndarray:
+        """E(x_N) of every step's plan (steps,), NaN for a step without a plan (as the RTI's)."""
+        return np.array([r["terminal_level"] for r in self.records])
 
     def _shifted(self) -> np.ndarray | None:
         if self._plan is None:
@@ -508,8 +513,9 @@ class NLPController:
         else:
             status = "fallback_terminal_law"
             self._plan = None
+        level = math.nan if self._plan is None else float(ocp.terminal.level(ocp.model, self._x_end))
         self.records.append({"status": status, "iterations": res.iterations, "solve_time_s": res.solve_time_s,
-                             "cost": res.cost})
+                             "cost": res.cost, "terminal_level": level})
         if self._plan is not None:
             u = self._plan[0]
         else:

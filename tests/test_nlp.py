@@ -323,7 +323,8 @@ def test_controller_closed_loop_converges(robot, a_paper):
     ctrl = NLPController(a_paper, tol=1e-4)
     xs, us = _closed_loop(robot, ctrl, STATES[1], 100)
     assert [r["status"] for r in ctrl.records] == ["optimal"] * 100
-    assert set(ctrl.records[0]) == {"status", "iterations", "solve_time_s", "cost"}
+    assert set(ctrl.records[0]) == {"status", "iterations", "solve_time_s", "cost", "terminal_level"}
+    assert np.all(ctrl.terminal_levels() <= a_paper.terminal.alpha * (1 + ctrl.tol))  # (6d) to the NLP tolerance
     assert np.all(us >= a_paper.u_min) and np.all(us <= a_paper.u_max)
     assert np.all(np.abs(xs[:, 0]) <= robot_arm_cart.X1_MAX + 1e-9)
     assert np.linalg.norm(xs[-1]) < 0.05 < 2.0 < np.linalg.norm(xs[0])
