@@ -146,18 +146,18 @@ def _terminal_choice(args) -> tuple[str, int | None]:
 def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
              duration: float, presolve: bool = False, fine_grid: bool = True):
     """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
-    every step of ``duration`` [s].  Every timed closed loop gets a fresh controller, so its result
+    every step of ``duration`` [s] (an RTI's ``make(compiled=False)``: with the Python phases).  Every timed closed loop gets a fresh controller, so its result
     equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process.
     A duration beyond what the closed loop records (with the plant's fine grid, or streamed:
     ``fine_grid=False``) is a CliError before anything is allocated."""
-    from rti_qih.closed_loop import MAX_SAMPLES, max_samples
+    from rti_qih.closed_loop import sample_count
     from rti_qih.robot_example import robot_problem, terminal_set
 
     ocp = robot_problem(controller, config)
-    limit = max_samples(ocp.model) if fine_grid else MAX_SAMPLES
-    if duration > limit * ocp.delta:
-        raise CliError(f"--duration: at most {limit * ocp.delta:g} s ({limit} samples of {ocp.delta:g} s"
-                       + (", the plant's fine-grid record within 2 GiB" if fine_grid else "") + f"), got {duration:g} s")
+    try:
+        sample_count(ocp, duration, fine_grid=fine_grid)
+    except ValueError as exc:
+        raise CliError(f"--{exc}") from None
     if solver == "nlp":
         from rti_qih.nlp import NLPController
 
@@ -166,7 +166,8 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
 
     term = terminal_set(controller, terminal, facets)
     capacity = max(20000, int(duration / ocp.delta) + 2)
-    return ocp, lambda: RTIController(ocp, term, record_capacity=capacity, presolve=presolve)
+    return ocp, lambda compiled=None: RTIController(ocp, term, record_capacity=capacity, presolve=presolve,
+                                                    compiled=compiled)
 
 
 def _warm_up(make, ocp, x0) -> float:

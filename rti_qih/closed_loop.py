@@ -84,20 +84,11 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
         raise ValueError(f"plant: expected a model with nx={model.nx}, nu={model.nu} like the OCP's, got "
                          f"nx={plant.nx}, nu={plant.nu}")
     x0 = as_finite_array(x0, "x0", (model.nx,))
-    duration = positive_float(duration, "duration")
     substeps = positive_int(plant_substeps, "plant_substeps")
     if not isinstance(fine_grid, (bool, np.bool_)):
         raise TypeError(f"fine_grid: expected True or False, got {fine_grid!r}")
-    K = int(round(duration / ocp.delta))
-    if K < 1 or abs(K * ocp.delta - duration) > 1e-9 * duration:
-        raise ValueError(f"duration: expected a positive multiple of delta={ocp.delta} s, got {duration}")
+    K = sample_count(ocp, duration, fine_grid=fine_grid, plant_substeps=substeps)
     nx, nu = model.nx, model.nu
-    limit = max_samples(model, substeps) if fine_grid else MAX_SAMPLES
-    if K > limit:
-        raise ValueError(f"duration: at most {limit * ocp.delta:.6g} s ({limit} samples of delta = {ocp.delta:g} s) "
-                         + (f"fit the {MAX_RECORD_BYTES >> 30} GiB record of the plant's fine grid ({substeps} "
-                            "points per sample; fine_grid=False streams it)" if fine_grid else
-                            "per closed loop") + f", got {duration:g} s")
     hp = ocp.delta / substeps
     t = np.arange(K + 1) * ocp.delta
     xs = np.empty((K + 1, nx))
@@ -145,6 +136,25 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
                             float(np.max(np.maximum(np.abs(h_lo), np.abs(h_hi)), initial=0.0)),
                             float(t[inside[0]]) if inside.size else None, cpu, startup, h_lo, h_hi,
                             np.arange(K * substeps + 1) * hp if fine_grid else None, x_fine)
+
+
+def sample_count(ocp: OCP, duration, *, fine_grid: bool = True, plant_substeps: int = 200) -> int:
+    """The number of samples K of a closed loop of ``duration`` [s] (K delta = duration).
+
+    A ValueError naming ``duration`` when it is not a positive multiple of delta, or beyond what
+    the loop records: :func:`max_samples` with the plant's fine grid (``fine_grid=True``, the
+    plant's ``plant_substeps`` points per sample), else MAX_SAMPLES (streamed)."""
+    duration = positive_float(duration, "duration")
+    K = int(round(duration / ocp.delta))
+    if K < 1 or abs(K * ocp.delta - duration) > 1e-9 * duration:
+        raise ValueError(f"duration: expected a positive multiple of delta={ocp.delta} s, got {duration}")
+    limit = max_samples(ocp.model, plant_substeps) if fine_grid else MAX_SAMPLES
+    if K > limit:
+        raise ValueError(f"duration: at most {limit * ocp.delta:.6g} s ({limit} samples of delta = {ocp.delta:g} s) "
+                         + (f"fit the {MAX_RECORD_BYTES >> 30} GiB record of the plant's fine grid ({plant_substeps} "
+                            "points per sample; fine_grid=False streams it)" if fine_grid else
+                            "per closed loop") + f", got {duration:g} s")
+    return K
 
 
 def max_samples(model: Model, plant_substeps: int = 200) -> int:

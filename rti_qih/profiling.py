@@ -137,10 +137,9 @@ class _Timers:
         self.solve_own = [0.0]  # [ns], OSQP's own solve times of the step's solves
         acc, calls, own = self.acc, self.calls, self.solve_own
         solver, lin = ctrl.solver, ctrl.lin
-        # the pieces are separate calls only in the Python implementation of the phases (the
-        # compiled phases, rti_qih.rti_phases, run them inside one call): time that one, over
-        # the same OSQP solver
-        ctrl._ws = None
+        if ctrl.compiled:  # the compiled phases (rti_qih.rti_phases) run every piece inside one call
+            raise ValueError("ctrl: expected a controller with the Python phases (compiled=False), whose pieces "
+                             "are separate calls")
 
         def wrap(fn, idx):
             def timed(*a):
@@ -256,13 +255,15 @@ def profile_closed_loops(ocp: OCP, make, states, labels=None, duration: float = 
                          config: str = "realtime") -> Profile:
     """Profile closed loops of ``duration`` [s] from each state of ``states`` (n, nx).
 
-    make(): a fresh RTIController of ``ocp`` (records holding a whole loop).  The first state's
-    loop runs once untimed first (warm-up)."""
+    make(compiled=None): a fresh RTIController of ``ocp`` (records holding a whole loop); the
+    instrumented passes call ``make(compiled=False)``, the Python phases, whose pieces are separate
+    calls (bit-identical to the compiled ones).  The first state's loop runs once untimed first
+    (warm-up)."""
     states = np.atleast_2d(np.asarray(states, dtype=float))
     labels = labels or [f"x0[{i}]" for i in range(len(states))]
     K = int(round(duration / ocp.delta))
     simulate(make(), ocp, states[0], duration)  # warm-up
-    warm = _Instrumented(make(), K, 0.0, 0.0)
+    warm = _Instrumented(make(compiled=False), K, 0.0, 0.0)
     simulate(warm, ocp, states[0], min(duration, 5 * ocp.delta))
     wrap_total, wrap_inside = _wrapper_cost_ns()
     loops = []
@@ -271,7 +272,7 @@ def profile_closed_loops(ocp: OCP, make, states, labels=None, duration: float = 
         res = simulate(ctrl, ocp, x0, duration)
         rec = ctrl.records
         active = _active_flags(ctrl, ocp, res)
-        inst = _Instrumented(make(), K, wrap_total, wrap_inside)
+        inst = _Instrumented(make(compiled=False), K, wrap_total, wrap_inside)
         simulate(inst, ocp, x0, duration)
         loops.append(LoopProfile(label, res, rec.view("prepare_ns").copy(), rec.view("feedback_ns").copy(),
                                  rec.view("iterations").copy(), rec.status_names(), active, inst.rows))

@@ -44,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-from rti_qih.closed_loop import MAX_SAMPLES, ClosedLoopResult, simulate
+from rti_qih.closed_loop import ClosedLoopResult, sample_count, simulate
 from rti_qih.latency import percentiles_us, phase_latency_us
 from rti_qih.ocp import OCP
 from rti_qih.rti import RTIController
@@ -237,10 +237,8 @@ def run_loop(ctrl: RTIController, ocp: OCP, x0, duration: float = 10.0, *, budge
     """
     forwarded_options(simulate_options, simulate, "run_loop")
     budget_s = ocp.delta if budget_s is None else budget_s
-    K = int(round(positive_float(duration, "duration") / ocp.delta))
-    if K > MAX_SAMPLES:
-        raise ValueError(f"duration: at most {MAX_SAMPLES * ocp.delta:g} s ({MAX_SAMPLES} samples of delta = "
-                         f"{ocp.delta:g} s) per loop, got {duration:g} s")
+    K = sample_count(ocp, duration, fine_grid=simulate_options.get("fine_grid", True),
+                     plant_substeps=simulate_options.get("plant_substeps", 200))
     loop = BudgetedController(ctrl, budget_s, period_s=period_s, on_step=on_step, capacity=max(K, 1))
     gc_was_enabled = gc.isenabled()
     gc.disable()

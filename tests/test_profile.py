@@ -81,6 +81,8 @@ class _FakeController:
     its known duration; step() runs them as the controller does (linearise holding evaluate,
     OSQP's updates, a solve) and records its own total in the controller's records."""
 
+    compiled = False  # the pieces are separate calls, as in the Python phases
+
     def __init__(self, clock, solves):
         self.clock, self.solves = clock, solves
         self.records = StepRecords(4, 1)
@@ -148,8 +150,8 @@ def test_active_flags_and_figures():
     ocp = robot_problem("A", "realtime")
     states = robot_arm_cart.table1_states()[:2]  # both start on the state bound |x1| = 135 deg
 
-    def make():
-        return RTIController(ocp, record_capacity=100)
+    def make(compiled=None):
+        return RTIController(ocp, record_capacity=100, compiled=compiled)
 
     prof = profile_closed_loops(ocp, make, states, ["a", "b"], duration=1.0)
     for lp in prof.loops:
@@ -167,3 +169,11 @@ def test_cli_profile_errors_exit_2(argv):
     code, out, err = run_cli("profile", "--duration", "0.4", *argv)
     assert code == 2
     assert err.startswith("rti-qih: error:") and err.count("\n") == 1
+
+
+def test_instrumentation_refuses_the_compiled_phases():
+    """The pieces can be timed one by one only where they are separate calls (the Python phases)."""
+    ctrl = RTIController(robot_problem("A", "realtime"), record_capacity=10)
+    assert ctrl.compiled
+    with pytest.raises(ValueError, match="ctrl: expected a controller with the Python phases"):
+        _Instrumented(ctrl, 2, 0.0, 0.0)

@@ -92,7 +92,7 @@ def test_profile_of_a_model_without_path_constraints(kernel_cache):
 
     ocp = _problem((2, 1, 0, True), kernel_cache)
     x0 = np.array([2.0, 1.0])
-    prof = profile_closed_loops(ocp, lambda: RTIController(ocp, record_capacity=50), [x0], ["a"], duration=0.5)
+    prof = profile_closed_loops(ocp, lambda compiled=None: RTIController(ocp, record_capacity=50, compiled=compiled), [x0], ["a"], duration=0.5)
     js = prof.to_json()
     assert active_names(ocp.model) == ("input_u1", "terminal", "fallback")
     lp = prof.loops[0]
