@@ -334,7 +334,7 @@ def _model_controller(args):
     from rti_qih.model import Model
     from rti_qih.ocp import make_ocp
     from rti_qih.rti import RTIController
-    from rti_qih.terminal import design_A, design_B, lqr_gain
+    from rti_qih.terminal import design_A, design_B, kappa_bound
 
     from codegen.specs import SPECS
 
@@ -349,10 +349,8 @@ def _model_controller(args):
         design = design_A(model, Q, R)
     else:
         kappa = args.kappa if args.kappa is not None else getattr(module, "KAPPA", None)
-        if kappa is None:  # half the largest admissible kappa, -max Re eig(A + B K)
-            A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
-            K, _ = lqr_gain(A, B, Q, R)
-            kappa = -0.5 * float(np.max(np.linalg.eigvals(A + B @ K).real))
+        if kappa is None:  # half the largest admissible kappa
+            kappa = 0.5 * kappa_bound(model, Q, R)
         design = design_B(model, Q, R, kappa)
     N = int(round(args.horizon / args.delta))
     if N < 1 or abs(N * args.delta - args.horizon) > 1e-9 * args.horizon:
@@ -363,6 +361,7 @@ def _model_controller(args):
 
 
 def main(argv=None) -> int:
+    from rti_qih.cli import parse_x0
     from rti_qih.models import robot_arm_cart
     from rti_qih.robot_example import robot_problem, terminal_set
     from rti_qih.rti import RTIController
@@ -398,10 +397,12 @@ def main(argv=None) -> int:
         if args.model == "robot_arm_cart":
             ocp = robot_problem(args.controller, args.config)
             ctrl = RTIController(ocp, terminal_set(args.controller, args.terminal), presolve=args.presolve)
-            phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else _numbers(args.x0, "--x0", 4, None)
+            phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else parse_x0(args.x0)
             x0 = robot_arm_cart.to_deviation(phys)
         else:
             ctrl, x0 = _model_controller(args)
+    except argparse.ArgumentTypeError as exc:
+        parser.error(f"--x0: {exc}")
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     ctrl.reset(x0)

@@ -20,7 +20,7 @@ import numpy as np
 
 from rti_qih.grid import parse_axis
 from rti_qih.latency import format_latency, phase_latency_us
-from rti_qih.validation import positive_float, positive_int
+from rti_qih.validation import finite_float, positive_float, positive_int
 
 PROG = "rti-qih"
 #: Length of the warm-up closed loop [sampling periods] run before every timed closed loop.
@@ -83,17 +83,7 @@ def _argument_type(check):
 
 _positive_float = _argument_type(lambda text: positive_float(text, "value"))
 _positive_int = _argument_type(lambda text: positive_int(int(text), "value"))
-
-
-def _finite_float(text: str) -> float:
-    """A finite number (argparse type of region's --dphi and --dr)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
+_finite_float = _argument_type(lambda text: finite_float(text, "value"))  # region's --dphi and --dr
 
 
 # -- output ----------------------------------------------------------------------------------

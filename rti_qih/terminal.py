@@ -146,6 +146,19 @@ def design_A(model: Model, Q, R, alpha=None, K=None, *, u_min=None, u_max=None, 
     return _with_level(model, draft, alpha, decrease=False, seed=seed)
 
 
+def kappa_bound(model: Model, Q, R) -> float:
+    """The bound design B's kappa must stay below: -max Re eig(A + B K) [1/s], the decay rate of the
+    LQR loop (gain K for Q (nx, nx), R (nu, nu)) of the Jacobian linearisation at the origin."""
+    Q, R = _weights(model, Q, R)
+    A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
+    K, _ = lqr_gain(A, B, Q, R)
+    return _decay_rate(A + B @ K)
+
+
+def _decay_rate(AK: np.ndarray) -> float:
+    return float(-np.max(np.linalg.eigvals(AK).real))
+
+
 def design_B(model: Model, Q, R, kappa, alpha=None, *, u_min=None, u_max=None, h_min=None, h_max=None,
              seed: int = 0) -> TerminalDesign:
     """Controller B of reference [6]: K by LQR of the Jacobian linearisation at the origin, P from the
@@ -156,7 +169,7 @@ def design_B(model: Model, Q, R, kappa, alpha=None, *, u_min=None, u_max=None, h
     K, _ = lqr_gain(A, B, Q, R)
     AK = A + B @ K
     kappa = positive_float(kappa, "kappa")
-    bound = -np.max(np.linalg.eigvals(AK).real)
+    bound = _decay_rate(AK)
     if kappa >= bound:
         raise ValueError(f"kappa: expected kappa < -max Re eig(A_K) = {bound:.6g}, got {kappa}")
     shifted = AK + kappa * np.eye(model.nx)

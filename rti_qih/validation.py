@@ -33,6 +33,17 @@ def _fmt(shape: tuple) -> str:
     return "(" + ", ".join("..." if s is Ellipsis else str(s) for s in shape) + (",)" if len(shape) == 1 else ")")
 
 
+def finite_float(value, name: str) -> float:
+    """``value`` as a finite float, else ValueError/TypeError naming ``name``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return v
+
+
 def positive_float(value, name: str) -> float:
     """``value`` as a finite float > 0, else ValueError/TypeError naming ``name``."""
     try:

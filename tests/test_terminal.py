@@ -291,6 +291,26 @@ def test_design_B_on_another_model(pendulum):
         T.design_A(pendulum, Q, R)
 
 
+def test_kappa_bound_is_where_the_shifted_lyapunov_equation_loses_its_positive_solution(pendulum):
+    """kappa_bound against its meaning: (A_K + kappa I)' P + P (A_K + kappa I) = -(Q + K'RK) has a
+    positive definite solution exactly while A_K + kappa I is stable (Lyapunov's theorem)."""
+    import scipy.linalg as sla
+
+    Q, R = np.eye(4), np.eye(1)
+    A, B = pendulum.jacobians(np.zeros(4), np.zeros(1))
+    K, _ = T.lqr_gain(A, B, Q, R)
+    AK = A + B @ K
+
+    def positive_solution(kappa):
+        P = sla.solve_continuous_lyapunov((AK + kappa * np.eye(4)).T, -(Q + K.T @ R @ K))
+        return bool(np.all(np.linalg.eigvalsh(0.5 * (P + P.T)) > 0))
+
+    bound = T.kappa_bound(pendulum, Q, R)
+    assert positive_solution(0.99 * bound) and not positive_solution(1.01 * bound)
+    with pytest.raises(ValueError, match="kappa: expected kappa < "):
+        T.design_B(pendulum, Q, R, 1.01 * bound)
+
+
 # -- bad input --------------------------------------------------------------------------
 def test_bad_weights(robot):
     Qn = rac.Q.copy()
