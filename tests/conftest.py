@@ -1,8 +1,14 @@
-"""Shared fixtures: models built once per session (kernels come from Numba's cache)."""
+"""Shared fixtures (models built once per session; kernels come from Numba's cache) and helpers."""
+import contextlib
+import io
+
 import numpy as np
 import pytest
 
-from rti_qih.models import cart_pendulum, robot_arm_cart
+from rti_qih import cli
+from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
+from rti_qih.ocp import make_ocp
+from rti_qih.terminal import design_B
 
 
 @pytest.fixture(scope="session")
@@ -36,3 +42,18 @@ def central_difference(fun, z, eps=1e-6):
         dz[i] = eps * max(1.0, abs(z[i]))
         cols.append((np.asarray(fun(z + dz)) - np.asarray(fun(z - dz))) / (2 * dz[i]))
     return np.stack(cols, axis=-1)
+
+
+def run_main(argv, stderr=None):
+    """(exit status, stdout, stderr) of cli.main(argv) in-process (usable outside a test's capsys);
+    stderr: the text stream stderr goes to (default a fresh buffer)."""
+    out, err = io.StringIO(), stderr if stderr is not None else io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def chen_allgower_ocp(N: int):
+    """The Chen-Allgower example with its design B (the paper's Q, R, kappa), delta 0.1 s, h 0.02 s, N intervals."""
+    model = chen_allgower.model()
+    return make_ocp(model, design_B(model, chen_allgower.Q, chen_allgower.R, chen_allgower.KAPPA), 0.1, 0.02, N)

@@ -8,18 +8,17 @@ from rti_qih.c_harness import compiler
 from rti_qih.closed_loop import simulate
 from rti_qih.models import chen_allgower
 from rti_qih.nlp import NLPController
-from rti_qih.ocp import make_ocp
 from rti_qih.polytope import inner_polytope
 from rti_qih.rti import RTIController
-from rti_qih.terminal import certify_level, design_B
+from rti_qih.terminal import certify_level
+from tests.conftest import chen_allgower_ocp
 
 X0 = np.array([-0.683, -0.864])  # far outside Omega: the input bound is active for the first samples
 
 
 @pytest.fixture(scope="module")
 def ocp():
-    model = chen_allgower.model()
-    return make_ocp(model, design_B(model, chen_allgower.Q, chen_allgower.R, chen_allgower.KAPPA), 0.1, 0.02, 15)
+    return chen_allgower_ocp(15)
 
 
 def test_terminal_ingredients_match_the_paper(ocp):

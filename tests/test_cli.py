@@ -4,8 +4,6 @@ Verbs run in-process through ``rti_qih.cli.main``; the demo and one error also a
 subprocess (``python -m rti_qih.cli``), which is what a user runs.  JSON key sets are checked
 exactly: the docs/design.md §3 keys plus the documented extras.
 """
-import contextlib
-import io
 import json
 import math
 import os
@@ -24,6 +22,7 @@ from rti_qih.models import robot_arm_cart
 from rti_qih.plots import profile_figure, save_profiles
 from rti_qih.robot_example import robot_problem
 from rti_qih.rti import RTIController
+from tests.conftest import run_main
 
 REPO = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -45,14 +44,6 @@ DEMO_STATE_KEYS = {"x0_physical", "x0", "cost", "max_abs_x1_deg", "x1_margin_deg
                    "terminal_time", "final_state_norm", "qp_status_counts", "latency_us", "startup", "cpu_time_s",
                    "max_terminal_level_over_alpha"}
 STARTUP_KEYS = {"iterations", "qp_iterations", "time_s", "converged"}
-
-
-def run_main(argv):
-    """(exit status, stdout, stderr) of cli.main(argv) in-process (usable outside a test's capsys)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def run_json(argv):

@@ -7,7 +7,6 @@ points from rti_qih.horizon.minimal_horizon (the existing path, called point by 
 engines are compared with the in-process map.  Realtime configuration in CI (paper configuration
 behind the slow marker).
 """
-import contextlib
 import functools
 import io
 import json
@@ -22,7 +21,6 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from rti_qih import cli
 from rti_qih.grid import parse_axis
 from rti_qih.horizon import minimal_horizon
 from rti_qih.models import cart_pendulum, robot_arm_cart
@@ -32,6 +30,7 @@ from rti_qih.region import RobotProblem, minimal_horizon_map, robot_region
 from rti_qih.resume_log import ResumeLog
 from rti_qih.robot_example import terminal_design
 from rti_qih import terminal as T
+from tests.conftest import run_main
 
 REPO = Path(__file__).resolve().parents[1]
 REGION_KEYS = {"controller", "config", "phi_deg", "r", "dphi", "dr", "min_horizon_s", "max_horizon_s",
@@ -47,13 +46,6 @@ def single_threaded_blas():
     computes (rti_qih.region, "BLAS threads"): the same arithmetic, and 10x faster on a loaded machine."""
     with threadpool_limits(limits=1, user_api="blas"):
         yield
-
-
-def run_main(argv, stderr=None):
-    out, err = io.StringIO(), stderr if stderr is not None else io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def region_json(argv):

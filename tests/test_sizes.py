@@ -7,18 +7,16 @@ import pytest
 
 from rti_qih import cli
 from rti_qih.closed_loop import MAX_RECORD_BYTES, max_samples, simulate
-from rti_qih.models import chen_allgower
 from rti_qih.ocp import make_ocp
 from rti_qih.polytope import inner_polytope, max_facets
 from rti_qih.realtime_loop import run_loop
 from rti_qih.rti import RTIController, StepRecords
-from rti_qih.terminal import design_B
+from tests.conftest import chen_allgower_ocp
 
 
 @pytest.fixture(scope="module")
 def ocp():
-    model = chen_allgower.model()
-    return make_ocp(model, design_B(model, chen_allgower.Q, chen_allgower.R, chen_allgower.KAPPA), 0.1, 0.02, 10)
+    return chen_allgower_ocp(10)
 
 
 def _peak_bytes(fn):
