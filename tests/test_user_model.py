@@ -212,6 +212,17 @@ def test_codegen_command_line_writes_a_spec_file_module(tmp_path):
 
     written = (tmp_path / "gen" / "leaky_kernels.py").read_text()
     assert written == generate_source(load_spec_file(spec_path), "leaky_spec.py")
+    # the written module is a working model: f = -k x + u and its Jacobians in closed form (k = 2)
+    import importlib.util
+
+    loader = importlib.util.spec_from_file_location("leaky_kernels_written", tmp_path / "gen" / "leaky_kernels.py")
+    module = importlib.util.module_from_spec(loader)
+    loader.loader.exec_module(module)
+    model = Model(module)
+    np.testing.assert_allclose(model.f([0.5], [0.25]), [-2.0 * 0.5 + 0.25], rtol=1e-15)
+    A, B = model.jacobians(np.array([0.5]), np.array([0.25]))
+    np.testing.assert_allclose(A, [[-2.0]], rtol=1e-15)
+    np.testing.assert_allclose(B, [[1.0]], rtol=1e-15)
 
 
 def test_export_c_of_a_model_from_a_module_on_disk_needs_its_spec(tmp_path):
