@@ -215,7 +215,8 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
                "rti_rho0": float(controller.solver.settings.get("rho", 0.1))}
     if fine is not None:
         scalars.update({"RTI_FINE_LEVEL_TOL": fp_mod.LEVEL_TOL,
-                        "RTI_FINE_PROJECTION_LEVEL_TOL": fp_mod.PROJECTION_LEVEL_TOL})
+                        "RTI_FINE_PROJECTION_LEVEL_TOL": fp_mod.PROJECTION_LEVEL_TOL,
+                        "RTI_FINE_RELAX_LEVEL": fp_mod.RELAX_LEVEL, "RTI_FINE_RELAXED_OFFSET": fp_mod.RELAXED_OFFSET})
     H_poly = controller.H_poly
     h_poly = controller.h_poly
     Ax_init = lay.A_data * sc.A_factor

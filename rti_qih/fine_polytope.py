@@ -33,7 +33,12 @@ facet holds, so the terminal state lies in the ellipsoid: the fixed point is in 
 violated by the linearisation point has d' w > c >= the score of every facet it satisfies, so the
 violated facets come first: every violated facet is carried (up to K, the most violated ones).
 Between fixed points the K rows keep the terminal state inside the local piece of P_fine, a cap
-of about r cells around the linearisation point's direction.
+of about r cells around the linearisation point's direction.  Away from the boundary (E(xbar_N) <
+RELAX_LEVEL alpha) only the nearest facet's row is enforced and the other K - 1 are relaxed
+(:func:`relax_far_facets`): an inactive inequality row still slows ADMM down along its normal, and
+K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
+with the ellipsoid's one row).  A solution that leaves P_fine by more than ADMM's tolerance is then
+re-solved with all K enforced (:func:`check_solution` counts only the enforced rows as carried).
 
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
 for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
@@ -70,6 +75,11 @@ PROJECTION_LEVEL_TOL = 1e-2
 PROJECTION_STEPS = 4
 #: Within a step, the facets are re-selected at the solution at most this often (rti_qih.rti).
 MAX_RESELECTIONS = 3
+#: While the linearisation point's terminal level E(xbar_N) is below this fraction of alpha, the QP
+#: enforces only the nearest carried facet; the others' rows are relaxed (:func:`relax_far_facets`).
+RELAX_LEVEL = 0.99
+#: The offset of a relaxed row: OSQP treats a row with both bounds at its infinity as free.
+RELAXED_OFFSET = 1e30
 #: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
 _EXACT_CERTIFICATE_LIMIT = 4_000_000
 _MAX_CELLS = 4096
@@ -448,6 +458,27 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
 
 
 @nb.njit(cache=True)
+def relax_far_facets(E, alpha, h):
+    """Relax the carried rows after the first (h (K,) their offsets, set to RELAXED_OFFSET) when the
+    linearisation point's terminal level E is below RELAX_LEVEL alpha (module docstring).  Returns the
+    number of rows enforced."""
+    if not E < RELAX_LEVEL * alpha:
+        return h.shape[0]
+    for f in range(1, h.shape[0]):
+        h[f] = RELAXED_OFFSET
+    return 1
+
+
+@nb.njit(cache=True)
+def enforced_facets(h):
+    """The number of leading carried rows (offsets h (K,)) not relaxed by :func:`relax_far_facets`."""
+    for f in range(h.shape[0]):
+        if not h[f] < RELAXED_OFFSET:
+            return f
+    return h.shape[0]
+
+
+@nb.njit(cache=True)
 def facet_multiplier(y, E_row, row_term, nf, c):
     """Sum of the positive (unscaled) multipliers of the nf terminal rows from row_term: the scaled
     duals y (m,) times E_row / c (qp.QPScaling)."""
@@ -462,7 +493,8 @@ def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin
     """A QP solution's terminal node against P_fine (rti_qih.rti, "Terminal set"); in place.
 
     zhat: the scaled solution (terminal node dx_N at c0, unscaled by D); xbar, ybar = Phi(xbar), J:
-    the linearisation point, its terminal output and Jacobian; ids (K,): the carried facets.  The
+    the linearisation point, its terminal output and Jacobian; ids: the carried facets whose rows are
+    enforced (:func:`enforced_facets`).  The
     node x = xbar + dx_N (written to x) has the linearised output ylin = ybar + J dx_N (written) and
     the level E / alpha = |S ylin|^2.  Returns 1 when that level exceeds 1 + PROJECTION_LEVEL_TOL and
     its most violated facet (top_id, top_H, top_h) is not carried: the solution left the carried

@@ -60,8 +60,8 @@ import numba as nb
 import numpy as np
 
 from rti_qih import osqp_native, rti_phases
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, facet_multiplier, fine_polytope,
-                                   select_facets)
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, enforced_facets, facet_multiplier,
+                                   fine_polytope, relax_far_facets, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -527,6 +527,8 @@ class RTIController:
                 self._same_facets = 0
             if self._in_startup:
                 mu *= FLAT_DECAY ** self._same_facets
+            else:  # away from the boundary only the nearest facet's row is enforced
+                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.h_poly)
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 
@@ -665,7 +667,7 @@ class RTIController:
         for attempt in range(MAX_RESELECTIONS + 1):
             zhat, y = self.solver.solution()
             if not check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
-                                  fp.igeometry, self.facet_ids, self._sel_x, self._sel_y, self._top_H, self._top_h,
+                                  fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y, self._top_H, self._top_h,
                                   self._top_id, self._check_work, self._sel_iwork) or attempt == MAX_RESELECTIONS:
                 break
             self._sel_ids[:] = self.facet_ids

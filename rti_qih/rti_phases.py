@@ -23,7 +23,8 @@ from numba import types
 from numba.experimental import structref
 
 from rti_qih import osqp_native as native
-from rti_qih.fine_polytope import MAX_RESELECTIONS, check_solution, facet_multiplier, select_facets
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, check_solution, enforced_facets, facet_multiplier,
+                                   relax_far_facets, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -240,8 +241,9 @@ def linearise(ws):
 
 @nb.njit(cache=True)
 def _select_carried_facets(ws):
-    """The fine polytope's facets carried at the linearisation point (as RTIController._select_facets
-    and its count of linearisations carrying the active facets)."""
+    """The fine polytope's facets carried at the linearisation point, those after the nearest relaxed
+    away from the boundary (as RTIController._select_facets, its count of linearisations carrying the
+    active facets and the real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
     lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
@@ -250,6 +252,7 @@ def _select_carried_facets(ws):
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
+    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.h_poly)
 
 
 @nb.njit(cache=True)
@@ -264,7 +267,8 @@ def _check_terminal(ws):
     for attempt in range(MAX_RESELECTIONS + 1):
         _copy(ws.chk_z, ws.sol_x)
         _copy(ws.chk_y, ws.sol_y)
-        if not check_solution(ws.chk_z, ws.D, c0, xN, ws.yN, ws.JN, ws.geometry, ws.igeometry, ws.facet_ids,
+        if not check_solution(ws.chk_z, ws.D, c0, xN, ws.yN, ws.JN, ws.geometry, ws.igeometry,
+                              ws.facet_ids[:enforced_facets(ws.h_poly)],
                               ws.sel_x, ws.sel_y, ws.top_H, ws.top_h, ws.top_id, ws.check_work,
                               ws.sel_iwork) or attempt == MAX_RESELECTIONS:
             break

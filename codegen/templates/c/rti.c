@@ -489,7 +489,7 @@ static int check_solution(double *x, double *ylin)
         top_yw[0] = 0.0;
         select_facets(ylin, JN, x, top_id, top_id, top_H, top_h, top_yw, 1);
         if (!(level <= 1.0 + RTI_FINE_PROJECTION_LEVEL_TOL)) {
-            for (f = 0; f < RTI_NF; ++f)
+            for (f = 0; f < RTI_NF && h_fine[f] < RTI_FINE_RELAXED_OFFSET; ++f) /* the enforced rows */
                 if (facet_ids[f] == top_id[0]) return 0;
             return 1;
         }
@@ -791,6 +791,8 @@ int rti_prepare(void)
     E = terminal_cost(xs + RTI_N * RTI_NX);
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
     select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
+    if (E < RTI_FINE_RELAX_LEVEL * rti_alpha) /* away from the boundary: the nearest facet only (relax_far_facets) */
+        for (i = 1; i < RTI_NF; ++i) h_fine[i] = RTI_FINE_RELAXED_OFFSET;
 #endif
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
     term_norm = dmax(sqrt(nrm), 1e-12);
