@@ -18,7 +18,7 @@ from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope,
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
 from rti_qih.ocp import make_ocp
-from rti_qih.osqp_solver import SOLVED
+from rti_qih.osqp_solver import SOLVED, SolveInfo
 from rti_qih.robot_example import robot_problem, terminal_design
 from rti_qih.rti import RTIController
 
@@ -201,6 +201,37 @@ def test_check_solution_reselects_far_and_projects_near():
     assert code == 0 and np.sum(fp.whiten(x) ** 2) <= 1 + 1e-9
     code, x = check(0.5 * np.array([0.6, 0.8, 0.0, 0.0]))  # inside: untouched
     assert code == 0 and np.allclose(fp.whiten(x), 0.5 * np.array([0.6, 0.8, 0.0, 0.0]), atol=1e-15)
+
+
+def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is_solved_again():
+    """Relaxed rows (rti_qih.fine_polytope.relax_far_facets): at a plan whose terminal level is far below
+    alpha the QP enforces the nearest facet only (the other K - 1 rows free, u = OSQP's infinity); at a
+    plan on the boundary (a Table 1 start-up) all K.  A solution whose terminal node leaves P_fine
+    through a relaxed row (crafted: 1.02 times the direction of the second carried facet) is not
+    accepted as carried: the facets are selected again at it and the QP solved again."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, compiled=False)
+    lay, fp = ctrl.layout, ctrl.fine
+    K, rt = lay.nf, lay.row_term
+    ctrl.reset(STATES[3])
+    ctrl.prepare()
+    assert np.all(ctrl.h_poly < 1e30) and np.all(ctrl.u_s[rt:rt + K] < 1e30)
+    ctrl.reset(np.array([0.05, 0.0, 0.02, 0.0]))
+    ctrl.prepare()
+    assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) < 0.5 * ocp.terminal.alpha
+    assert ctrl.u_s[rt] < 1e30 and np.all(ctrl.u_s[rt + 1:rt + K] == 1e30)
+    w = 1.02 * fp.directions(ctrl.facet_ids[1:2])[0]  # its own facet is the second carried one
+    xbar = ctrl.xs[-1].copy()
+    c0 = ocp.N * lay.nw
+    zhat, y = np.zeros(lay.n), np.zeros(lay.m)
+    zhat[c0:c0 + 4] = np.linalg.solve(ctrl._JN, np.linalg.solve(fp.S, w) - ctrl._yN) / ctrl.scaling.D[c0:c0 + 4]
+    solution, calls = ctrl.solver.solution, []
+    ctrl.solver.solution = lambda: (zhat, y) if not calls.append(1) and len(calls) == 1 else solution()
+    before, escaped = ctrl._reselections, ctrl.facet_ids[1]
+    ctrl._check_terminal(SolveInfo(SOLVED, 3, 0.0))
+    assert ctrl._reselections > before
+    assert ctrl.facet_ids[0] == escaped and np.all(ctrl.h_poly < 1e30)  # selected at the node: all enforced
+    np.testing.assert_array_equal(ctrl.xs[-1], xbar)
 
 
 def test_bad_arguments_are_named():
