@@ -528,7 +528,8 @@ class RTIController:
             if self._in_startup:
                 mu *= FLAT_DECAY ** self._same_facets
             else:  # away from the boundary only the nearest facet's row is enforced
-                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.h_poly)
+                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.h_poly, self.y_ws,
+                                 self.layout.row_term)
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 

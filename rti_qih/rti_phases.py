@@ -252,7 +252,7 @@ def _select_carried_facets(ws):
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
-    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.h_poly)
+    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.h_poly, ws.y_ws, ws.row_term)
 
 
 @nb.njit(cache=True)

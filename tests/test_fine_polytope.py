@@ -14,7 +14,7 @@ from scipy.spatial import HalfspaceIntersection
 from rti_qih import terminal as T
 from rti_qih.closed_loop import simulate
 from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope, check_solution, covering_cosine,
-                                   fine_polytope, select_facets)
+                                   enforced_facets, fine_polytope, relax_far_facets, select_facets)
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
 from rti_qih.ocp import make_ocp
@@ -204,12 +204,18 @@ def test_check_solution_reselects_far_and_projects_near():
 
 
 def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is_solved_again():
-    """Relaxed rows (rti_qih.fine_polytope.relax_far_facets): at a plan whose terminal level is far below
+    """Relaxed rows (rti_qih.fine_polytope.relax_far_facets): below 0.99 alpha the kernel frees the rows
+    after the first and moves their dual warm start onto it; at a plan whose terminal level is far below
     alpha the QP enforces the nearest facet only (the other K - 1 rows free, u = OSQP's infinity); at a
     plan on the boundary (a Table 1 start-up) all K.  A solution whose terminal node leaves P_fine
     through a relaxed row (crafted: 1.02 times the direction of the second carried facet) is not
     accepted as carried: the facets are selected again at it and the QP solved again."""
     ocp = robot_problem("A", "realtime")
+    h, y_ws = np.arange(1.0, 9.0), np.r_[7.0, np.arange(1.0, 9.0)]  # the kernel: rows from 1, K = 8
+    assert relax_far_facets(0.99, 1.0, h.copy(), y_ws.copy(), 1) == 8  # at 0.99 alpha: all enforced
+    assert relax_far_facets(0.98, 1.0, h, y_ws, 1) == 1 and enforced_facets(h) == 1
+    np.testing.assert_array_equal(h, np.r_[1.0, np.full(7, 1e30)])  # relaxed: free rows, duals onto row 0
+    np.testing.assert_array_equal(y_ws, np.r_[7.0, 36.0, np.zeros(7)])
     ctrl = RTIController(ocp, compiled=False)
     lay, fp = ctrl.layout, ctrl.fine
     K, rt = lay.nf, lay.row_term

@@ -792,7 +792,11 @@ int rti_prepare(void)
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
     select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
     if (E < RTI_FINE_RELAX_LEVEL * rti_alpha) /* away from the boundary: the nearest facet only (relax_far_facets) */
-        for (i = 1; i < RTI_NF; ++i) h_fine[i] = RTI_FINE_RELAXED_OFFSET;
+        for (i = 1; i < RTI_NF; ++i) {
+            h_fine[i] = RTI_FINE_RELAXED_OFFSET;
+            y_ws[RTI_ROW_TERM] += y_ws[RTI_ROW_TERM + i];
+            y_ws[RTI_ROW_TERM + i] = 0.0;
+        }
 #endif
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
     term_norm = dmax(sqrt(nrm), 1e-12);
