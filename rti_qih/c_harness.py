@@ -36,7 +36,8 @@ class RTIInfo(ctypes.Structure):
     _fields_ = [("status", ctypes.c_int), ("osqp_status", ctypes.c_int), ("iterations", ctypes.c_int),
                 ("slack", ctypes.c_double), ("projection", ctypes.c_double), ("mu", ctypes.c_double),
                 ("rho", ctypes.c_double), ("level", ctypes.c_double), ("steps", ctypes.c_long),
-                ("slack_l1", ctypes.c_double), ("presolve_iterations", ctypes.c_int)]
+                ("slack_l1", ctypes.c_double), ("presolve_iterations", ctypes.c_int),
+                ("predicted", ctypes.c_int)]
 
 
 def compiler() -> str | None:
@@ -80,8 +81,9 @@ class _Recorder(structref.StructRefProxy):
 structref.define_boxing(_RecorderType, _Recorder)
 
 _RECORDER_FIELDS = ("info_i32", "info_f64", "int_at", "float_at", "nodes", "count", "prepare_ns", "feedback_ns", "status", "osqp_status",
-                    "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations")
-_INFO_INT = ("status", "osqp_status", "iterations", "presolve_iterations")
+                    "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations",
+                    "predicted")
+_INFO_INT = ("status", "osqp_status", "iterations", "presolve_iterations", "predicted")
 _INFO_FLOAT = ("slack", "projection", "slack_l1")
 
 
@@ -97,6 +99,7 @@ def _record(r, prepare_ns, feedback_ns):
     r.osqp_status[i] = r.info_i32[a[1]]
     r.iterations[i] = r.info_i32[a[2]]
     r.presolve_iterations[i] = r.info_i32[a[3]]
+    r.predicted[i] = r.info_i32[a[4]]
     r.slack[i] = r.info_f64[b[0]]
     r.projection[i] = r.info_f64[b[1]]
     r.slack_l1[i] = r.info_f64[b[2]]
@@ -171,7 +174,8 @@ class CController:
             "nodes": self._nodes, "count": rec.count_array, "prepare_ns": rec.prepare_ns,
             "feedback_ns": rec.feedback_ns, "status": rec.status, "osqp_status": rec.osqp_status,
             "iterations": rec.iterations, "slack": rec.slack, "projection": rec.projection, "plan_xN": rec.plan_xN,
-            "slack_l1": rec.slack_l1, "presolve_iterations": rec.presolve_iterations})
+            "slack_l1": rec.slack_l1, "presolve_iterations": rec.presolve_iterations,
+            "predicted": rec.predicted})
         self._check(lib.rti_init(), "rti_init")
 
     @staticmethod

@@ -226,7 +226,8 @@ class NativeQPSolver:
 
     The same methods (the start-up and slow paths use them); compiled code calls OSQP on
     :attr:`address` with the array attributes x (n,) and y (m,) of the solution, status_val and
-    iterations (1,) int32 of the info, solve_time (1,) [s], and the settings' check_termination (1,) int32.
+    iterations (1,) int32 of the info, solve_time (1,) [s], and the settings' check_termination (1,) int32,
+    eps_abs and eps_rel (1,) float64 (views of OSQP's live settings).
     Raises RuntimeError when :func:`abi_problem` reports a problem.
     """
 
@@ -270,6 +271,8 @@ class NativeQPSolver:
         self.iterations = _view(solver.info + Info.iter.offset, OSQP_INT, 1)
         self.solve_time = _view(solver.info + Info.solve_time.offset, OSQP_FLOAT, 1)
         self.check_termination = _view(solver.settings + Set.check_termination.offset, OSQP_INT, 1)
+        self.eps_abs = _view(solver.settings + Set.eps_abs.offset, OSQP_FLOAT, 1)  # read by rti_qih.predictor
+        self.eps_rel = _view(solver.settings + Set.eps_rel.offset, OSQP_FLOAT, 1)
 
     # -- the QPSolver interface (Python level: start-up and slow paths) ---------------------
     def current_settings(self, keys) -> dict:

@@ -9,10 +9,14 @@ Per sample:
                 predicted state: the last measured state carried over delta
                 by the model under the applied input (the plan's first node right after a start),
                 warm-started from the shifted primal/dual solution.
-  feedback(x)   embed the measured state in the initial-state rows; after a presolve, continue
-                ADMM from its iterates with a termination check at every iteration (1 iteration
-                at the median on the Table 1 loops), else warm-start from the shifted solution
-                and solve; apply the full step; returns the first input.
+  feedback(x)   embed the measured state in the initial-state rows; after a presolve, first the
+                presolve's tangential predictor (rti_qih.predictor: the presolved solution moved
+                along its active set's sensitivity to the initial state), used when it passes
+                OSQP's own termination test (a QP solution to OSQP's tolerance, 0 ADMM
+                iterations; records.predicted), else continue ADMM from the presolve's iterates
+                with a termination check at every iteration (1 iteration at the median on the
+                Table 1 loops); without a presolve warm-start from the shifted solution and solve;
+                apply the full step; returns the first input.
   step(x)       both.
 
 By default each phase is one compiled call (rti_qih.rti_phases) on a workspace over this
@@ -59,7 +63,7 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
-from rti_qih import osqp_native, rti_phases
+from rti_qih import osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, enforced_facets, facet_multiplier,
                                    fine_polytope, relax_far_facets, select_facets)
 from rti_qih.integrator import IntervalLinearisation
@@ -86,6 +90,10 @@ FLAT_DECAY = 0.1
 #: inputs, so the SQP's step stalls there instead of reaching the ellipsoid's 1e-8.
 FINE_STARTUP_TOL = 1e-5
 FINE_STARTUP_SETTLED = 3
+
+#: The feedback's fast-path checks: the clock and the one dtype taken without conversion.
+_now_ns = time.perf_counter_ns
+_FLOAT64 = np.dtype(np.float64)
 
 #: Per-step status codes beyond OSQP's: the step used the fallback input.
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
@@ -174,7 +182,9 @@ class StepRecords:
     (:meth:`RTIController.terminal_levels`),
     projection (amount the applied input had to be moved into U; ADMM satisfies bounds to its
     tolerance), slack_l1 the path rows' L1 weight of the step's QP (below OCP.slack_l1 while
-    recovering), presolve_iterations the ADMM iterations of the prepare's presolve (0: none).
+    recovering), presolve_iterations the ADMM iterations of the prepare's presolve (0: none),
+    predicted 1 when the step used the presolve's verified tangential predictor (rti_qih.predictor;
+    0 ADMM iterations), else 0.
     """
 
     #: The most steps a record holds (about (nx + 11) 8-byte values a step: 1.2 GB for nx = 4).
@@ -197,6 +207,7 @@ class StepRecords:
         self.projection = np.zeros(capacity)
         self.slack_l1 = np.zeros(capacity)
         self.presolve_iterations = np.zeros(capacity, dtype=np.int64)
+        self.predicted = np.zeros(capacity, dtype=np.int64)
 
     @property
     def count(self) -> int:
@@ -208,7 +219,7 @@ class StepRecords:
 
     def append(self, prepare_ns: int, feedback_ns: int, status: int, osqp_status: int, iterations: int,
                osqp_solve_ns: int, slack: float, projection: float, plan_xN: np.ndarray, slack_l1: float,
-               presolve_iterations: int) -> None:
+               presolve_iterations: int, predicted: int = 0) -> None:
         """Record one step (overwrites the oldest once ``capacity`` steps are held)."""
         i = self.count_array[0] % self.capacity
         self.prepare_ns[i] = prepare_ns
@@ -222,6 +233,7 @@ class StepRecords:
         self.plan_xN[i] = plan_xN
         self.slack_l1[i] = slack_l1
         self.presolve_iterations[i] = presolve_iterations
+        self.predicted[i] = predicted
         self.count_array[0] += 1
 
     def view(self, name: str) -> np.ndarray:
@@ -312,8 +324,9 @@ class RTIController:
     path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
     grid point); see rti_qih.qp.
     presolve: solve the prepared QP at the predicted state in prepare() (module docstring): the
-    feedback is then about one ADMM iteration, for a second solve per step; False (the default)
-    leaves every ADMM iteration to the feedback.
+    feedback then uses the presolve's verified tangential predictor (no ADMM iteration) or about
+    one ADMM iteration, for a second solve per step; False (the default) leaves every ADMM
+    iteration to the feedback.
     compiled: None (default) runs each phase as one compiled call driving OSQP's C API
     (rti_qih.rti_phases, rti_qih.osqp_native) when OSQP's ABI check passes, else (with a one-line
     warning) the Python implementation over OSQP's Python API; True requires the compiled path
@@ -440,10 +453,19 @@ class RTIController:
                           RuntimeWarning, stacklevel=2)
         if compiled is False or problem is not None:
             self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
-            self._ws = None
+            eps = (np.zeros(1), np.zeros(1))  # OSQP's tolerances, copied from its settings by _prepare
         else:
             self.solver = osqp_native.NativeQPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
-            self._ws = self._workspace()
+            eps = (self.solver.eps_abs, self.solver.eps_rel)  # views of its live settings
+        # the presolve's tangential predictor (rti_qih.predictor): its arrays, and the struct over them
+        self._pred_arrays = predictor.predictor_values(lay, *eps)
+        self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
+        self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
+        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
+            ws_type = nb.typeof(self._ws)
+            self._prepare_entry = rti_phases.prepare.compile((ws_type,))
+            self._feedback_entry = rti_phases.feedback.compile((ws_type,))
+        self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
     def compiled(self) -> bool:
@@ -507,7 +529,7 @@ class RTIController:
             "rec_osqp_status": rec.osqp_status, "rec_iterations": rec.iterations,
             "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
             "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
-            "rec_presolve_iterations": rec.presolve_iterations,
+            "rec_presolve_iterations": rec.presolve_iterations, "pred": self._pred, "rec_predicted": rec.predicted,
         }
         return rti_phases.make_workspace(values)
 
@@ -549,7 +571,7 @@ class RTIController:
             self._prepare(self.presolve)
         else:
             t0 = time.perf_counter_ns()
-            rti_phases.prepare(self._ws)
+            self._prepare_entry(self._ws)
             self._istate[I_PREPARE_NS] = time.perf_counter_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
@@ -568,6 +590,8 @@ class RTIController:
         self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
         self._presolved = False
         self._presolve_iterations = 0
+        pa = self._pred_arrays
+        pa["n_active"][0] = 0
         if presolve and self._has_plan:
             if shifted:  # the state the applied input leads to, by the model over delta
                 self.model.kernels.rk4_simulate(self._x_last, self.u_apply, self.model.p, o.h, o.M, self._x_pred)
@@ -583,6 +607,10 @@ class RTIController:
                     info = self._check_terminal(info)[0]
                 self._presolve_iterations = info.iterations
                 self._presolved = info.status_val == SOLVED
+                if self._presolved:  # the tangential predictor of the feedback
+                    pa["eps_abs"][0], pa["eps_rel"][0] = self.solver.settings["eps_abs"], self.solver.settings["eps_rel"]
+                    zhat, y = self.solver.solution()
+                    predictor.setup(self._pred, zhat, y, self.Px_s, self.Ax_s, self.l_s, self.u_s)
         self._prepare_ns = time.perf_counter_ns() - t0
 
     def feedback(self, x) -> np.ndarray:
@@ -591,17 +619,19 @@ class RTIController:
         Raises ValueError for a wrong shape or a non-finite state (no input can be computed
         from it; the caller decides what to apply).
         """
-        t0 = time.perf_counter_ns()
+        t0 = _now_ns()
         ws = self._ws
         if ws is not None:
-            i = -1
-            if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape:
+            # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
+            if type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape:
                 self._x_in[:] = x
-                i = rti_phases.feedback(ws)  # -1: x not finite
-            if i < 0:  # the slow path names what is wrong
-                self._x_in[:] = as_finite_array(x, "x", self._x_shape)
-                i = rti_phases.feedback(ws)
-            self.records.feedback_ns[i] = time.perf_counter_ns() - t0
+                i = self._feedback_entry(ws)  # -1: x not finite
+                if i >= 0:
+                    self._feedback_ns[i] = _now_ns() - t0
+                    return self.u_apply.copy()
+            self._x_in[:] = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
+            i = self._feedback_entry(ws)
+            self._feedback_ns[i] = _now_ns() - t0
             return self.u_apply.copy()
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
                 and math.isfinite(x.sum())):
@@ -629,9 +659,15 @@ class RTIController:
 
         recover: adapt the L1 weights (the real-time steps; see the module docstring, "Recovery")."""
         self._violation = self._embed(x)
-        if recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery:
+        recovering = recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery
+        if recovering:
             self._enter_recovery()  # now: the prepared QP would need a slack at weight 1e4
         self._solved_l1 = self._weights[0]
+        pa = self._pred_arrays
+        pa["used"][0] = 0
+        if recover and self._presolved and not recovering and self._predicted_solution():
+            return self._finish_solve(SolveInfo(SOLVED, 0, 0.0), x, recover,
+                                      (self._check_z, self._check_y) if self.fine is not None else (pa["z"], pa["y"]))
         self.solver.update_bounds(self.l_s, self.u_s)
         if recover and self._presolved:  # continue ADMM from the presolve's iterates
             interval = self.solver.settings["check_termination"]
@@ -647,6 +683,29 @@ class RTIController:
         solution = None
         if recover and self.fine is not None and info.status_val == SOLVED:
             info, solution = self._check_terminal(info)
+        return self._finish_solve(info, x, recover, solution)
+
+    def _predicted_solution(self) -> bool:
+        """The presolve's tangential predictor at the embedded state (rti_qih.predictor.predict): True
+        when it passed OSQP's termination test (and, with the fine polytope, its terminal node stays in
+        the carried cap, check_solution's first check of _check_terminal, the node projected into
+        _check_z); sets the predictor's ``used`` flag."""
+        pa = self._pred_arrays
+        if not predictor.predict(self._pred, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s):
+            return False
+        if self.fine is not None:
+            lay, fp, N = self.layout, self.fine, self.ocp.N
+            self._check_z[:] = pa["z"]
+            self._check_y[:] = pa["y"]
+            if check_solution(self._check_z, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
+                              fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
+                              self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork):
+                return False  # it left the carried cap: the ADMM continuation reselects
+        pa["used"][0] = 1
+        return True
+
+    def _finish_solve(self, info, x, recover: bool, solution):
+        """_solve_at's end: apply the solution (or fall back), adapt the L1 weights; returns info."""
         solved = self._use_solution(info, x, recover, solution)
         if recover:
             if solved:
@@ -777,7 +836,7 @@ class RTIController:
     def _record(self, info, feedback_ns: int) -> None:
         self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
                             int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1],
-                            self._solved_l1, self._presolve_iterations)
+                            self._solved_l1, self._presolve_iterations, int(self._pred_arrays["used"][0]))
 
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:

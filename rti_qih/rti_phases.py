@@ -2,7 +2,8 @@
 
 :func:`prepare` and :func:`feedback` are the compiled forms of ``RTIController._prepare`` and
 ``RTIController._solve_at(x, recover=True)`` plus the record of the step: shift, linearisation,
-QP value write, OSQP matrix update, presolve, state embedding, warm start, ADMM, solution read,
+QP value write, OSQP matrix update, presolve with its tangential predictor (rti_qih.predictor),
+state embedding, the predictor's verified use, warm start, ADMM, solution read,
 fallback, penalty-weight adaptation and the record all run without returning to Python; with the
 fine polytope also its facet selection, the solution check with its reselections and second solves,
 the projection of the terminal node and the facets' multiplier (rti_qih.fine_polytope's kernels).  OSQP is
@@ -23,6 +24,7 @@ from numba import types
 from numba.experimental import structref
 
 from rti_qih import osqp_native as native
+from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, check_solution, enforced_facets, facet_multiplier,
                                    relax_far_facets, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
@@ -109,6 +111,7 @@ WORKSPACE_FIELDS = (
     "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
     "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
+    "pred", "rec_predicted",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -375,7 +378,9 @@ def _fall_back(ws, x, restart):
 @nb.njit(cache=True)
 def prepare(ws):
     """Preparation phase (as RTIController._prepare): shift, linearise, OSQP matrix update and,
-    with presolve and a plan, the solve at the predicted state."""
+    with presolve and a plan, the solve at the predicted state and, when it is solved, the
+    feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
+    stands, after the fine polytope's reselections)."""
     ist = ws.istate
     shifted = ist[I_SHIFT_PENDING] != 0
     if shifted:
@@ -391,6 +396,7 @@ def prepare(ws):
     native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
     ist[I_PRESOLVE_ITERATIONS] = 0
+    ws.pred.n_active[0] = 0
     if ws.presolve and ist[I_HAS_PLAN]:
         if shifted:
             ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
@@ -406,40 +412,61 @@ def prepare(ws):
                 iterations = _check_terminal(ws)[0]
             ist[I_PRESOLVE_ITERATIONS] = iterations
             ist[I_PRESOLVED] = 1 if ws.osqp_status[0] == SOLVED else 0
+            if ist[I_PRESOLVED]:  # the tangential predictor of the feedback (rti_qih.predictor)
+                predictor.setup(ws.pred, ws.sol_x, ws.sol_y, ws.Px_s, ws.Ax_s, ws.l_s, ws.u_s)
 
 
 @nb.njit(cache=True)
 def feedback(ws):
-    """Feedback phase at the measured state ``ws.x_in`` (nx,) (as RTIController.feedback): solve,
-    apply or fall back, adapt the L1 weights, record the step.  Returns the record slot, or -1
-    (nothing done) when the state is not finite."""
+    """Feedback phase at the measured state ``ws.x_in`` (nx,) (as RTIController.feedback): after a
+    presolve (and no switch to the recovery weights now) the predictor's point when it passes
+    OSQP's termination test (rti_qih.predictor.predict) and, with the fine polytope, its terminal
+    node stays in the carried cap (check_solution, the first check of _check_terminal; its projection
+    applies), else solve; apply or fall back, adapt the L1 weights, record the step.  Returns the
+    record slot, or -1 (nothing done) when the state is not finite."""
     x = ws.x_in
     if not _finite_sum(x):
         return -1
-    fs, ist = ws.fstate, ws.istate
+    fs, ist, pr = ws.fstate, ws.istate, ws.pred
     violation = embed(ws, x)
     fs[F_VIOLATION] = violation
-    if violation > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
+    recovering = violation > ws.recovery_threshold and not _at(ws, ws.recovery_weights)
+    if recovering:
         enter_recovery(ws)
     fs[F_SOLVED_L1] = fs[F_W_PATH]
-    native.update_bounds(ws.solver, ws.l_s, ws.u_s)
-    if ist[I_PRESOLVED]:
-        interval = ws.check_termination[0]
-        if interval > 1:
-            ws.check_termination[0] = 1
-            native.solve(ws.solver)
-            ws.check_termination[0] = interval
+    pr.used[0] = 0
+    if ist[I_PRESOLVED] and not recovering and predictor.predict(pr, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s):
+        pr.used[0] = 1
+        if ws.fine:  # the predicted terminal node against P_fine, as a solver's (_check_terminal's first check)
+            _copy(ws.chk_z, pr.z)
+            _copy(ws.chk_y, pr.y)
+            if check_solution(ws.chk_z, ws.D, ws.us.shape[0] * (ws.xs.shape[1] + ws.us.shape[1]),
+                              ws.xs[ws.us.shape[0]], ws.yN, ws.JN, ws.geometry, ws.igeometry,
+                              ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y, ws.top_H, ws.top_h,
+                              ws.top_id, ws.check_work, ws.sel_iwork):
+                pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
+    if pr.used[0]:
+        status, iterations, solve_time = SOLVED, 0, 0.0
+        solved = _apply_solution(ws, ws.chk_z, ws.chk_y) if ws.fine else _apply_solution(ws, pr.z, pr.y)
+    else:
+        native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+        if ist[I_PRESOLVED]:
+            interval = ws.check_termination[0]
+            if interval > 1:
+                ws.check_termination[0] = 1
+                native.solve(ws.solver)
+                ws.check_termination[0] = interval
+            else:
+                native.solve(ws.solver)
         else:
-            native.solve(ws.solver)
-    else:
-        _solve_warm(ws)
-    status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
-    if ws.fine and status == SOLVED:
-        iterations, solve_time = _check_terminal(ws)
-        status = ws.osqp_status[0]
-        solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
-    else:
-        solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
+            _solve_warm(ws)
+        status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
+        if ws.fine and status == SOLVED:
+            iterations, solve_time = _check_terminal(ws)
+            status = ws.osqp_status[0]
+            solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
+        else:
+            solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
     if solved:
         ist[I_STATUS] = status
         if not _at(ws, ws.exact_weights) and violation <= ws.recovery_threshold:
@@ -465,5 +492,6 @@ def feedback(ws):
     _copy(ws.rec_plan_xN[i], ws.xs[ws.xs.shape[0] - 1])
     ws.rec_slack_l1[i] = fs[F_SOLVED_L1]
     ws.rec_presolve_iterations[i] = ist[I_PRESOLVE_ITERATIONS]
+    ws.rec_predicted[i] = pr.used[0]
     ws.rec_count[0] += 1
     return i

@@ -71,7 +71,9 @@ def test_presolve_matches(controller, config):
         np.testing.assert_array_equal(run["status_c"], run["status_py"])
         np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
         np.testing.assert_array_equal(c.records.view("presolve_iterations"), python.records.view("presolve_iterations"))
+        np.testing.assert_array_equal(c.records.view("predicted"), python.records.view("predicted"))
         assert run["iter_py"].max() <= 10 and np.all(python.records.view("presolve_iterations") > 0)
+        assert python.records.view("predicted").mean() > 0.5  # the C predictor's path is covered
 
 
 def test_simulate_runs_the_c_controller(pair):
@@ -107,6 +109,8 @@ def test_fine_polytope_terminal_set_matches(controller, config, index, presolve)
     assert run["max_rel_input_error"] == 0.0
     np.testing.assert_array_equal(run["status_c"], run["status_py"])
     np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+    np.testing.assert_array_equal(c.records.view("predicted"), python.records.view("predicted"))
+    assert not presolve or python.records.view("predicted").mean() > 0.5
     assert python._reselections > 0 or controller != "A" or config != "realtime"
 
 

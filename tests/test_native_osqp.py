@@ -15,7 +15,8 @@ from rti_qih.rti import RTIController
 from rti_qih import terminal as T
 
 STATES = robot_arm_cart.table1_states()
-RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations")
+RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations",
+           "predicted")
 native = pytest.mark.skipif(osqp_native.abi_problem() is not None,
                             reason=f"OSQP's C API not usable here: {osqp_native.abi_problem()}")
 
@@ -67,6 +68,8 @@ def test_table1_loops_identical(controller, config, steps, presolve):
     start-ups): the same inputs, statuses, ADMM and presolve iterations, slacks and plans, bit for bit."""
     c, _ = _lockstep(robot_problem(controller, config), STATES, steps, presolve=presolve, split=presolve)
     assert np.all(c.records.view("status") == 1)
+    if presolve:  # the identity covers the tangential predictor's path (rti_qih.predictor) and its fallback
+        assert c.records.view("predicted").mean() > 0.5
 
 
 @native
@@ -80,6 +83,7 @@ def test_fine_polytope_loops_identical(controller, config, states, steps, presol
                      polytope="polytope")
     assert c.fine is not None and np.all(c.records.view("status") == 1)
     assert c._reselections > 0 or controller != "A"
+    assert not presolve or 0.5 < c.records.view("predicted").mean() < 1.0
 
 
 def test_default_controller_is_compiled():
@@ -192,14 +196,14 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
 
 # -- allocation ---------------------------------------------------------------------------------
 @native
-@pytest.mark.parametrize("terminal", ["ellipsoid", "polytope"])
-def test_no_per_step_allocation_and_complete_records(terminal):
+@pytest.mark.parametrize("terminal, presolve", [("ellipsoid", False), ("polytope", False), ("polytope", True)])
+def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, split into prepare and
-    feedback; the ellipsoid row and the fine polytope): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
+    feedback; the ellipsoid row and the fine polytope, the latter also with presolve and its predictor): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
     no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
     step), and every step recorded."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, terminal, record_capacity=1000)
+    ctrl = RTIController(ocp, terminal, record_capacity=1000, presolve=presolve)
     assert ctrl.compiled
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
@@ -221,8 +225,12 @@ def test_no_per_step_allocation_and_complete_records(terminal):
     assert growth < 800  # bytes
     rec = ctrl.records
     assert rec.count == 1000
-    for name in ("prepare_ns", "feedback_ns", "osqp_solve_ns", "iterations"):
+    admm = rec.view("predicted") == 0  # the predictor's steps run no ADMM (presolve)
+    assert admm.all() or (presolve and 0.5 < 1.0 - admm.mean() < 1.0)
+    for name in ("prepare_ns", "feedback_ns"):
         assert np.all(rec.view(name) > 0), name
+    for name in ("osqp_solve_ns", "iterations"):
+        assert np.all(rec.view(name)[admm] > 0) and np.all(rec.view(name)[~admm] == 0), name
     status = rec.view("status")
     unsolved = np.nonzero(status != 1)[0]  # the fine polytope: the shifted plan just after a jump to a new state
     assert np.all(unsolved % 250 <= 2) and np.all(status[unsolved] == -1) and len(unsolved) <= (0 if terminal ==

@@ -765,6 +765,249 @@ static void enter_recovery(void)
     osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
 }
 
+#if RTI_PRESOLVE
+/* --- the presolve's verified tangential predictor (rti_qih/predictor.py, the same operations in the
+ * same order): setup after a solved presolve, predict in the feedback ------------------------------ */
+#define PRED_INACTIVE 0
+#define PRED_EQUALITY 1
+#define PRED_UPPER 2
+#define PRED_LOWER 3
+static double pred_L[RTI_NV * RTI_PRED_BMAX];         /* Cholesky factors of P's diagonal blocks */
+static double pred_W[RTI_NV * RTI_NV], pred_S[RTI_NV * RTI_NV]; /* L^-1 A_a' by rows; Cholesky of S */
+static int pred_S_first[RTI_NV];                      /* S's envelope: the first nonzero of each row */
+static double pred_Y[RTI_NV * RTI_NX], pred_Z[RTI_NV * RTI_NX]; /* dy_a/db, dz/db */
+static double pred_zb[RTI_NV], pred_yb[RTI_NV], pred_lb[RTI_NX]; /* the presolve's solution, x0 bounds */
+static double pred_z[RTI_NV], pred_y[RTI_NC], pred_Az[RTI_NC], pred_Aty[RTI_NV], pred_Pz[RTI_NV];
+static int pred_n_active, pred_used, pred_active[RTI_NV], pred_kind[RTI_NC];
+static int pred_block_rows[RTI_PRED_NB * RTI_NV], pred_block_count[RTI_PRED_NB], pred_block_mark[RTI_PRED_NB];
+
+static int pred_factor_p_blocks(void)
+{
+    int b, i, j, k, c, p;
+    for (b = 0; b < RTI_PRED_NB; ++b) {
+        const int s = rti_pred_block_start[b], e = rti_pred_block_start[b + 1];
+        for (i = s; i < e; ++i)
+            for (j = 0; j < e - s; ++j) pred_L[i * RTI_PRED_BMAX + j] = 0.0;
+        for (c = s; c < e; ++c)
+            for (p = rti_pred_P_indptr[c]; p < rti_pred_P_indptr[c + 1]; ++p)
+                pred_L[c * RTI_PRED_BMAX + rti_pred_P_indices[p] - s] = Px_s[p];
+        for (j = 0; j < e - s; ++j) {
+            const double diag = pred_L[(s + j) * RTI_PRED_BMAX + j];
+            double d = diag;
+            for (k = 0; k < j; ++k) d -= pred_L[(s + j) * RTI_PRED_BMAX + k] * pred_L[(s + j) * RTI_PRED_BMAX + k];
+            if (!(d > RTI_PRED_PIVOT_TOL * diag)) return 0;
+            d = sqrt(d);
+            pred_L[(s + j) * RTI_PRED_BMAX + j] = d;
+            for (i = j + 1; i < e - s; ++i) {
+                double v = pred_L[(s + i) * RTI_PRED_BMAX + j];
+                for (k = 0; k < j; ++k) v -= pred_L[(s + i) * RTI_PRED_BMAX + k] * pred_L[(s + j) * RTI_PRED_BMAX + k];
+                pred_L[(s + i) * RTI_PRED_BMAX + j] = v / d;
+            }
+        }
+    }
+    return 1;
+}
+
+/* predictor.setup: the active set of the solution (z, y) of the prepared QP and its sensitivity. */
+static int pred_setup(const double *z, const double *yv)
+{
+    int r, k = 0, a, b, c, t, t2, i, j, p;
+    pred_n_active = 0;
+    for (i = 0; i < RTI_NX; ++i)
+        if (l_s[i] != u_s[i]) return 0;
+    if (!pred_factor_p_blocks()) return 0;
+    for (r = 0; r < RTI_NC; ++r) {
+        int kind = PRED_INACTIVE;
+        if (l_s[r] == u_s[r]) kind = PRED_EQUALITY;
+        else if (yv[r] > RTI_PRED_ACTIVE_DUAL_TOL) kind = PRED_UPPER;
+        else if (yv[r] < -RTI_PRED_ACTIVE_DUAL_TOL) kind = PRED_LOWER;
+        pred_kind[r] = kind;
+        if (kind != PRED_INACTIVE) {
+            const double bound = kind == PRED_UPPER ? u_s[r] : l_s[r];
+            if (k == RTI_NV || !(fabs(bound) < RTI_PRED_INFINITE_BOUND)) return 0;
+            pred_active[k] = r;
+            pred_yb[k] = yv[r];
+            ++k;
+        }
+    }
+    for (b = 0; b < RTI_PRED_NB; ++b) {
+        pred_block_count[b] = 0;
+        pred_block_mark[b] = -1;
+    }
+    for (a = 0; a < k; ++a) {
+        r = pred_active[a];
+        for (p = rti_pred_row_ptr[r]; p < rti_pred_row_ptr[r + 1]; ++p) {
+            b = rti_pred_col_block[rti_pred_row_col[p]];
+            if (pred_block_mark[b] != a) {
+                pred_block_mark[b] = a;
+                pred_block_rows[b * RTI_NV + pred_block_count[b]] = a;
+                pred_block_count[b] += 1;
+                for (c = rti_pred_block_start[b]; c < rti_pred_block_start[b + 1]; ++c) pred_W[a * RTI_NV + c] = 0.0;
+            }
+        }
+        for (p = rti_pred_row_ptr[r]; p < rti_pred_row_ptr[r + 1]; ++p)
+            pred_W[a * RTI_NV + rti_pred_row_col[p]] = Ax_s[rti_pred_row_pos[p]];
+    }
+    for (b = 0; b < RTI_PRED_NB; ++b) {
+        const int s = rti_pred_block_start[b], e = rti_pred_block_start[b + 1];
+        for (t = 0; t < pred_block_count[b]; ++t) {
+            double *w = pred_W + pred_block_rows[b * RTI_NV + t] * RTI_NV;
+            for (i = 0; i < e - s; ++i) {
+                double v = w[s + i];
+                for (j = 0; j < i; ++j) v -= pred_L[(s + i) * RTI_PRED_BMAX + j] * w[s + j];
+                w[s + i] = v / pred_L[(s + i) * RTI_PRED_BMAX + i];
+            }
+        }
+    }
+    for (a = 0; a < k; ++a) pred_S_first[a] = a;
+    for (b = 0; b < RTI_PRED_NB; ++b)
+        for (t = 0; t < pred_block_count[b]; ++t) {
+            const int first = pred_block_rows[b * RTI_NV];
+            a = pred_block_rows[b * RTI_NV + t];
+            if (first < pred_S_first[a]) pred_S_first[a] = first;
+        }
+    for (a = 0; a < k; ++a)
+        for (c = pred_S_first[a]; c <= a; ++c) pred_S[a * RTI_NV + c] = 0.0;
+    for (b = 0; b < RTI_PRED_NB; ++b) {
+        const int s = rti_pred_block_start[b], e = rti_pred_block_start[b + 1];
+        for (t = 0; t < pred_block_count[b]; ++t) {
+            a = pred_block_rows[b * RTI_NV + t];
+            for (t2 = 0; t2 <= t; ++t2) {
+                double acc = 0.0;
+                c = pred_block_rows[b * RTI_NV + t2];
+                for (i = s; i < e; ++i) acc += pred_W[a * RTI_NV + i] * pred_W[c * RTI_NV + i];
+                pred_S[a * RTI_NV + c] += acc;
+            }
+        }
+    }
+    for (j = 0; j < k; ++j) {
+        const double diag = pred_S[j * RTI_NV + j];
+        double d = diag;
+        for (t = pred_S_first[j]; t < j; ++t) d -= pred_S[j * RTI_NV + t] * pred_S[j * RTI_NV + t];
+        if (!(d > RTI_PRED_PIVOT_TOL * diag)) return 0;
+        d = sqrt(d);
+        pred_S[j * RTI_NV + j] = d;
+        for (i = j + 1; i < k; ++i)
+            if (pred_S_first[i] <= j) {
+                double v = pred_S[i * RTI_NV + j];
+                const int t0 = pred_S_first[i] > pred_S_first[j] ? pred_S_first[i] : pred_S_first[j];
+                for (t = t0; t < j; ++t) v -= pred_S[i * RTI_NV + t] * pred_S[j * RTI_NV + t];
+                pred_S[i * RTI_NV + j] = v / d;
+            }
+    }
+    for (i = 0; i < RTI_NX; ++i) {
+        for (a = 0; a < k; ++a) {
+            double v = a == i ? -1.0 : 0.0;
+            for (t = pred_S_first[a]; t < a; ++t) v -= pred_S[a * RTI_NV + t] * pred_Y[t * RTI_NX + i];
+            pred_Y[a * RTI_NX + i] = v / pred_S[a * RTI_NV + a];
+        }
+        for (a = k - 1; a >= 0; --a) {
+            double v = pred_Y[a * RTI_NX + i];
+            for (t = a + 1; t < k; ++t)
+                if (pred_S_first[t] <= a) v -= pred_S[t * RTI_NV + a] * pred_Y[t * RTI_NX + i];
+            pred_Y[a * RTI_NX + i] = v / pred_S[a * RTI_NV + a];
+        }
+    }
+    for (b = 0; b < RTI_PRED_NB; ++b) {
+        const int s = rti_pred_block_start[b], e = rti_pred_block_start[b + 1];
+        for (c = s; c < e; ++c)
+            for (i = 0; i < RTI_NX; ++i) {
+                double acc = 0.0;
+                for (t = 0; t < pred_block_count[b]; ++t) {
+                    a = pred_block_rows[b * RTI_NV + t];
+                    acc += pred_W[a * RTI_NV + c] * pred_Y[a * RTI_NX + i];
+                }
+                pred_Z[c * RTI_NX + i] = acc;
+            }
+        for (i = 0; i < RTI_NX; ++i) {
+            for (c = e - 1; c >= s; --c) {
+                double v = pred_Z[c * RTI_NX + i];
+                for (j = c + 1; j < e; ++j) v -= pred_L[j * RTI_PRED_BMAX + c - s] * pred_Z[j * RTI_NX + i];
+                pred_Z[c * RTI_NX + i] = v / pred_L[c * RTI_PRED_BMAX + c - s];
+            }
+            for (c = s; c < e; ++c) pred_Z[c * RTI_NX + i] = -pred_Z[c * RTI_NX + i];
+        }
+    }
+    for (c = 0; c < RTI_NV; ++c) pred_zb[c] = z[c];
+    for (i = 0; i < RTI_NX; ++i) pred_lb[i] = l_s[i];
+    pred_n_active = k;
+    return k;
+}
+
+/* predictor.predict: the predicted solution (pred_z, pred_y) at the embedded state; 1 when it passes
+ * OSQP's termination test. */
+static int pred_predict(void)
+{
+    const OSQPSettings *st = SOLVER->settings;
+    const int k = pred_n_active;
+    double prim = 0.0, norm_Az = 0.0, norm_zt = 0.0, support = 0.0;
+    double dual = 0.0, norm_q = 0.0, norm_Aty = 0.0, norm_Pz = 0.0, zPz = 0.0, qz = 0.0, gap;
+    int a, c, i, p, r;
+    if (k == 0) return 0;
+    for (c = 0; c < RTI_NV; ++c) {
+        double acc = pred_zb[c];
+        for (i = 0; i < RTI_NX; ++i) acc += pred_Z[c * RTI_NX + i] * (l_s[i] - pred_lb[i]);
+        pred_z[c] = acc;
+    }
+    for (r = 0; r < RTI_NC; ++r) pred_y[r] = 0.0;
+    for (a = 0; a < k; ++a) {
+        double acc = pred_yb[a];
+        int kind;
+        for (i = 0; i < RTI_NX; ++i) acc += pred_Y[a * RTI_NX + i] * (l_s[i] - pred_lb[i]);
+        r = pred_active[a];
+        kind = pred_kind[r];
+        if ((kind == PRED_UPPER && acc < 0.0) || (kind == PRED_LOWER && acc > 0.0)) return 0;
+        pred_y[r] = acc;
+    }
+    for (r = 0; r < RTI_NC; ++r) pred_Az[r] = 0.0;
+    for (c = 0; c < RTI_NV; ++c) pred_Pz[c] = 0.0;
+    for (c = 0; c < RTI_NV; ++c) {
+        double acc = 0.0;
+        for (p = rti_pred_A_indptr[c]; p < rti_pred_A_indptr[c + 1]; ++p) {
+            r = rti_pred_A_indices[p];
+            pred_Az[r] += Ax_s[p] * pred_z[c];
+            acc += Ax_s[p] * pred_y[r];
+        }
+        pred_Aty[c] = acc;
+    }
+    for (c = 0; c < RTI_NV; ++c)
+        for (p = rti_pred_P_indptr[c]; p < rti_pred_P_indptr[c + 1]; ++p) {
+            r = rti_pred_P_indices[p];
+            pred_Pz[r] += Px_s[p] * pred_z[c];
+            if (r != c) pred_Pz[c] += Px_s[p] * pred_z[r];
+        }
+    for (r = 0; r < RTI_NC; ++r) {
+        const int kind = pred_kind[r];
+        double zt;
+        if (kind == PRED_UPPER) {
+            zt = u_s[r];
+            support += u_s[r] * pred_y[r];
+        } else if (kind == PRED_INACTIVE) {
+            zt = dmin(dmax(pred_Az[r], l_s[r]), u_s[r]);
+        } else { /* equality (l = u) or lower-active (y <= 0): u'max(y, 0) + l'min(y, 0) = l y */
+            zt = l_s[r];
+            support += l_s[r] * pred_y[r];
+        }
+        prim = dmax(prim, fabs(pred_Az[r] - zt));
+        norm_Az = dmax(norm_Az, fabs(pred_Az[r]));
+        norm_zt = dmax(norm_zt, fabs(zt));
+    }
+    for (c = 0; c < RTI_NV; ++c) {
+        dual = dmax(dual, fabs(pred_Pz[c] + q_s[c] + pred_Aty[c]));
+        norm_q = dmax(norm_q, fabs(q_s[c]));
+        norm_Aty = dmax(norm_Aty, fabs(pred_Aty[c]));
+        norm_Pz = dmax(norm_Pz, fabs(pred_Pz[c]));
+        zPz += pred_Pz[c] * pred_z[c];
+        qz += q_s[c] * pred_z[c];
+    }
+    if (!(prim < st->eps_abs + st->eps_rel * dmax(norm_Az, norm_zt))) return 0;
+    if (!(dual < st->eps_abs + st->eps_rel * dmax(norm_q, dmax(norm_Aty, norm_Pz)))) return 0;
+    gap = zPz + qz + support;
+    if (!(fabs(gap) < st->eps_abs + st->eps_rel * dmax(fabs(zPz), dmax(fabs(qz), fabs(support))))) return 0;
+    return 1;
+}
+#endif
+
 static int solve(void);
 
 int rti_prepare(void)
@@ -810,6 +1053,7 @@ int rti_prepare(void)
     presolved = 0;
     info.presolve_iterations = 0;
 #if RTI_PRESOLVE  /* the QP at the predicted state; the feedback continues from its iterates */
+    pred_n_active = 0;
     if (has_plan) {
         if (shifted) rti_simulate(x_last, u_apply, rti_h, RTI_M, x_pred);
         else memcpy(x_pred, xs, sizeof x_pred);
@@ -824,6 +1068,7 @@ int rti_prepare(void)
 #endif
                 presolved = st == OSQP_SOLVED;
             }
+            if (presolved) pred_setup(SOLVER->solution->x, SOLVER->solution->y); /* the feedback's predictor */
             info.presolve_iterations = info.iterations;
         }
     }
@@ -889,33 +1134,58 @@ void rti_set_clock(double (*now_s)(void))
 int rti_feedback(const double *x, double *u)
 {
     double violation;
-    int i, status;
+    int i, status, recovering;
     if (!finite_state(x)) {
         for (i = 0; i < RTI_NU; ++i) u[i] = has_plan ? clip(us[i], rti_u_min[i], rti_u_max[i]) : 0.0;
         info.status = RTI_BAD_STATE;
         return RTI_BAD_STATE;
     }
     violation = embed(x);
-    if (violation > rti_recovery_threshold && !at_recovery()) enter_recovery();
+    recovering = violation > rti_recovery_threshold && !at_recovery();
+    if (recovering) enter_recovery();
     info.slack_l1 = w_path;
-    osqp_update_data_vec(SOLVER, 0, l_s, u_s);
-    if (presolved) { /* continue ADMM from the presolve's iterates, a check at every iteration */
-        const OSQPInt interval = SOLVER->settings->check_termination;
-        if (interval > 1) SOLVER->settings->check_termination = 1;
-        status = solve();
-        SOLVER->settings->check_termination = interval;
-    } else {
-        osqp_warm_start(SOLVER, z_ws, y_ws);
-        status = solve();
-    }
-    memcpy(x_last, x, sizeof x_last);
-#if RTI_FINE_POLYTOPE
-    if (status == OSQP_SOLVED) status = check_terminal(status);
+#if RTI_PRESOLVE  /* the presolve's verified tangential predictor (pred_predict) */
+    pred_used = 0;
+    if (presolved && !recovering && pred_predict()) {
+        pred_used = 1;
+#if RTI_FINE_POLYTOPE  /* its terminal node against P_fine, as a solver's (check_terminal's first check) */
+        {
+            double xn[RTI_NX], ylin[RTI_NX];
+            memcpy(zsol, pred_z, sizeof zsol);
+            memcpy(ysol, pred_y, sizeof ysol);
+            if (check_solution(xn, ylin)) pred_used = 0; /* it left the carried cap: ADMM reselects */
+        }
 #endif
+    }
+    info.predicted = pred_used;
+    if (pred_used) {
+        status = OSQP_SOLVED;
+        info.iterations = 0;
+        memcpy(x_last, x, sizeof x_last);
+    } else
+#endif
+    {
+        osqp_update_data_vec(SOLVER, 0, l_s, u_s);
+        if (presolved) { /* continue ADMM from the presolve's iterates, a check at every iteration */
+            const OSQPInt interval = SOLVER->settings->check_termination;
+            if (interval > 1) SOLVER->settings->check_termination = 1;
+            status = solve();
+            SOLVER->settings->check_termination = interval;
+        } else {
+            osqp_warm_start(SOLVER, z_ws, y_ws);
+            status = solve();
+        }
+        memcpy(x_last, x, sizeof x_last);
+#if RTI_FINE_POLYTOPE
+        if (status == OSQP_SOLVED) status = check_terminal(status);
+#endif
+    }
     info.osqp_status = status;
     if (status == OSQP_SOLVED) {
 #if RTI_FINE_POLYTOPE
         const double *zhat = zsol;
+#elif RTI_PRESOLVE
+        const double *zhat = pred_used ? pred_z : SOLVER->solution->x;
 #else
         const double *zhat = SOLVER->solution->x;
 #endif
@@ -930,6 +1200,8 @@ int rti_feedback(const double *x, double *u)
                 total += dmax(y[RTI_ROW_TERM + i] * rti_E[RTI_ROW_TERM + i] / rti_cost_scaling, 0.0);
             mu = total / term_norm;
         }
+#elif RTI_PRESOLVE
+        memcpy(y, pred_used ? pred_y : SOLVER->solution->y, sizeof y);
 #else
         memcpy(y, SOLVER->solution->y, sizeof y);
 #endif

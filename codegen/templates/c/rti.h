@@ -37,6 +37,7 @@ typedef struct {
     long steps;        /* feedback calls since the last start */
     double slack_l1;   /* the path rows' L1 weight of the last QP (below rti_slack_l1 while recovering) */
     int presolve_iterations; /* ADMM iterations of the last prepare's presolve (0: none) */
+    int predicted;     /* 1: the last feedback used the presolve's verified tangential predictor (0 iterations) */
 } rti_info_t;
 
 /* Load the plan baked in at export time; returns 0, or OSQP's error code. */
