@@ -11,6 +11,9 @@ Kernels emitted (shapes: nx states, nu inputs, nw = nx + nu, nh path functions, 
     f_fwd(x, u, p, D, out, dout)             dout (nx, nw) = f_x D + f_u [0 I]  (forward sensitivity)
     path(x, p, out) / path_jac(x, p, out, dx) / path_fwd(x, p, D, out, dout)
     stage_output(kind, x, u, p, y) / stage_output_jac(..., y, dx, du) / stage_output_fwd(..., D, y, dy)
+    stage(kind, x, u, p, D, c, W, w_diag, k, dk, wx, wu) / stage_dy(..., k, dk, dy, wx, wu)
+        one RK4 stage in one straight-line kernel: k = f, dk = f_x D + f_u [0 I] (, dy), and the
+        stage cost's vector-Jacobian products wx = 2c y_x' W y, wu = 2c y_u' W y; returns c y' W y
         kind 0: y = (x, u)            (quadratic stage cost, controller B)
         kind 1: y = (Phi(x), v(x, u)) (feedback-linearised cost (22a), controller A)
     terminal_output_jac(kind, x, p, y, dx)    kind 0: y = x; kind 1: y = Phi(x)   (22b)
@@ -146,12 +149,80 @@ def forward_sensitivity_assignments(exprs, sym: _Symbols, uses_u: bool) -> list:
             + [(f"dout[{i}, {j}]", dw[i, j]) for i in range(n) for j in range(sym.nw)])
 
 
-def _dispatch(name, args, doc, branches):
-    """A kernel selecting one of several generated kernels by an integer ``kind``."""
+def stage_program(rhs, output, sym: _Symbols, with_dy: bool) -> tuple[list, list]:
+    """Straight-line program of one RK4 stage with sensitivities at the stage point X (``x``) with
+    sensitivity D = dX/dw: k = f(X, u) (nx,) and dk = f_x D + f_u [0 I] (nx, nw); with ``with_dy``
+    the output sensitivity dy = y_x D + y_u [0 I] (ny, nw); the stage cost's vector-Jacobian
+    products wx = 2c y_x' W y (nx,), wu = 2c y_u' W y (nu,) of the output y = output(X, u) (ny,).
+
+    Returns (before, after), lists of [(name, expr)] around the weighting of
+    :func:`weighted_residual` (which reads the locals ``y_i`` and sets ``r_i = 2c (W y)_i``):
+    ``before`` computes the temporaries, ``k[i]``, ``dk[i, j]`` (, ``dy[i, j]``) and the locals
+    ``y_i``; ``after`` the temporaries that read ``r_i`` and ``wx[j]``, ``wu[j]``.  One
+    common-subexpression elimination covers all of it, so f, the output and the products share
+    their temporaries; no loop, no array but D, the inputs and the outputs."""
+    n = len(output)
+    rename = {"out": "k", "dout": "dk"}
+    dynamics = [(rename[t.split("[")[0]] + t[t.index("["):], e)
+                for t, e in forward_sensitivity_assignments(rhs, sym, True)]
+    if with_dy:
+        dynamics += [("dy" + t[t.index("["):], e) for t, e in forward_sensitivity_assignments(output, sym, True)
+                     if t.startswith("dout")]
+    e = sp.Matrix(sym(output))
+    r = [sp.Symbol(f"r_{i}", real=True) for i in range(n)]
+    wx = e.jacobian(sym.x).T * sp.Matrix(r)
+    wu = e.jacobian(sym.u).T * sp.Matrix(r)
+    first = dynamics + [(f"y_{i}", e[i]) for i in range(n)]
+    products = [(f"wx[{j}]", wx[j]) for j in range(sym.nx)] + [(f"wu[{j}]", wu[j]) for j in range(sym.nu)]
+    temps, reduced = sp.cse([sp.sympify(v) for _, v in first + products], symbols=sp.numbered_symbols("t"),
+                            optimizations="basic")
+    late = set(r)
+    before, after = [], []
+    for name, value in temps:  # in dependency order: a temporary reading r_i goes after the weighting
+        if value.free_symbols & late:
+            late.add(name)
+            after.append((name, value))
+        else:
+            before.append((name, value))
+    before += [(name, value) for (name, _), value in zip(first, reduced[:len(first)])]
+    after += [(name, value) for (name, _), value in zip(products, reduced[len(first):])]
+    return before, after
+
+
+def weighted_residual(ny: int, weight, used_r) -> tuple[list, list, list, str]:
+    """Statements [(name, text)] of the stage-cost weighting from the locals y_i: (wy_i = (W y)_i
+    for a diagonal W, the same for a full W, r_i = 2c wy_i for the r_i in ``used_r``) and the text
+    of the value c y' W y.  ``weight(a, b)`` prints W[a, b].  Both printers emit these words, so the
+    Numba and C kernels evaluate the same operations in the same order."""
+    diag = [(f"wy_{a}", f"{weight(a, a)}*y_{a}") for a in range(ny)]
+    full = [(f"wy_{a}", " + ".join(f"{weight(a, b)}*y_{b}" for b in range(ny))) for a in range(ny)]
+    r = [(f"r_{a}", f"2.0*c*wy_{a}") for a in range(ny) if f"r_{a}" in used_r]
+    value = "c*(" + " + ".join(f"wy_{a}*y_{a}" for a in range(ny)) + ")"
+    return diag, full, r, value
+
+
+def _stage_kernel(name, doc, rhs, output, sym: _Symbols, with_dy: bool):
+    """The Numba kernel of :func:`stage_program`; returns c F = c y' W y."""
+    before, after = stage_program(rhs, output, sym, with_dy)
+    used = {str(s) for _, v in after for s in v.free_symbols}
+    diag, full, r, value = weighted_residual(len(output), lambda a, b: f"W[{a}, {b}]", used)
+    body = [f"    {n} = {_PRINTER.doprint(v)}" for n, v in before]
+    body += ["    if w_diag:"] + [f"        {n} = {t}" for n, t in diag]
+    body += ["    else:"] + [f"        {n} = {t}" for n, t in full]
+    body += [f"    {n} = {t}" for n, t in r]
+    body += [f"    {n} = {_PRINTER.doprint(v)}" for n, v in after]
+    body.append(f"    return {value}")
+    args = ", ".join(["x", "u", "p", "D", "c", "W", "w_diag", "k", "dk"] + (["dy"] if with_dy else []) + ["wx", "wu"])
+    return ["", "", _INLINE, f"def {name}({args}):", f'    """{doc}"""'] + body
+
+
+def _dispatch(name, args, doc, branches, returns=False):
+    """A kernel selecting one of several generated kernels by an integer ``kind`` (returning the
+    selected kernel's value when ``returns``)."""
     lines = ["", "", _INLINE, f"def {name}(kind, {', '.join(args)}):", f'    """{doc}"""']
     for i, (kind, call) in enumerate(branches):
         lines.append(f"    {'if' if i == 0 else 'elif'} kind == {kind}:")
-        lines.append(f"        {call}")
+        lines.append(f"        {'return ' if returns else ''}{call}")
     lines += ["    else:", f"        raise ValueError('{name}: unsupported kind')"]
     return lines
 
@@ -172,6 +243,9 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
         "",
         "import numba as nb",
         "import numpy as np",
+        "from numba.core import types as nb_types",
+        "from numba.extending import intrinsic",
+        "from numba.np.arrayobj import make_array, populate_array",
         "",
         f"NAME = {spec.name!r}",
         f"NX = {nx}",
@@ -238,6 +312,20 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
         lines += _dispatch(f"stage_output{suffix}", args,
                            f"Stage output{suffix} by kind (0 quadratic, 1 feedback-linearised).",
                            [(k, f"{n.format(s=suffix)}({', '.join(args)})") for k, n in stage])
+    outputs = [(KIND_QUADRATIC, "quadratic", "y = (x, u)", quad)]
+    if fl is not None:
+        outputs.append((KIND_FEEDBACK_LINEARISED, "fl", "y = (Phi(x), v(x, u)) of (22a)", list(fl.z) + list(fl.v_of_u)))
+    for suffix, with_dy in (("", False), ("_dy", True)):
+        doc = ("RK4 stage at X = x with sensitivity D (nx, nw), output {out}: k (nx,) = f, dk (nx, nw) = "
+               "f_x D + f_u [0 I]" + (", dy (ny, nw) = y_x D + y_u [0 I]" if with_dy else "")
+               + "; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y.")
+        for kind, tag, out, exprs in outputs:
+            lines += _stage_kernel(f"_stage_{tag}{suffix}", doc.format(out=out), spec.rhs, exprs, sym, with_dy)
+        args = ["x", "u", "p", "D", "c", "W", "w_diag", "k", "dk"] + (["dy"] if with_dy else []) + ["wx", "wu"]
+        lines += _dispatch(f"stage{suffix}", args, f"RK4 stage{' with dy' if with_dy else ''} by output kind "
+                           "(0 quadratic, 1 feedback-linearised); returns c y' W y.",
+                           [(kind, f"_stage_{tag}{suffix}({', '.join(args)})") for kind, tag, _, _ in outputs],
+                           returns=True)
     lines += _dispatch("terminal_output_jac", ["x", "p", "y", "dx"],
                        "Terminal output and its Jacobian by kind (0: x, 1: Phi(x)).",
                        [(k, f"{n.format(s='_jac')}(x, p, y, dx)") for k, n in term])

@@ -6,6 +6,9 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import types as nb_types
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 NAME = 'chen_allgower'
 NX = 2
@@ -190,6 +193,107 @@ def stage_output_fwd(kind, x, u, p, D, y, dy):
 
 
 @nb.njit(cache=True, inline='always')
+def _stage_quadratic(x, u, p, D, c, W, w_diag, k, dk, wx, wu):
+    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y."""
+    t0 = p[0] - 1.0
+    t1 = t0*x[0]
+    t2 = 4.0*t0
+    t3 = p[0] + t2*x[1]
+    t4 = t0*u[0]
+    t5 = t2*u[0]
+    k[0] = u[0]*(p[0] - t1) + x[1]
+    k[1] = t3*u[0] + x[0]
+    dk[0, 0] = -D[0, 0]*t4 + D[1, 0]
+    dk[0, 1] = -D[0, 1]*t4 + D[1, 1]
+    dk[0, 2] = -D[0, 2]*t4 + D[1, 2] + p[0] - t1
+    dk[1, 0] = D[0, 0] + D[1, 0]*t5
+    dk[1, 1] = D[0, 1] + D[1, 1]*t5
+    dk[1, 2] = D[0, 2] + D[1, 2]*t5 + t3
+    y_0 = x[0]
+    y_1 = x[1]
+    y_2 = u[0]
+    if w_diag:
+        wy_0 = W[0, 0]*y_0
+        wy_1 = W[1, 1]*y_1
+        wy_2 = W[2, 2]*y_2
+    else:
+        wy_0 = W[0, 0]*y_0 + W[0, 1]*y_1 + W[0, 2]*y_2
+        wy_1 = W[1, 0]*y_0 + W[1, 1]*y_1 + W[1, 2]*y_2
+        wy_2 = W[2, 0]*y_0 + W[2, 1]*y_1 + W[2, 2]*y_2
+    r_0 = 2.0*c*wy_0
+    r_1 = 2.0*c*wy_1
+    r_2 = 2.0*c*wy_2
+    wx[0] = r_0
+    wx[1] = r_1
+    wu[0] = r_2
+    return c*(wy_0*y_0 + wy_1*y_1 + wy_2*y_2)
+
+
+@nb.njit(cache=True, inline='always')
+def stage(kind, x, u, p, D, c, W, w_diag, k, dk, wx, wu):
+    """RK4 stage by output kind (0 quadratic, 1 feedback-linearised); returns c y' W y."""
+    if kind == 0:
+        return _stage_quadratic(x, u, p, D, c, W, w_diag, k, dk, wx, wu)
+    else:
+        raise ValueError('stage: unsupported kind')
+
+
+@nb.njit(cache=True, inline='always')
+def _stage_quadratic_dy(x, u, p, D, c, W, w_diag, k, dk, dy, wx, wu):
+    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I], dy (ny, nw) = y_x D + y_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y."""
+    t0 = p[0] - 1.0
+    t1 = t0*x[0]
+    t2 = 4.0*t0
+    t3 = p[0] + t2*x[1]
+    t4 = t0*u[0]
+    t5 = t2*u[0]
+    k[0] = u[0]*(p[0] - t1) + x[1]
+    k[1] = t3*u[0] + x[0]
+    dk[0, 0] = -D[0, 0]*t4 + D[1, 0]
+    dk[0, 1] = -D[0, 1]*t4 + D[1, 1]
+    dk[0, 2] = -D[0, 2]*t4 + D[1, 2] + p[0] - t1
+    dk[1, 0] = D[0, 0] + D[1, 0]*t5
+    dk[1, 1] = D[0, 1] + D[1, 1]*t5
+    dk[1, 2] = D[0, 2] + D[1, 2]*t5 + t3
+    dy[0, 0] = D[0, 0]
+    dy[0, 1] = D[0, 1]
+    dy[0, 2] = D[0, 2]
+    dy[1, 0] = D[1, 0]
+    dy[1, 1] = D[1, 1]
+    dy[1, 2] = D[1, 2]
+    dy[2, 0] = 0.0
+    dy[2, 1] = 0.0
+    dy[2, 2] = 1.0
+    y_0 = x[0]
+    y_1 = x[1]
+    y_2 = u[0]
+    if w_diag:
+        wy_0 = W[0, 0]*y_0
+        wy_1 = W[1, 1]*y_1
+        wy_2 = W[2, 2]*y_2
+    else:
+        wy_0 = W[0, 0]*y_0 + W[0, 1]*y_1 + W[0, 2]*y_2
+        wy_1 = W[1, 0]*y_0 + W[1, 1]*y_1 + W[1, 2]*y_2
+        wy_2 = W[2, 0]*y_0 + W[2, 1]*y_1 + W[2, 2]*y_2
+    r_0 = 2.0*c*wy_0
+    r_1 = 2.0*c*wy_1
+    r_2 = 2.0*c*wy_2
+    wx[0] = r_0
+    wx[1] = r_1
+    wu[0] = r_2
+    return c*(wy_0*y_0 + wy_1*y_1 + wy_2*y_2)
+
+
+@nb.njit(cache=True, inline='always')
+def stage_dy(kind, x, u, p, D, c, W, w_diag, k, dk, dy, wx, wu):
+    """RK4 stage with dy by output kind (0 quadratic, 1 feedback-linearised); returns c y' W y."""
+    if kind == 0:
+        return _stage_quadratic_dy(x, u, p, D, c, W, w_diag, k, dk, dy, wx, wu)
+    else:
+        raise ValueError('stage_dy: unsupported kind')
+
+
+@nb.njit(cache=True, inline='always')
 def terminal_output_jac(kind, x, p, y, dx):
     """Terminal output and its Jacobian by kind (0: x, 1: Phi(x))."""
     if kind == 0:
@@ -234,51 +338,64 @@ def terminal_law(kind, x, K, p, u):
 # ---------------------------------------------------------------------------------------------
 
 #: Scratch floats the largest ``*_work`` kernel needs.
-WORK = max(4 * NX + 4 * NX * NW + NX + NX * NW + NY + NY * NW, 5 * NX, NX + NX * NX, NX + NU)
+WORK = max(4 * NX + 4 * NX * NW + NX + NX * NW + 2 * NY * NW + NW, 5 * NX, NX + NX * NX, NX + NU)
+
+
+@intrinsic
+def _borrowed(typingctx, arr):
+    """A view of the array arr that holds no reference to its owner (null meminfo), valid while arr
+    lives.  The all-intervals kernel borrows its arguments so that the array views its inlined
+    kernels pass around carry no reference counting (an atomic operation each, which Numba's
+    pruning leaves in the stage loop once the loop body branches)."""
+    if not isinstance(arr, nb_types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        src = make_array(arr)(context, builder, value=args[0])
+        out = make_array(arr)(context, builder)
+        populate_array(out, data=src.data, shape=src.shape, strides=src.strides, itemsize=src.itemsize,
+                       meminfo=None)
+        return out._getvalue()
+
+    return arr(arr), codegen
 
 
 @nb.njit(cache=True, inline='always')
-def _accumulate_gradient(c, y, dy, W, w_diag, g):
-    """g += 2c dy' W y (nw,); returns c y' W y."""
-    val = 0.0
+def _accumulate_gradient(D, wx, wu, g):
+    """g += D' wx + [0; wu] (nw,): the stage's 2c dy' W y from its vector-Jacobian products
+    (D (nx, nw) the stage point's sensitivity)."""
+    for a in range(NW):
+        acc = wu[a - NX] if a >= NX else 0.0
+        for i in range(NX):
+            acc += D[i, a] * wx[i]
+        g[a] += acc
+
+
+@nb.njit(cache=True, inline='always')
+def _accumulate_hessian(c, dy, W, w_diag, H, wdy):
+    """H += 2c dy' W dy, upper triangle (nw, nw); wdy (ny, nw) scratch holding 2c W dy."""
     for r in range(NY):
-        wy = 0.0
         if w_diag:
-            wy = W[r, r] * y[r]
-        else:
-            for s_ in range(NY):
-                wy += W[r, s_] * y[s_]
-        val += wy * y[r]
-        t = 2.0 * c * wy
-        for a in range(NW):
-            g[a] += t * dy[r, a]
-    return c * val
-
-
-@nb.njit(cache=True, inline='always')
-def _accumulate_hessian(c, dy, W, w_diag, H):
-    """H += 2c dy' W dy, upper triangle (nw, nw)."""
-    if w_diag:
-        for r in range(NY):
             t = 2.0 * c * W[r, r]
             for a in range(NW):
-                ta = t * dy[r, a]
-                for b in range(a, NW):
-                    H[a, b] += ta * dy[r, b]
-    else:
-        for a in range(NW):
-            for r in range(NY):
+                wdy[r, a] = t * dy[r, a]
+        else:
+            for a in range(NW):
                 wd = 0.0
                 for s_ in range(NY):
                     wd += W[r, s_] * dy[s_, a]
-                ta = 2.0 * c * wd
-                for b in range(a, NW):
-                    H[a, b] += ta * dy[r, b]
+                wdy[r, a] = 2.0 * c * wd
+    for a in range(NW):
+        for b in range(a, NW):
+            acc = H[a, b]
+            for r in range(NY):
+                acc += wdy[r, a] * dy[r, b]
+            H[a, b] = acc
 
 
 @nb.njit(cache=True, inline='always')
 def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, work_dk, work_X, work_D,
-                 work_y, work_dy):
+                 work_dy, work_w, work_wdy):
     """One sampling interval: M RK4 steps of size h [s] from x0 (nx,) with constant u (nu,).
 
     Writes xs (M+1, nx) states at the integration grid points (xs[0] = x0) and S (M+1, nx, nw)
@@ -288,12 +405,17 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, w
     Returns the stage-cost integral q.  kind selects the stage output (0 quadratic, 1 FL);
     W (ny, ny) is the weight, w_diag True when W is diagonal.
 
-    The Hessian is the Gauss-Newton matrix of the rectangle rule at the grid points,
+    Each RK4 stage is one generated straight-line kernel (``stage``; ``stage_dy`` at the grid
+    points): f, its forward sensitivity and the stage cost's vector-Jacobian products
+    wx = 2c y_x' W y, wu = 2c y_u' W y, so the gradient 2c dy' W y = D' wx + [0; wu] of a stage
+    needs no output sensitivity dy.  The Hessian is the Gauss-Newton matrix of the rectangle rule at the grid points,
     sum_j 2h dy_j' W dy_j, not of the RK4 quadrature itself: the gradient (which fixes the
-    SQP solution) is exact, the Hessian (which only steers convergence) costs 4x less.
-    work_*: scratch arrays (4, nx), (4, nx, nw), (nx,), (nx, nw), (ny,), (ny, nw).
+    SQP solution) is exact, the Hessian (which only steers convergence) costs 4x less, and dy is
+    formed at the grid points (stage 0) only.
+    work_*: scratch arrays (4, nx), (4, nx, nw), (nx,), (nx, nw), (ny, nw), (nw,), (ny, nw).
     """
-    k, dk, X, D, y, dy = work_k, work_dk, work_X, work_D, work_y, work_dy
+    k, dk, X, D, dy, wdy = work_k, work_dk, work_X, work_D, work_dy, work_wdy
+    wx, wu = work_w[:NX], work_w[NX:]
     for i in range(NX):
         xs[0, i] = x0[i]
         for a in range(NW):
@@ -316,12 +438,13 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, w
                     X[i] = xs[j, i] + cst * k[st - 1, i]
                     for a in range(NW):
                         D[i, a] = S[j, i, a] + cst * dk[st - 1, i, a]
-            f_fwd(X, u, p, D, k[st], dk[st])
-            stage_output_fwd(kind, X, u, p, D, y, dy)
             c = h / 6.0 if (st == 0 or st == 3) else h / 3.0
-            q += _accumulate_gradient(c, y, dy, W, w_diag, g)
             if st == 0:
-                _accumulate_hessian(h, dy, W, w_diag, H)
+                q += stage_dy(kind, X, u, p, D, c, W, w_diag, k[st], dk[st], dy, wx, wu)
+                _accumulate_hessian(h, dy, W, w_diag, H, wdy)
+            else:
+                q += stage(kind, X, u, p, D, c, W, w_diag, k[st], dk[st], wx, wu)
+            _accumulate_gradient(D, wx, wu, g)
         h6 = h / 6.0
         for i in range(NX):
             xs[j + 1, i] = xs[j, i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
@@ -336,7 +459,7 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, w
     return q
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model='numpy')
 def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects):
     """Linearise all N intervals of a multiple-shooting trajectory in one call.
 
@@ -350,26 +473,31 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
                               np.empty(WORK))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model='numpy')
 def linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects, work):
     """linearize_all with the caller's scratch work (WORK,)."""
+    xs, us, p, W, work = _borrowed(xs), _borrowed(us), _borrowed(p), _borrowed(W), _borrowed(work)
+    xsub, Ssub, q, g, H = _borrowed(xsub), _borrowed(Ssub), _borrowed(q), _borrowed(g), _borrowed(H)
+    hsub, Jhsub, defects = _borrowed(hsub), _borrowed(Jhsub), _borrowed(defects)
     N = us.shape[0]
     o = 0
-    work_k = work[o:o + 4 * NX].reshape((4, NX))
+    work_k = _borrowed(work[o:o + 4 * NX].reshape((4, NX)))  # reshape's result is not borrowed
     o += 4 * NX
-    work_dk = work[o:o + 4 * NX * NW].reshape((4, NX, NW))
+    work_dk = _borrowed(work[o:o + 4 * NX * NW].reshape((4, NX, NW)))
     o += 4 * NX * NW
     work_X = work[o:o + NX]
     o += NX
-    work_D = work[o:o + NX * NW].reshape((NX, NW))
+    work_D = _borrowed(work[o:o + NX * NW].reshape((NX, NW)))
     o += NX * NW
-    work_y = work[o:o + NY]
-    o += NY
-    work_dy = work[o:o + NY * NW].reshape((NY, NW))
+    work_dy = _borrowed(work[o:o + NY * NW].reshape((NY, NW)))
+    o += NY * NW
+    work_w = work[o:o + NW]
+    o += NW
+    work_wdy = _borrowed(work[o:o + NY * NW].reshape((NY, NW)))
     total = 0.0
     for kk in range(N):
         q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk], g[kk], H[kk],
-                             hsub[kk], Jhsub[kk], work_k, work_dk, work_X, work_D, work_y, work_dy)
+                             hsub[kk], Jhsub[kk], work_k, work_dk, work_X, work_D, work_dy, work_w, work_wdy)
         total += q[kk]
         for i in range(NX):
             defects[kk, i] = xsub[kk, M, i] - xs[kk + 1, i]

@@ -67,7 +67,8 @@ static double (*clock_s)(void) = 0;     /* no default clock: rti_set_clock first
 
 /* --- RK4 work arrays (one interval at a time) ---------------------------------------------- */
 static double wk[4 * RTI_NX], wdk[4 * RTI_NX * RTI_NW], wX[RTI_NX], wD[RTI_NX * RTI_NW];
-static double wy[RTI_NY], wdy[RTI_NY * RTI_NW];
+static double wdy[RTI_NY * RTI_NW], wwdy[RTI_NY * RTI_NW]; /* output sensitivity, 2c W dy */
+static double wwx[RTI_NX], wwu[RTI_NU];                    /* a stage cost's vector-Jacobian products */
 static double ix[RTI_NX], iS[RTI_NX * RTI_NW];   /* grid state and its sensitivity */
 static double ig[RTI_NW], iH[RTI_NW * RTI_NW];     /* cost gradient, Gauss-Newton Hessian (upper) */
 static double ihs[RTI_M * (RTI_NH > 0 ? RTI_NH : 1)];
@@ -77,49 +78,41 @@ static double dmin(double a, double b) { return a < b ? a : b; }
 static double dmax(double a, double b) { return a > b ? a : b; }
 static double clip(double v, double lo, double hi) { return dmin(dmax(v, lo), hi); }
 
-/* g += 2c dy' W y; returns c y' W y */
-static double accumulate_gradient(double c)
+/* g += D' wx + [0; wu]: a stage's 2c dy' W y from its vector-Jacobian products (D = wD) */
+static void accumulate_gradient(void)
 {
-    double val = 0.0;
-    int r, s, a;
-    for (r = 0; r < RTI_NY; ++r) {
-        double wyr = 0.0, t;
-#if RTI_W_DIAG
-        wyr = rti_W[r * RTI_NY + r] * wy[r];
-        (void)s;
-#else
-        for (s = 0; s < RTI_NY; ++s) wyr += rti_W[r * RTI_NY + s] * wy[s];
-#endif
-        val += wyr * wy[r];
-        t = 2.0 * c * wyr;
-        for (a = 0; a < RTI_NW; ++a) ig[a] += t * wdy[r * RTI_NW + a];
+    int i, a;
+    for (a = 0; a < RTI_NW; ++a) {
+        double acc = a >= RTI_NX ? wwu[a - RTI_NX] : 0.0;
+        for (i = 0; i < RTI_NX; ++i) acc += wD[i * RTI_NW + a] * wwx[i];
+        ig[a] += acc;
     }
-    return c * val;
 }
 
-/* H += 2c dy' W dy, upper triangle */
+/* H += 2c dy' W dy, upper triangle, through wdy = 2c W dy */
 static void accumulate_hessian(double c)
 {
     int r, a, b;
-#if RTI_W_DIAG
     for (r = 0; r < RTI_NY; ++r) {
-        double t = 2.0 * c * rti_W[r * RTI_NY + r];
-        for (a = 0; a < RTI_NW; ++a) {
-            double ta = t * wdy[r * RTI_NW + a];
-            for (b = a; b < RTI_NW; ++b) iH[a * RTI_NW + b] += ta * wdy[r * RTI_NW + b];
-        }
-    }
+#if RTI_W_DIAG
+        const double t = 2.0 * c * rti_W[r * RTI_NY + r];
+        for (a = 0; a < RTI_NW; ++a) wwdy[r * RTI_NW + a] = t * wdy[r * RTI_NW + a];
 #else
-    int s;
-    for (a = 0; a < RTI_NW; ++a) {
-        for (r = 0; r < RTI_NY; ++r) {
-            double wd = 0.0, ta;
+        int s;
+        for (a = 0; a < RTI_NW; ++a) {
+            double wd = 0.0;
             for (s = 0; s < RTI_NY; ++s) wd += rti_W[r * RTI_NY + s] * wdy[s * RTI_NW + a];
-            ta = 2.0 * c * wd;
-            for (b = a; b < RTI_NW; ++b) iH[a * RTI_NW + b] += ta * wdy[r * RTI_NW + b];
+            wwdy[r * RTI_NW + a] = 2.0 * c * wd;
+        }
+#endif
+    }
+    for (a = 0; a < RTI_NW; ++a) {
+        for (b = a; b < RTI_NW; ++b) {
+            double acc = iH[a * RTI_NW + b];
+            for (r = 0; r < RTI_NY; ++r) acc += wwdy[r * RTI_NW + a] * wdy[r * RTI_NW + b];
+            iH[a * RTI_NW + b] = acc;
         }
     }
-#endif
 }
 
 /* One sampling interval: M RK4 steps of size h from x0 with constant u; leaves the end state and
@@ -151,11 +144,14 @@ static double rk4_interval(const double *x0, const double *u)
                         wD[i * RTI_NW + a] = iS[i * RTI_NW + a] + cst * wdk[((st - 1) * RTI_NX + i) * RTI_NW + a];
                 }
             }
-            rti_f_fwd(wX, u, rti_p, wD, wk + st * RTI_NX, wdk + st * RTI_NX * RTI_NW);
-            rti_stage_output_fwd(wX, u, rti_p, wD, wy, wdy);
             c = (st == 0 || st == 3) ? h / 6.0 : h / 3.0;
-            q += accumulate_gradient(c);
-            if (st == 0) accumulate_hessian(h);
+            if (st == 0) {
+                q += rti_stage_dy(wX, u, rti_p, wD, c, wk, wdk, wdy, wwx, wwu);
+                accumulate_hessian(h);
+            } else {
+                q += rti_stage(wX, u, rti_p, wD, c, wk + st * RTI_NX, wdk + st * RTI_NX * RTI_NW, wwx, wwu);
+            }
+            accumulate_gradient();
         }
         h6 = h / 6.0;
         for (i = 0; i < RTI_NX; ++i) {
