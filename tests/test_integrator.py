@@ -1,4 +1,6 @@
 """RK4 with forward sensitivities against finite differences of the RK4 map and solve_ivp."""
+import importlib
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -93,3 +95,84 @@ def test_substeps_requires_h_to_divide_delta(delta, h, ok):
 def test_integrate_rejects_bad_input(robot, args, match):
     with pytest.raises((ValueError, TypeError), match=match):
         rti_qih.integrate(robot, *args)
+
+
+def _dense_linearisation(kern, p, xs, us, h, M, kind, W):
+    """The all-intervals linearisation computed independently in NumPy from the model's dense
+    Jacobians (f_jac, stage_output_jac, path_jac): RK4 with forward sensitivities D, the gradient
+    sum_stages 2c dy' W y with the full output sensitivity dy = y_x D + y_u [0 I] at every stage,
+    the rectangle-rule Gauss-Newton Hessian sum_j 2h dy_j' W dy_j, path rows at grid points 1..M."""
+    nx, nu, nh = kern.NX, kern.NU, kern.NH
+    nw = nx + nu
+    E = np.hstack([np.zeros((nu, nx)), np.eye(nu)])
+
+    def jac(fun, n_out, x, u=None):
+        out, dx = np.empty((1, n_out)), np.empty((1, n_out, nx))
+        if u is None:
+            fun(x[None], p, out, dx)
+            return out[0], dx[0], None
+        du = np.empty((1, n_out, nu))
+        fun(*((kind,) if fun is kern.stage_output_jac_batch else ()), x[None], u[None], p, out, dx, du)
+        return out[0], dx[0], du[0]
+
+    res = {"q": [], "g": [], "H": [], "A": [], "B": [], "defects": [], "h": [], "Jh": []}
+    for k in range(us.shape[0]):
+        x, S, u = xs[k].copy(), np.hstack([np.eye(nx), np.zeros((nx, nu))]), us[k]
+        q, g, H, hs, Jh = 0.0, np.zeros(nw), np.zeros((nw, nw)), [], []
+        for _ in range(M):
+            ks, dks = [], []
+            for st in range(4):
+                cst = (0.0, 0.5 * h, 0.5 * h, h)[st]
+                X = x + cst * ks[-1] if st else x
+                D = S + cst * dks[-1] if st else S
+                fv, fx, fu = jac(kern.f_jac_batch, nx, X, u)
+                ks.append(fv)
+                dks.append(fx @ D + fu @ E)
+                y, yx, yu = jac(kern.stage_output_jac_batch, nw, X, u)
+                dy = yx @ D + yu @ E
+                c = (h / 6, h / 3, h / 3, h / 6)[st]
+                q += c * y @ W @ y
+                g += 2 * c * dy.T @ W @ y
+                if st == 0:
+                    H += 2 * h * dy.T @ W @ dy
+            x = x + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+            S = S + h / 6 * (dks[0] + 2 * dks[1] + 2 * dks[2] + dks[3])
+            hv, hx, _ = jac(kern.path_jac_batch, nh, x) if nh else (np.zeros(0), np.zeros((0, nx)), None)
+            hs.append(hv)
+            Jh.append(hx @ S)
+        for key, val in (("q", q), ("g", g), ("H", H), ("A", S[:, :nx]), ("B", S[:, nx:]),
+                         ("defects", x - xs[k + 1]), ("h", np.array(hs)), ("Jh", np.array(Jh))):
+            res[key].append(val)
+    return {key: np.array(val) for key, val in res.items()}
+
+
+@pytest.mark.parametrize("name, kind", [("robot_arm_cart", 0), ("robot_arm_cart", 1), ("cart_pendulum", 0),
+                                        ("chen_allgower", 0)])
+@pytest.mark.parametrize("w_diag", [True, False])
+def test_linearisation_matches_the_dense_stagewise_formula(name, kind, w_diag):
+    """Every QP value of the generated linearisation (stage kernels with vector-Jacobian products,
+    output sensitivity at the grid points only) agrees to rounding (1e-12 relative) with the
+    stagewise formula with full output sensitivities, for diagonal and full weights."""
+    module = importlib.import_module(f"rti_qih.models.{name}")
+    model = module.model()
+    kern = model.kernels
+    nx, nu, nw = model.nx, model.nu, model.nx + model.nu
+    N, M, h = 3, 4, 0.025
+    rng = np.random.default_rng(12)
+    xs = rng.uniform(-0.5, 0.5, (N + 1, nx))
+    us = rng.uniform(model.u_min, model.u_max, (N, nu)) * 0.5
+    B = rng.normal(size=(nw, nw))
+    W = np.diag(rng.uniform(0.1, 1.0, nw)) if w_diag else B @ B.T + np.eye(nw)
+    lin = IntervalLinearisation(model, N, M, kind, W)
+    assert lin.w_diag == w_diag
+    total = lin.evaluate(xs, us, h)
+    ref = _dense_linearisation(kern, model.p, xs, us, h, M, kind, W)
+    got = {"q": lin.q, "g": lin.g, "H": lin.H, "A": np.array([lin.A(k) for k in range(N)]),
+           "B": np.array([lin.B(k) for k in range(N)]), "defects": lin.defects, "h": lin.hsub, "Jh": lin.Jhsub}
+    for key, val in got.items():
+        assert val.shape == ref[key].shape, key
+        if val.size:
+            err = np.abs(val - ref[key]).max() / np.abs(ref[key]).max()
+            assert err <= 1e-12, (key, err)
+    assert abs(total - ref["q"].sum()) <= 1e-12 * abs(ref["q"].sum())
+    np.testing.assert_array_equal(lin.H, np.transpose(lin.H, (0, 2, 1)))
