@@ -7,9 +7,17 @@ after a warm-up that excludes compilation; the flop count of one call (counted f
 loops) and the achieved rate; the ratio to a plain RK4 rollout of the same trajectory (no
 sensitivities) measured in the same run; and, in fresh subprocesses, the import + first-call time
 with an empty Numba cache (compilation) and with a warm cache.  Prints one JSON object.
+
+``--baseline FILE`` also times the ``linearize_all`` of another generated kernel module of the robot
+(e.g. one of an earlier revision: ``git show REV:rti_qih/models/robot_arm_cart_kernels.py > old.py``),
+interleaved with the current one in the same process, and reports the ratio current / baseline of
+the p50s and the largest relative difference of the outputs.  ``--skip-fresh`` skips the
+fresh-process timings.
 """
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import json
 import os
 import shutil
@@ -32,12 +40,13 @@ W = np.diag([1.0, 0.5, 1.0, 0.5, 0.1, 0.1])
 def flops_per_call(N: int, M: int, nx: int = 4, nu: int = 2, nh: int = 1) -> int:
     """Multiply-adds of one linearize_all call, counted from the kernel's loops (dense, no
     structural zeros skipped): per RK4 stage the stage point and its sensitivity (nx + nx nw), the
-    model's forward sensitivity (generated: ~6 nw for this model), the output sensitivity and the
-    gradient (ny nw + ny nw), the Hessian once per step (ny nw (nw+1)/2), the step update
-    (4 nx nw) and the path sensitivity (nh nw)."""
+    model's forward sensitivity (generated: ~6 nw for this model), the stage cost's weighting and
+    vector-Jacobian products (~2 ny + nw) and the gradient D' wx (nx nw); per step the output
+    sensitivity (ny nw), the Hessian (ny nw + ny nw (nw+1)/2), the step update (4 nx nw) and the
+    path sensitivity (nh nw)."""
     nw = ny = nx + nu
-    stage = nx + nx * nw + 6 * nw + 2 * ny * nw
-    step = 4 * stage + ny * nw * (nw + 1) // 2 + 4 * (nx + nx * nw) + nh * nw
+    stage = nx + nx * nw + 6 * nw + 2 * ny + nw + nx * nw
+    step = 4 * stage + ny * nw + ny * nw + ny * nw * (nw + 1) // 2 + 4 * (nx + nx * nw) + nh * nw
     return 2 * N * M * step
 
 
@@ -68,7 +77,48 @@ def fresh_process_times() -> dict:
     return out
 
 
-def main() -> None:
+def load_module(path: str):
+    """A generated kernel module from a file (registered in sys.modules, as Numba's cache needs)."""
+    name = "_baseline_" + os.path.splitext(os.path.basename(path))[0]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def compare_baseline(baseline, model, rng, rounds: int = 30, calls: int = 300) -> list:
+    """Current vs baseline linearize_all on the benchmark cases, interleaved rounds of ``calls``."""
+    out = []
+    for config, N, M, h in CASES:
+        xs = rng.uniform(-0.5, 0.5, (N + 1, 4))
+        us = rng.uniform(-5, 5, (N, 2))
+        runs = {}
+        for label, kern in (("current", model.kernels), ("baseline", baseline)):
+            lin = IntervalLinearisation(model, N, M, OutputKind.FEEDBACK_LINEARISED, W)
+            args = (xs, us, model.p, h, M, lin.kind, lin.W, lin.w_diag, lin.xsub, lin.Ssub, lin.q, lin.g, lin.H,
+                    lin.hsub, lin.Jhsub, lin.defects)
+            kern.linearize_all(*args)
+            runs[label] = (kern.linearize_all, args, lin)
+        med = {label: [] for label in runs}
+        for _ in range(rounds):
+            for label, (fn, args, _) in runs.items():
+                med[label].append(np.median(time_calls(lambda: fn(*args), samples=calls)))
+        p50 = {label: float(np.median(v)) / 1e3 for label, v in med.items()}
+        diff = max(float(np.abs(getattr(runs["current"][2], a) - getattr(runs["baseline"][2], a)).max()
+                         / max(np.abs(getattr(runs["baseline"][2], a)).max(), 1e-300))
+                   for a in ("xsub", "Ssub", "q", "g", "H", "hsub", "Jhsub", "defects"))
+        out.append({"config": config, "N": N, "substeps": M, "current_p50_us": p50["current"],
+                    "baseline_p50_us": p50["baseline"], "ratio_current_to_baseline": p50["current"] / p50["baseline"],
+                    "max_relative_difference": diff})
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", default=None, help="a generated robot kernel module to compare against")
+    parser.add_argument("--skip-fresh", action="store_true", help="skip the fresh-process compile timings")
+    args = parser.parse_args(argv)
     model = robot_arm_cart.model()
     rng = np.random.default_rng(0)
     results = []
@@ -94,7 +144,13 @@ def main() -> None:
             "flops_per_call": flops,
             "gflops_at_p50": flops / (lat["p50"] * 1e3),
         })
-    print(json.dumps({"linearize_all": results, "fresh_process": fresh_process_times()}, indent=1))
+    report = {"linearize_all": results}
+    if args.baseline:
+        report["baseline"] = {"module": args.baseline,
+                              "cases": compare_baseline(load_module(args.baseline), model, rng)}
+    if not args.skip_fresh:
+        report["fresh_process"] = fresh_process_times()
+    print(json.dumps(report, indent=1))
 
 
 if __name__ == "__main__":

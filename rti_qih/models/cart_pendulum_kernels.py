@@ -603,11 +603,12 @@ def _borrowed(typingctx, arr):
 def _accumulate_gradient(D, wx, wu, g):
     """g += D' wx + [0; wu] (nw,): the stage's 2c dy' W y from its vector-Jacobian products
     (D (nx, nw) the stage point's sensitivity)."""
-    for a in range(NW):
-        acc = wu[a - NX] if a >= NX else 0.0
-        for i in range(NX):
-            acc += D[i, a] * wx[i]
-        g[a] += acc
+    for a in range(NU):
+        g[NX + a] += wu[a]
+    for i in range(NX):
+        t = wx[i]
+        for a in range(NW):
+            g[a] += D[i, a] * t
 
 
 @nb.njit(cache=True, inline='always')

@@ -82,10 +82,10 @@ static double clip(double v, double lo, double hi) { return dmin(dmax(v, lo), hi
 static void accumulate_gradient(void)
 {
     int i, a;
-    for (a = 0; a < RTI_NW; ++a) {
-        double acc = a >= RTI_NX ? wwu[a - RTI_NX] : 0.0;
-        for (i = 0; i < RTI_NX; ++i) acc += wD[i * RTI_NW + a] * wwx[i];
-        ig[a] += acc;
+    for (a = 0; a < RTI_NU; ++a) ig[RTI_NX + a] += wwu[a];
+    for (i = 0; i < RTI_NX; ++i) {
+        const double t = wwx[i];
+        for (a = 0; a < RTI_NW; ++a) ig[a] += wD[i * RTI_NW + a] * t;
     }
 }
 
