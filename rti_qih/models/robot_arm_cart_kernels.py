@@ -1182,6 +1182,8 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, w
     return q
 
 
+# error_model='numpy': IEEE division (a zero denominator gives inf/NaN, which the controller's
+# finiteness checks catch, as in the C export) and no exception branch in the stage loop.
 @nb.njit(cache=True, error_model='numpy')
 def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects):
     """Linearise all N intervals of a multiple-shooting trajectory in one call.
