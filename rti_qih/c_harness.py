@@ -40,6 +40,10 @@ class RTIInfo(ctypes.Structure):
                 ("predicted", ctypes.c_int)]
 
 
+#: The Makefile's OPT for a library built and run on this machine.
+HOST_OPT = "-O3 -march=native"
+
+
 def compiler() -> str | None:
     """The C compiler the Makefile will use ($CC or gcc), or None when it (or make) is missing."""
     cc = os.environ.get("CC", "gcc")
@@ -113,12 +117,16 @@ def _record(r, prepare_ns, feedback_ns):
 class CController:
     """The C controller exported from ``controller`` (an RTIController), in the Python loop.
 
-    folder: where to export and build (default: a temporary folder, removed with the object).  The Python controller
-    is kept as :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the
-    Python controller's (prepare_ns and feedback_ns measured around the ctypes calls).
+    folder: where to export and build (default: a temporary folder, removed with the object).  opt:
+    the Makefile's OPT; the library is built for and loaded on this machine, hence ``-march=native``
+    by default (the exported Makefile's own default, ``-O3``, is portable; floating point stays
+    unfused either way, so the results are the same bit for bit).  The Python controller is kept as
+    :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the Python
+    controller's (prepare_ns and feedback_ns measured around the ctypes calls).
     """
 
-    def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000):
+    def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000,
+                 opt: str = HOST_OPT):
         self.reference = controller
         self.ocp = controller.ocp
         self.model = controller.model
@@ -126,7 +134,7 @@ class CController:
         if folder is None:  # a temporary build: removed with the object (the library stays mapped)
             weakref.finalize(self, shutil.rmtree, str(self.folder), True)
         export_c(controller, self.folder)
-        self.build_log = build(self.folder)
+        self.build_log = build(self.folder, make_args=(f"OPT={opt}",))
         self.lib = ctypes.CDLL(str((self.folder / "librti.so").resolve()))
         lib = self.lib
         dp = ctypes.POINTER(ctypes.c_double)

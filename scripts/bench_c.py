@@ -2,7 +2,7 @@
 
 For each case (A-realtime and B-paper, each exported from the default controller and from
 RTIController(presolve=True), "+presolve"): export, build with the
-folder's Makefile (-O2), start the four Table 1 closed loops from the Python start-up plans
+folder's Makefile (its default OPT, -O3), start the four Table 1 closed loops from the Python start-up plans
 (written to a plan file), then
 
   c_main      latencies measured inside C by the timing main ``rti_bench`` (clock_gettime around
@@ -39,14 +39,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rti_qih.c_harness import CController, build  # noqa: E402
+from rti_qih.c_harness import HOST_OPT, CController, build  # noqa: E402
 from rti_qih.closed_loop import simulate  # noqa: E402
 from rti_qih.latency import phase_latency_us  # noqa: E402
 from rti_qih.models import robot_arm_cart  # noqa: E402
 from rti_qih.robot_example import robot_problem  # noqa: E402
 from rti_qih.rti import RTIController  # noqa: E402
 
-NATIVE_OPT = "-O3 -march=native"
+NATIVE_OPT = HOST_OPT
 #: case -> (controller, configuration, presolve): the default controller and RTIController(presolve=True)
 CASES = {"A-realtime": ("A", "realtime", False), "A-realtime+presolve": ("A", "realtime", True),
          "B-paper": ("B", "paper", False), "B-paper+presolve": ("B", "paper", True)}
@@ -136,7 +136,7 @@ def run_case(name: str, duration: float, workdir: Path) -> dict:
             "footprint_bytes": fp_default, "osqp_warnings_wall_wextra": osqp_warning_count(c.folder),
             "targets_A_realtime": {build_name: {"total_p50_le_20us": lat["total"]["p50"] <= 20.0,
                                                 "feedback_p50_le_8us": lat["feedback"]["p50"] <= 8.0}
-                                   for build_name, lat in (("O2", c_main), ("native", c_native))}
+                                   for build_name, lat in (("default", c_main), ("native", c_native))}
             if name.startswith("A-realtime") else None}
 
 
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     cc = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[0]
     with tempfile.TemporaryDirectory(prefix="bench_c_") as tmp:
         result = {"machine": {"platform": platform.platform(), "processor": platform.processor(), "compiler": cc,
-                              "cflags": "-O2 -std=c99 -fPIC"},
+                              "cflags": "-O3 -std=c99 -fPIC -ffp-contract=off"},
                   "cases": {n: run_case(n, args.duration, Path(tmp)) for n in names}}
     result["wall_time_s"] = time.perf_counter() - t0
     text = json.dumps(result, indent=2)
