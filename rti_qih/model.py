@@ -5,13 +5,12 @@ and are evaluated by the generated batch kernels (no Python loop over points).
 """
 from __future__ import annotations
 
-import math
 from enum import IntEnum
 from types import ModuleType
 
 import numpy as np
 
-from rti_qih.validation import as_finite_array
+from rti_qih.validation import as_finite_array, finite_float
 
 
 class OutputKind(IntEnum):
@@ -48,12 +47,7 @@ class Model:
             raise ValueError(f"params: unknown parameter name(s) {unknown} for model {self.name!r}; "
                              f"expected some of {list(kernels.PARAM_NAMES)}")
         for key, val in params.items():
-            try:
-                val = float(val)
-            except (TypeError, ValueError):
-                raise TypeError(f"{key}: expected a real number, got {val!r}") from None
-            if not math.isfinite(val):
-                raise ValueError(f"{key}: expected a finite number, got {val}")
+            val = finite_float(val, key)
             if key in kernels.POSITIVE_PARAMS and val <= 0.0:
                 raise ValueError(f"{key}: expected a positive value, got {val}")
             values[key] = val

@@ -81,7 +81,7 @@ def test_grid_includes_stop_when_on_the_grid(text, expected):
     (["--phi", "0:270:10", "--r", "0:1:0.1"], "--r: expected arm radii > 0 m"),
     (["--phi", "0:270:10", "--r", "0.3:1:0.1", "--max-horizon", "0.5"], "--max-horizon: expected a multiple of delta"),
     (["--phi", "0:270:10", "--r", "0.3:1:0.1", "--dphi", "nan"], "argument --dphi: expected a finite number, got 'nan'"),
-    (["--phi", "0:270:10", "--r", "0.3:1:0.1", "--dr", "fast"], "argument --dr: expected a number, got 'fast'"),
+    (["--phi", "0:270:10", "--r", "0.3:1:0.1", "--dr", "fast"], "argument --dr: expected a real number, got 'fast'"),
 ])
 def test_bad_grid_one_line_error(argv, message):
     rc, out, err = run_main(["region", *argv])
