@@ -301,7 +301,7 @@ static int select_facets(const double *yv, const double *J, const double *x, con
     const double *S = rti_fine_geometry + 2;
     const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
     const double *centres = edges + G + 1;
-    double w[RTI_NX], score[RTI_NF], ytmp[RTI_NF];
+    double w[RTI_NX], score[RTI_NF] = {0.0}, ytmp[RTI_NF]; /* score: zeroed only to quiet -Wmaybe-uninitialized (count < K guards every read) */
     long long base[RTI_NX], cell[RTI_NX], Gm = 1;
     int i, j, a = 0, b, f, g, count = 0, lost = 0;
     double wa, mass = 0.0;
@@ -466,7 +466,7 @@ static int check_solution(double *x, double *ylin)
     const double *xbar = xs + RTI_N * RTI_NX;
     const int c0 = RTI_N * RTI_NW;
     double top_H[RTI_NX], top_h[1], top_yw[1];
-    long long top_id[1];
+    long long top_id[1] = {0}; /* written by select_facets; zeroed only to quiet -Wmaybe-uninitialized */
     int i, j, f, step, moved = 0;
     for (i = 0; i < RTI_NX; ++i) x[i] = xbar[i] + zsol[c0 + i] * rti_D[c0 + i];
     for (step = 0; step < RTI_FINE_PROJECTION_STEPS; ++step) {
