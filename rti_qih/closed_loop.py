@@ -84,10 +84,10 @@ def simulate(controller: Controller, ocp: OCP, x0, duration: float = 10.0, *, pl
         raise ValueError(f"plant: expected a model with nx={model.nx}, nu={model.nu} like the OCP's, got "
                          f"nx={plant.nx}, nu={plant.nu}")
     x0 = as_finite_array(x0, "x0", (model.nx,))
-    substeps = positive_int(plant_substeps, "plant_substeps")
     if not isinstance(fine_grid, (bool, np.bool_)):
         raise TypeError(f"fine_grid: expected True or False, got {fine_grid!r}")
-    K = sample_count(ocp, duration, fine_grid=fine_grid, plant_substeps=substeps)
+    K = sample_count(ocp, duration, fine_grid=fine_grid, plant_substeps=plant_substeps)
+    substeps = int(plant_substeps)  # checked by sample_count
     nx, nu = model.nx, model.nu
     hp = ocp.delta / substeps
     t = np.arange(K + 1) * ocp.delta
@@ -143,7 +143,8 @@ def sample_count(ocp: OCP, duration, *, fine_grid: bool = True, plant_substeps: 
 
     A ValueError naming ``duration`` when it is not a positive multiple of delta, or beyond what
     the loop records: :func:`max_samples` with the plant's fine grid (``fine_grid=True``, the
-    plant's ``plant_substeps`` points per sample), else MAX_SAMPLES (streamed)."""
+    plant's ``plant_substeps`` points per sample, a positive integer), else MAX_SAMPLES (streamed)."""
+    plant_substeps = positive_int(plant_substeps, "plant_substeps")
     duration = positive_float(duration, "duration")
     K = int(round(duration / ocp.delta))
     if K < 1 or abs(K * ocp.delta - duration) > 1e-9 * duration:

@@ -58,6 +58,10 @@ def test_simulate_checks_the_duration_before_the_controller_starts(ocp):
         simulate(NeverStarted(), ocp, [0.1, 0.1], 1e9, fine_grid=False)
     with pytest.raises(ValueError, match="duration: at most"):
         run_loop(RTIController(ocp), ocp, [0.1, 0.1], 1e9)
+    for call in (lambda: run_loop(RTIController(ocp), ocp, [0.1, 0.1], 1.0, plant_substeps=0),
+                 lambda: simulate(NeverStarted(), ocp, [0.1, 0.1], 1.0, plant_substeps=0)):
+        with pytest.raises(ValueError, match="plant_substeps: expected a positive integer, got 0"):
+            call()
 
 
 def test_streamed_closed_loop_equals_the_recorded_one_in_bounded_memory(ocp):
