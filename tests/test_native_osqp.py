@@ -135,7 +135,8 @@ def test_recovery_and_restart_identical(presolve, terminal):
         return robot_arm_cart.to_deviation(np.array([290.0, 0.0, 0.635, 0.0])) if k == 5 else x
 
     c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick, polytope=terminal)
-    assert "fallback_terminal_law" in c.records.status_names() or ocp.recovery_slack_l1 in c.records.view("slack_l1")
+    assert c.records.status_names()[5] == "fallback_terminal_law"  # the kicked step restarts the plan
+    assert c.records.view("slack_l1")[5] == ocp.recovery_slack_l1  # at the recovery weights
 
 
 @native
