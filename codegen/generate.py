@@ -8,9 +8,8 @@ Kernels emitted (shapes: nx states, nu inputs, nw = nx + nu, nh path functions, 
 
     f(x, u, p, out)                          out (nx,)            = f(x, u)
     f_jac(x, u, p, out, dx, du)              dx (nx, nx), du (nx, nu)
-    f_fwd(x, u, p, D, out, dout)             dout (nx, nw) = f_x D + f_u [0 I]  (forward sensitivity)
-    path(x, p, out) / path_jac(x, p, out, dx) / path_fwd(x, p, D, out, dout)
-    stage_output(kind, x, u, p, y) / stage_output_jac(..., y, dx, du) / stage_output_fwd(..., D, y, dy)
+    path(x, p, out) / path_jac(x, p, out, dx) / path_fwd(x, p, D, out, dout)   (dout: forward sensitivity)
+    stage_output(kind, x, u, p, y) / stage_output_jac(..., y, dx, du)
     stage(kind, x, u, p, D, c, W, w_diag, k, dk, wx, wu) / stage_dy(..., k, dk, dy, wx, wu)
         one RK4 stage in one straight-line kernel: k = f, dk = f_x D + f_u [0 I] (, dy), and the
         stage cost's vector-Jacobian products wx = 2c y_x' W y, wu = 2c y_u' W y; returns c y' W y
@@ -111,8 +110,10 @@ class _Symbols:
         return [sp.sympify(e).xreplace(self.subs) for e in exprs]
 
 
-def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix=""):
-    """Value, Jacobian and forward-sensitivity kernels of a vector function of (x[, u])."""
+def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix="", fwd: bool = False):
+    """Value and Jacobian kernels of a vector function of (x[, u]), with ``fwd`` also its
+    forward-sensitivity kernel (the integrator needs it only for the path functions: f and the
+    stage outputs enter it through the per-stage kernels)."""
     n = len(exprs)
     e = sp.Matrix(sym(exprs)) if n else sp.zeros(0, 1)
     xargs = ["x", "u", "p"] if uses_u else ["x", "p"]
@@ -129,9 +130,10 @@ def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix
         args.append("du")
     out += _kernel(f"{name}_jac", args, f"{doc} and its exact Jacobians dx ({n}, nx)"
                    + (f", du ({n}, nu)." if uses_u else "."), assign)
-    out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
-                   f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].",
-                   forward_sensitivity_assignments(exprs, sym, uses_u))
+    if fwd:
+        out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
+                       f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].",
+                       forward_sensitivity_assignments(exprs, sym, uses_u))
     return out
 
 
@@ -267,7 +269,7 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
         f"HAS_FEEDBACK_LINEARISATION = {fl is not None}",
     ]
     lines += _function_kernels("f", "ODE right-hand side f(x, u)", spec.rhs, sym, True)
-    lines += _function_kernels("path", "Path constraints h(x)", spec.path, sym, False)
+    lines += _function_kernels("path", "Path constraints h(x)", spec.path, sym, False, fwd=True)
     quad = list(spec.states) + list(spec.inputs)
     lines += _function_kernels("_stage_output_quadratic", "Least-squares stage output y = (x, u)",
                                quad, sym, True)
@@ -280,7 +282,7 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
                                    list(fl.z) + list(fl.v_of_u), sym, True)
         if list(fl.z) == list(spec.states):  # Phi = identity: the same kernels as y = x
             lines += ["", "", "# Phi(x) = x: the feedback-linearised terminal output is the quadratic one"]
-            lines += [f"_terminal_output_fl{s} = _terminal_output_quadratic{s}" for s in ("", "_jac", "_fwd")]
+            lines += [f"_terminal_output_fl{s} = _terminal_output_quadratic{s}" for s in ("", "_jac")]
         else:
             lines += _function_kernels("_terminal_output_fl", "Terminal output y = Phi(x) of (22b)",
                                        list(fl.z), sym, False)
@@ -307,8 +309,7 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
     if fl is not None:
         stage.append((KIND_FEEDBACK_LINEARISED, "_stage_output_fl{s}"))
         term.append((KIND_FEEDBACK_LINEARISED, "_terminal_output_fl{s}"))
-    for suffix, args in (("", ["x", "u", "p", "y"]), ("_jac", ["x", "u", "p", "y", "dx", "du"]),
-                         ("_fwd", ["x", "u", "p", "D", "y", "dy"])):
+    for suffix, args in (("", ["x", "u", "p", "y"]), ("_jac", ["x", "u", "p", "y", "dx", "du"])):
         lines += _dispatch(f"stage_output{suffix}", args,
                            f"Stage output{suffix} by kind (0 quadratic, 1 feedback-linearised).",
                            [(k, f"{n.format(s=suffix)}({', '.join(args)})") for k, n in stage])

@@ -90,55 +90,6 @@ def f_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def f_fwd(x, u, p, D, out, dout):
-    """ODE right-hand side f(x, u) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
-    t0 = math.sin(x[1])
-    t1 = (t0*t0)
-    t2 = p[1]*t1
-    t3 = (1.0/(p[0] + t2))
-    t4 = (x[3]*x[3])
-    t5 = p[2]*t4
-    t6 = math.cos(x[1])
-    t7 = p[3]*t6
-    t8 = t5 - t7
-    t9 = p[1]*t0
-    t10 = t8*t9 + u[0]
-    t11 = (1.0/p[2])
-    t12 = p[0] + p[1]
-    t13 = t6*t9
-    t14 = -p[3]*t0*t12 + t13*t5 + t6*u[0]
-    t15 = -p[3]*t1 + 2.0*t0*t10*t3*t6 - t6*t8
-    t16 = p[1]*t3
-    t17 = 2.0*D[3, 4]
-    t18 = 2.0*t13*x[3]
-    t19 = t11*(p[1]*p[2]*t4*(t6*t6) - 2.0*p[1]*t0*t14*t3*t6 - t0*u[0] - t12*t7 - t2*t5)
-    out[0] = x[2]
-    out[1] = x[3]
-    out[2] = t10*t3
-    out[3] = -t11*t14*t3
-    dout[0, 0] = D[2, 0]
-    dout[0, 1] = D[2, 1]
-    dout[0, 2] = D[2, 2]
-    dout[0, 3] = D[2, 3]
-    dout[0, 4] = D[2, 4]
-    dout[1, 0] = D[3, 0]
-    dout[1, 1] = D[3, 1]
-    dout[1, 2] = D[3, 2]
-    dout[1, 3] = D[3, 3]
-    dout[1, 4] = D[3, 4]
-    dout[2, 0] = t16*(-D[1, 0]*t15 + 2.0*D[3, 0]*p[2]*t0*x[3])
-    dout[2, 1] = t16*(-D[1, 1]*t15 + 2.0*D[3, 1]*p[2]*t0*x[3])
-    dout[2, 2] = t16*(-D[1, 2]*t15 + 2.0*D[3, 2]*p[2]*t0*x[3])
-    dout[2, 3] = t16*(-D[1, 3]*t15 + 2.0*D[3, 3]*p[2]*t0*x[3])
-    dout[2, 4] = t3*(-D[1, 4]*p[1]*t15 + p[2]*t17*t9*x[3] + 1.0)
-    dout[3, 0] = -t3*(D[1, 0]*t19 + D[3, 0]*t18)
-    dout[3, 1] = -t3*(D[1, 1]*t19 + D[3, 1]*t18)
-    dout[3, 2] = -t3*(D[1, 2]*t19 + D[3, 2]*t18)
-    dout[3, 3] = -t3*(D[1, 3]*t19 + D[3, 3]*t18)
-    dout[3, 4] = -t3*(D[1, 4]*t19 + t11*t6 + t13*t17*x[3])
-
-
-@nb.njit(cache=True, inline='always')
 def path(x, p, out):
     """Path constraints h(x) -> out (1,)."""
     out[0] = x[0]
@@ -211,41 +162,6 @@ def _stage_output_quadratic_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
-    """Least-squares stage output y = (x, u) and its forward sensitivity dout (5, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    out[4] = u[0]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-    dout[4, 0] = 0.0
-    dout[4, 1] = 0.0
-    dout[4, 2] = 0.0
-    dout[4, 3] = 0.0
-    dout[4, 4] = 1.0
-
-
-@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic(x, p, out):
     """Terminal output y = x -> out (4,)."""
     out[0] = x[0]
@@ -280,35 +196,6 @@ def _terminal_output_quadratic_jac(x, p, out, dx):
 
 
 @nb.njit(cache=True, inline='always')
-def _terminal_output_quadratic_fwd(x, p, D, out, dout):
-    """Terminal output y = x and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-
-
-@nb.njit(cache=True, inline='always')
 def stage_output(kind, x, u, p, y):
     """Stage output by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -324,15 +211,6 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
         _stage_output_quadratic_jac(x, u, p, y, dx, du)
     else:
         raise ValueError('stage_output_jac: unsupported kind')
-
-
-@nb.njit(cache=True, inline='always')
-def stage_output_fwd(kind, x, u, p, D, y, dy):
-    """Stage output_fwd by kind (0 quadratic, 1 feedback-linearised)."""
-    if kind == 0:
-        _stage_output_quadratic_fwd(x, u, p, D, y, dy)
-    else:
-        raise ValueError('stage_output_fwd: unsupported kind')
 
 
 @nb.njit(cache=True, inline='always')

@@ -56,25 +56,6 @@ def f_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def f_fwd(x, u, p, D, out, dout):
-    """ODE right-hand side f(x, u) and its forward sensitivity dout (2, nw) = e_x D + e_u [0 I]."""
-    t0 = p[0] - 1.0
-    t1 = t0*x[0]
-    t2 = 4.0*t0
-    t3 = p[0] + t2*x[1]
-    t4 = t0*u[0]
-    t5 = t2*u[0]
-    out[0] = u[0]*(p[0] - t1) + x[1]
-    out[1] = t3*u[0] + x[0]
-    dout[0, 0] = -D[0, 0]*t4 + D[1, 0]
-    dout[0, 1] = -D[0, 1]*t4 + D[1, 1]
-    dout[0, 2] = -D[0, 2]*t4 + D[1, 2] + p[0] - t1
-    dout[1, 0] = D[0, 0] + D[1, 0]*t5
-    dout[1, 1] = D[0, 1] + D[1, 1]*t5
-    dout[1, 2] = D[0, 2] + D[1, 2]*t5 + t3
-
-
-@nb.njit(cache=True, inline='always')
 def path(x, p, out):
     """Path constraints h(x) -> out (0,)."""
     pass
@@ -118,23 +99,6 @@ def _stage_output_quadratic_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
-    """Least-squares stage output y = (x, u) and its forward sensitivity dout (3, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = u[0]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[2, 0] = 0.0
-    dout[2, 1] = 0.0
-    dout[2, 2] = 1.0
-
-
-@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic(x, p, out):
     """Terminal output y = x -> out (2,)."""
     out[0] = x[0]
@@ -153,19 +117,6 @@ def _terminal_output_quadratic_jac(x, p, out, dx):
 
 
 @nb.njit(cache=True, inline='always')
-def _terminal_output_quadratic_fwd(x, p, D, out, dout):
-    """Terminal output y = x and its forward sensitivity dout (2, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-
-
-@nb.njit(cache=True, inline='always')
 def stage_output(kind, x, u, p, y):
     """Stage output by kind (0 quadratic, 1 feedback-linearised)."""
     if kind == 0:
@@ -181,15 +132,6 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
         _stage_output_quadratic_jac(x, u, p, y, dx, du)
     else:
         raise ValueError('stage_output_jac: unsupported kind')
-
-
-@nb.njit(cache=True, inline='always')
-def stage_output_fwd(kind, x, u, p, D, y, dy):
-    """Stage output_fwd by kind (0 quadratic, 1 feedback-linearised)."""
-    if kind == 0:
-        _stage_output_quadratic_fwd(x, u, p, D, y, dy)
-    else:
-        raise ValueError('stage_output_fwd: unsupported kind')
 
 
 @nb.njit(cache=True, inline='always')

@@ -84,51 +84,6 @@ def f_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def f_fwd(x, u, p, D, out, dout):
-    """ODE right-hand side f(x, u) and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
-    t0 = p[3] + x[2]
-    t1 = (1.0/(p[0]*(t0*t0) + p[2]))
-    t2 = x[1]*x[3]
-    t3 = 2.0*t0
-    t4 = p[0]*t2*t3 - u[0]
-    t5 = (x[1]*x[1])
-    t6 = 1.0/(p[0]*p[1])
-    t7 = t0*x[3]
-    t8 = t0*x[1]
-    t9 = -t0*t1*t4 + t2
-    t10 = 2.0*p[0]
-    t11 = t1*t10
-    out[0] = x[1]
-    out[1] = -t1*t4
-    out[2] = x[3]
-    out[3] = t6*(p[0]*p[1]*t0*t5 + u[1])
-    dout[0, 0] = D[1, 0]
-    dout[0, 1] = D[1, 1]
-    dout[0, 2] = D[1, 2]
-    dout[0, 3] = D[1, 3]
-    dout[0, 4] = D[1, 4]
-    dout[0, 5] = D[1, 5]
-    dout[1, 0] = -t11*(D[1, 0]*t7 + D[2, 0]*t9 + D[3, 0]*t8)
-    dout[1, 1] = -t11*(D[1, 1]*t7 + D[2, 1]*t9 + D[3, 1]*t8)
-    dout[1, 2] = -t11*(D[1, 2]*t7 + D[2, 2]*t9 + D[3, 2]*t8)
-    dout[1, 3] = -t11*(D[1, 3]*t7 + D[2, 3]*t9 + D[3, 3]*t8)
-    dout[1, 4] = t1*(-D[1, 4]*t10*t7 - D[2, 4]*t10*t9 - D[3, 4]*t10*t8 + 1.0)
-    dout[1, 5] = -t11*(D[1, 5]*t7 + D[2, 5]*t9 + D[3, 5]*t8)
-    dout[2, 0] = D[3, 0]
-    dout[2, 1] = D[3, 1]
-    dout[2, 2] = D[3, 2]
-    dout[2, 3] = D[3, 3]
-    dout[2, 4] = D[3, 4]
-    dout[2, 5] = D[3, 5]
-    dout[3, 0] = x[1]*(D[1, 0]*t3 + D[2, 0]*x[1])
-    dout[3, 1] = x[1]*(D[1, 1]*t3 + D[2, 1]*x[1])
-    dout[3, 2] = x[1]*(D[1, 2]*t3 + D[2, 2]*x[1])
-    dout[3, 3] = x[1]*(D[1, 3]*t3 + D[2, 3]*x[1])
-    dout[3, 4] = x[1]*(D[1, 4]*t3 + D[2, 4]*x[1])
-    dout[3, 5] = 2.0*D[1, 5]*t8 + D[2, 5]*t5 + t6
-
-
-@nb.njit(cache=True, inline='always')
 def path(x, p, out):
     """Path constraints h(x) -> out (1,)."""
     out[0] = x[0]
@@ -215,53 +170,6 @@ def _stage_output_quadratic_jac(x, u, p, out, dx, du):
 
 
 @nb.njit(cache=True, inline='always')
-def _stage_output_quadratic_fwd(x, u, p, D, out, dout):
-    """Least-squares stage output y = (x, u) and its forward sensitivity dout (6, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    out[4] = u[0]
-    out[5] = u[1]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[0, 5] = D[0, 5]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[1, 5] = D[1, 5]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[2, 5] = D[2, 5]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-    dout[3, 5] = D[3, 5]
-    dout[4, 0] = 0.0
-    dout[4, 1] = 0.0
-    dout[4, 2] = 0.0
-    dout[4, 3] = 0.0
-    dout[4, 4] = 1.0
-    dout[4, 5] = 0.0
-    dout[5, 0] = 0.0
-    dout[5, 1] = 0.0
-    dout[5, 2] = 0.0
-    dout[5, 3] = 0.0
-    dout[5, 4] = 0.0
-    dout[5, 5] = 1.0
-
-
-@nb.njit(cache=True, inline='always')
 def _terminal_output_quadratic(x, p, out):
     """Terminal output y = x -> out (4,)."""
     out[0] = x[0]
@@ -293,39 +201,6 @@ def _terminal_output_quadratic_jac(x, p, out, dx):
     dx[3, 1] = 0.0
     dx[3, 2] = 0.0
     dx[3, 3] = 1.0
-
-
-@nb.njit(cache=True, inline='always')
-def _terminal_output_quadratic_fwd(x, p, D, out, dout):
-    """Terminal output y = x and its forward sensitivity dout (4, nw) = e_x D + e_u [0 I]."""
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[0, 5] = D[0, 5]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[1, 5] = D[1, 5]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[2, 5] = D[2, 5]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-    dout[3, 5] = D[3, 5]
 
 
 @nb.njit(cache=True, inline='always')
@@ -398,71 +273,9 @@ def _stage_output_fl_jac(x, u, p, out, dx, du):
     du[5, 1] = 1.0
 
 
-@nb.njit(cache=True, inline='always')
-def _stage_output_fl_fwd(x, u, p, D, out, dout):
-    """Stage output y = (Phi(x), v(x, u)) of (22a) and its forward sensitivity dout (6, nw) = e_x D + e_u [0 I]."""
-    t0 = x[1]*x[3]
-    t1 = p[3] + x[2]
-    t2 = 2.0*t1
-    t3 = p[0]*t0*t2 - u[0]
-    t4 = (1.0/(p[0]*(t1*t1) + p[2]))
-    t5 = t4*(p[0]*(p[3]*p[3]) + p[2])
-    t6 = p[0]*p[1]
-    t7 = t6*(x[1]*x[1])
-    t8 = t1*x[3]
-    t9 = t1*x[1]
-    t10 = t0 - t1*t3*t4
-    t11 = 2.0*p[0]
-    t12 = t11*t5
-    t13 = t6*x[1]
-    out[0] = x[0]
-    out[1] = x[1]
-    out[2] = x[2]
-    out[3] = x[3]
-    out[4] = -t3*t5
-    out[5] = t1*t7 + u[1]
-    dout[0, 0] = D[0, 0]
-    dout[0, 1] = D[0, 1]
-    dout[0, 2] = D[0, 2]
-    dout[0, 3] = D[0, 3]
-    dout[0, 4] = D[0, 4]
-    dout[0, 5] = D[0, 5]
-    dout[1, 0] = D[1, 0]
-    dout[1, 1] = D[1, 1]
-    dout[1, 2] = D[1, 2]
-    dout[1, 3] = D[1, 3]
-    dout[1, 4] = D[1, 4]
-    dout[1, 5] = D[1, 5]
-    dout[2, 0] = D[2, 0]
-    dout[2, 1] = D[2, 1]
-    dout[2, 2] = D[2, 2]
-    dout[2, 3] = D[2, 3]
-    dout[2, 4] = D[2, 4]
-    dout[2, 5] = D[2, 5]
-    dout[3, 0] = D[3, 0]
-    dout[3, 1] = D[3, 1]
-    dout[3, 2] = D[3, 2]
-    dout[3, 3] = D[3, 3]
-    dout[3, 4] = D[3, 4]
-    dout[3, 5] = D[3, 5]
-    dout[4, 0] = -t12*(D[1, 0]*t8 + D[2, 0]*t10 + D[3, 0]*t9)
-    dout[4, 1] = -t12*(D[1, 1]*t8 + D[2, 1]*t10 + D[3, 1]*t9)
-    dout[4, 2] = -t12*(D[1, 2]*t8 + D[2, 2]*t10 + D[3, 2]*t9)
-    dout[4, 3] = -t12*(D[1, 3]*t8 + D[2, 3]*t10 + D[3, 3]*t9)
-    dout[4, 4] = t5*(-D[1, 4]*t11*t8 - D[2, 4]*t10*t11 - D[3, 4]*t11*t9 + 1.0)
-    dout[4, 5] = -t12*(D[1, 5]*t8 + D[2, 5]*t10 + D[3, 5]*t9)
-    dout[5, 0] = t13*(D[1, 0]*t2 + D[2, 0]*x[1])
-    dout[5, 1] = t13*(D[1, 1]*t2 + D[2, 1]*x[1])
-    dout[5, 2] = t13*(D[1, 2]*t2 + D[2, 2]*x[1])
-    dout[5, 3] = t13*(D[1, 3]*t2 + D[2, 3]*x[1])
-    dout[5, 4] = t13*(D[1, 4]*t2 + D[2, 4]*x[1])
-    dout[5, 5] = 2.0*D[1, 5]*t6*t9 + D[2, 5]*t7 + 1.0
-
-
 # Phi(x) = x: the feedback-linearised terminal output is the quadratic one
 _terminal_output_fl = _terminal_output_quadratic
 _terminal_output_fl_jac = _terminal_output_quadratic_jac
-_terminal_output_fl_fwd = _terminal_output_quadratic_fwd
 
 
 @nb.njit(cache=True, inline='always')
@@ -550,17 +363,6 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
         _stage_output_fl_jac(x, u, p, y, dx, du)
     else:
         raise ValueError('stage_output_jac: unsupported kind')
-
-
-@nb.njit(cache=True, inline='always')
-def stage_output_fwd(kind, x, u, p, D, y, dy):
-    """Stage output_fwd by kind (0 quadratic, 1 feedback-linearised)."""
-    if kind == 0:
-        _stage_output_quadratic_fwd(x, u, p, D, y, dy)
-    elif kind == 1:
-        _stage_output_fl_fwd(x, u, p, D, y, dy)
-    else:
-        raise ValueError('stage_output_fwd: unsupported kind')
 
 
 @nb.njit(cache=True, inline='always')
