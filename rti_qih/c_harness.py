@@ -117,16 +117,15 @@ def _record(r, prepare_ns, feedback_ns):
 class CController:
     """The C controller exported from ``controller`` (an RTIController), in the Python loop.
 
-    folder: where to export and build (default: a temporary folder, removed with the object).  opt:
-    the Makefile's OPT; the library is built for and loaded on this machine, hence ``-march=native``
-    by default (the exported Makefile's own default, ``-O3``, is portable; floating point stays
-    unfused either way, so the results are the same bit for bit).  The Python controller is kept as
+    folder: where to export and build (default: a temporary folder, removed with the object).  The
+    library is built for and loaded on this machine: OPT is HOST_OPT (``-march=native``; the exported
+    Makefile's own default, ``-O3``, is portable; floating point stays unfused either way, so the
+    results are the same bit for bit).  The Python controller is kept as
     :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the Python
     controller's (prepare_ns and feedback_ns measured around the ctypes calls).
     """
 
-    def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000,
-                 opt: str = HOST_OPT):
+    def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000):
         self.reference = controller
         self.ocp = controller.ocp
         self.model = controller.model
@@ -134,7 +133,7 @@ class CController:
         if folder is None:  # a temporary build: removed with the object (the library stays mapped)
             weakref.finalize(self, shutil.rmtree, str(self.folder), True)
         export_c(controller, self.folder)
-        self.build_log = build(self.folder, make_args=(f"OPT={opt}",))
+        self.build_log = build(self.folder, make_args=(f"OPT={HOST_OPT}",))
         self.lib = ctypes.CDLL(str((self.folder / "librti.so").resolve()))
         lib = self.lib
         dp = ctypes.POINTER(ctypes.c_double)

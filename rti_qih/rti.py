@@ -623,14 +623,13 @@ class RTIController:
         ws = self._ws
         if ws is not None:
             # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
+            i = -1
             if type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape:
                 self._x_in[:] = x
                 i = self._feedback_entry(ws)  # -1: x not finite
-                if i >= 0:
-                    self._feedback_ns[i] = _now_ns() - t0
-                    return self.u_apply.copy()
-            self._x_in[:] = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
-            i = self._feedback_entry(ws)
+            if i < 0:  # the slow path names what is wrong
+                self._x_in[:] = as_finite_array(x, "x", self._x_shape)
+                i = self._feedback_entry(ws)
             self._feedback_ns[i] = _now_ns() - t0
             return self.u_apply.copy()
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape

@@ -774,7 +774,7 @@ static int pred_S_first[RTI_NV];                      /* S's envelope: the first
 static double pred_Y[RTI_NV * RTI_NX], pred_Z[RTI_NV * RTI_NX]; /* dy_a/db, dz/db */
 static double pred_zb[RTI_NV], pred_yb[RTI_NV], pred_lb[RTI_NX]; /* the presolve's solution, x0 bounds */
 static double pred_z[RTI_NV], pred_y[RTI_NC], pred_Az[RTI_NC], pred_Aty[RTI_NV], pred_Pz[RTI_NV];
-static int pred_n_active, pred_used, pred_active[RTI_NV], pred_kind[RTI_NC];
+static int pred_n_active, pred_active[RTI_NV], pred_kind[RTI_NC];
 static int pred_block_rows[RTI_PRED_NB * RTI_NV], pred_block_count[RTI_PRED_NB], pred_block_mark[RTI_PRED_NB];
 
 static int pred_factor_p_blocks(void)
@@ -1131,6 +1131,9 @@ int rti_feedback(const double *x, double *u)
 {
     double violation;
     int i, status, recovering;
+#if RTI_PRESOLVE
+    int pred_used = 0; /* this step's solution is the predictor's */
+#endif
     if (!finite_state(x)) {
         for (i = 0; i < RTI_NU; ++i) u[i] = has_plan ? clip(us[i], rti_u_min[i], rti_u_max[i]) : 0.0;
         info.status = RTI_BAD_STATE;
@@ -1141,7 +1144,6 @@ int rti_feedback(const double *x, double *u)
     if (recovering) enter_recovery();
     info.slack_l1 = w_path;
 #if RTI_PRESOLVE  /* the presolve's verified tangential predictor (pred_predict) */
-    pred_used = 0;
     if (presolved && !recovering && pred_predict()) {
         pred_used = 1;
 #if RTI_FINE_POLYTOPE  /* its terminal node against P_fine, as a solver's (check_terminal's first check) */
