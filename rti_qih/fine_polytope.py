@@ -462,14 +462,12 @@ def relax_far_facets(E, alpha, h, y_ws, row_term):
     """Relax the carried rows after the first (h (K,) their offsets, set to RELAXED_OFFSET) when the
     linearisation point's terminal level E is below RELAX_LEVEL alpha (module docstring); their dual
     warm start y_ws[row_term + f] moves to the enforced row's (the boundary's multiplier stays, on the
-    row that can carry it).  Returns the number of rows enforced."""
-    if not E < RELAX_LEVEL * alpha:
-        return h.shape[0]
-    for f in range(1, h.shape[0]):
-        h[f] = RELAXED_OFFSET
-        y_ws[row_term] += y_ws[row_term + f]
-        y_ws[row_term + f] = 0.0
-    return 1
+    row that can carry it).  The offsets are the record of it: :func:`enforced_facets` reads them."""
+    if E < RELAX_LEVEL * alpha:
+        for f in range(1, h.shape[0]):
+            h[f] = RELAXED_OFFSET
+            y_ws[row_term] += y_ws[row_term + f]
+            y_ws[row_term + f] = 0.0
 
 
 @nb.njit(cache=True)

@@ -213,8 +213,11 @@ def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is
     accepted as carried: the facets are selected again at it and the QP solved again."""
     ocp = robot_problem("A", "realtime")
     h, y_ws = np.arange(1.0, 9.0), np.r_[7.0, np.arange(1.0, 9.0)]  # the kernel: rows from 1, K = 8
-    assert relax_far_facets(0.99, 1.0, h.copy(), y_ws.copy(), 1) == 8  # at 0.99 alpha: all enforced
-    assert relax_far_facets(0.98, 1.0, h, y_ws, 1) == 1 and enforced_facets(h) == 1
+    h_at, y_at = h.copy(), y_ws.copy()
+    relax_far_facets(0.99, 1.0, h_at, y_at, 1)  # at 0.99 alpha: all enforced, nothing moved
+    assert enforced_facets(h_at) == 8 and np.array_equal(h_at, h) and np.array_equal(y_at, y_ws)
+    relax_far_facets(0.98, 1.0, h, y_ws, 1)
+    assert enforced_facets(h) == 1
     np.testing.assert_array_equal(h, np.r_[1.0, np.full(7, 1e30)])  # relaxed: free rows, duals onto row 0
     np.testing.assert_array_equal(y_ws, np.r_[7.0, 36.0, np.zeros(7)])
     ctrl = RTIController(ocp, compiled=False)
