@@ -693,12 +693,9 @@ class RTIController:
         if not predictor.predict(self._pred, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s):
             return False
         if self.fine is not None:
-            lay, fp, N = self.layout, self.fine, self.ocp.N
             self._check_z[:] = pa["z"]
             self._check_y[:] = pa["y"]
-            if check_solution(self._check_z, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
-                              fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
-                              self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork):
+            if self._left_cap(self._check_z):
                 return False  # it left the carried cap: the ADMM continuation reselects
         pa["used"][0] = 1
         return True
@@ -714,6 +711,15 @@ class RTIController:
                 self._set_weights(self._recovery_weights)
         return info
 
+    def _left_cap(self, zhat) -> bool:
+        """The terminal node of the scaled solution zhat (n,) against P_fine (check_solution over the
+        enforced carried facets): True when it left the carried cap, else the node within ADMM's
+        tolerance outside P_fine is projected in zhat."""
+        lay, fp, N = self.layout, self.fine, self.ocp.N
+        return check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
+                              fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
+                              self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork)
+
     def _check_terminal(self, info):
         """The solution's terminal node against P_fine (rti_qih.fine_polytope.check_solution): while
         it has left the cap of the carried facets (its most violated facet not carried, E / alpha >
@@ -725,9 +731,7 @@ class RTIController:
         iterations, solve_time = info.iterations, info.solve_time_s
         for attempt in range(MAX_RESELECTIONS + 1):
             zhat, y = self.solver.solution()
-            if not check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
-                                  fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y, self._top_H, self._top_h,
-                                  self._top_id, self._check_work, self._sel_iwork) or attempt == MAX_RESELECTIONS:
+            if not self._left_cap(zhat) or attempt == MAX_RESELECTIONS:
                 break
             self._sel_ids[:] = self.facet_ids
             select_facets(self._sel_y, self._JN, self._sel_x, fp.geometry, fp.igeometry, self._sel_ids, self.facet_ids,

@@ -259,21 +259,27 @@ def _select_carried_facets(ws):
 
 
 @nb.njit(cache=True)
+def _left_cap(ws, z, y) -> bool:
+    """The solution (z (n,), y (m,), scaled) copied into (chk_z, chk_y) and its terminal node checked
+    against P_fine (check_solution over the enforced carried facets): True when it left the carried
+    cap, else the node within ADMM's tolerance outside P_fine is projected in chk_z."""
+    _copy(ws.chk_z, z)
+    _copy(ws.chk_y, y)
+    N = ws.us.shape[0]
+    return check_solution(ws.chk_z, ws.D, N * (ws.xs.shape[1] + ws.us.shape[1]), ws.xs[N], ws.yN, ws.JN,
+                          ws.geometry, ws.igeometry, ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y,
+                          ws.top_H, ws.top_h, ws.top_id, ws.check_work, ws.sel_iwork)
+
+
+@nb.njit(cache=True)
 def _check_terminal(ws):
     """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
     carried cap (as RTIController._check_terminal).  The solution to use is left in (chk_z, chk_y),
     OSQP's status of the last solve in ws.osqp_status; returns (iterations, solve time [s]) summed."""
-    N = ws.us.shape[0]
-    c0 = N * (ws.xs.shape[1] + ws.us.shape[1])
-    xN = ws.xs[N]
+    xN = ws.xs[ws.us.shape[0]]
     iterations, solve_time = ws.osqp_iter[0], ws.osqp_time[0]
     for attempt in range(MAX_RESELECTIONS + 1):
-        _copy(ws.chk_z, ws.sol_x)
-        _copy(ws.chk_y, ws.sol_y)
-        if not check_solution(ws.chk_z, ws.D, c0, xN, ws.yN, ws.JN, ws.geometry, ws.igeometry,
-                              ws.facet_ids[:enforced_facets(ws.h_poly)],
-                              ws.sel_x, ws.sel_y, ws.top_H, ws.top_h, ws.top_id, ws.check_work,
-                              ws.sel_iwork) or attempt == MAX_RESELECTIONS:
+        if not _left_cap(ws, ws.sol_x, ws.sol_y) or attempt == MAX_RESELECTIONS:
             break
         _copy(ws.sel_ids, ws.facet_ids)
         select_facets(ws.sel_y, ws.JN, ws.sel_x, ws.geometry, ws.igeometry, ws.sel_ids, ws.facet_ids, ws.H_poly,
@@ -437,14 +443,8 @@ def feedback(ws):
     pr.used[0] = 0
     if ist[I_PRESOLVED] and not recovering and predictor.predict(pr, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s):
         pr.used[0] = 1
-        if ws.fine:  # the predicted terminal node against P_fine, as a solver's (_check_terminal's first check)
-            _copy(ws.chk_z, pr.z)
-            _copy(ws.chk_y, pr.y)
-            if check_solution(ws.chk_z, ws.D, ws.us.shape[0] * (ws.xs.shape[1] + ws.us.shape[1]),
-                              ws.xs[ws.us.shape[0]], ws.yN, ws.JN, ws.geometry, ws.igeometry,
-                              ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y, ws.top_H, ws.top_h,
-                              ws.top_id, ws.check_work, ws.sel_iwork):
-                pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
+        if ws.fine and _left_cap(ws, pr.z, pr.y):  # the predicted node against P_fine, as a solver's
+            pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
     if pr.used[0]:
         status, iterations, solve_time = SOLVED, 0, 0.0
         solved = _apply_solution(ws, ws.chk_z, ws.chk_y) if ws.fine else _apply_solution(ws, pr.z, pr.y)
