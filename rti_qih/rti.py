@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
-from rti_qih import osqp_native, predictor, rti_phases
+from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, enforced_facets, facet_multiplier,
                                    fine_polytope, relax_far_facets, select_facets)
 from rti_qih.integrator import IntervalLinearisation
@@ -682,7 +682,18 @@ class RTIController:
         solution = None
         if recover and self.fine is not None and info.status_val == SOLVED:
             info, solution = self._check_terminal(info)
+        elif self._in_startup and self.fine is not None and info.status_val == SOLVED:
+            solution = self._polished_solution()
         return self._finish_solve(info, x, recover, solution)
+
+    def _polished_solution(self):
+        """The start-up QP's exact solution (zhat, y) from OSQP's (rti_qih.active_set.polish), or None
+        (OSQP's is used): on a vertex of P_fine OSQP's own polish fails, and an ADMM-accurate step
+        leaves the SQP, and the first real-time QP after it, short of the fixed point."""
+        P, A = self.layout.matrices()
+        P.data[:], A.data[:] = self.Px_s, self.Ax_s
+        zhat, y = self.solver.solution()
+        return active_set.polish(P, self.q_s, A, self.l_s, self.u_s, zhat, y)
 
     def _predicted_solution(self) -> bool:
         """The presolve's tangential predictor at the embedded state (rti_qih.predictor.predict): True
