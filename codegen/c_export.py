@@ -231,7 +231,7 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
         "RTI_ROW_TERM": lay.row_term, "RTI_ROW_SLACK": lay.row_slack, "RTI_COL_S0": lay.col_s0,
         "RTI_KIND": controller.kind, "RTI_W_DIAG": w_diag, "RTI_CRITICAL": int(lay.critical_path_rows),
         "RTI_LINEARISED_ELLIPSOID": int(lay.linearised_ellipsoid), "RTI_PRESOLVE": int(controller.presolve),
-        "RTI_FINE_POLYTOPE": int(lay.fine_polytope),
+        "RTI_FINE_POLYTOPE": int(lay.fine_polytope), "RTI_NCOSTATE": lay.costate_row.shape[0],
     }
     fine = controller.fine
     if fine is not None:  # the selection's constants (rti_qih.fine_polytope, rti_qih.rti)
@@ -274,6 +274,9 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
         ("double", "rti_P_factor", sc.P_factor), ("double", "rti_A_factor", sc.A_factor),
         ("double", "rti_q_factor", sc.q_factor), ("double", "rti_E", sc.E), ("double", "rti_D", sc.D),
         ("int", "rti_dual_src", lay.dual_shift), ("double", "rti_dual_ratio", controller.dual_shift_ratio),
+        ("int", "rti_costate_row", lay.costate_row), ("int", "rti_costate_col", lay.costate_col),
+        ("int", "rti_costate_diag", lay.costate_diag), ("int", "rti_costate_ptr", lay.costate_ptr),
+        ("int", "rti_costate_pos", lay.costate_pos), ("int", "rti_costate_src", lay.costate_src),
         ("double", "rti_Ax_init", Ax_init),
         ("double", "rti_plan_xs", state["xs"]), ("double", "rti_plan_us", state["us"]),
         ("double", "rti_plan_y", state["y"]),

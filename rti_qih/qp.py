@@ -104,6 +104,7 @@ class QPLayout:
         self._build_A()
         self._build_P()
         self.dual_shift = self._dual_shift_map()
+        self._costate_map()
 
     # column of the first entry of dx_k / du_k
     def col_x(self, k: int) -> int:
@@ -216,11 +217,55 @@ class QPLayout:
         src[self.row_slack + N] = self.row_slack + N
         return src
 
+    def _costate_map(self) -> None:
+        """The entries :func:`appended_stage_duals` reads: for each dual of the dynamics rows of the last
+        interval, then of the one before it (N >= 2), costate_row (r,) the row, costate_col (r,) the column
+        of dx_{k+1} it carries with coefficient 1 (CSC position costate_diag), and over costate_ptr
+        (r + 1,) the other entries of that column, CSC positions costate_pos and rows costate_src."""
+        nx, N = self.nx, self.N
+        rows, cols, diag, ptr, pos, src = [], [], [], [0], [], []
+        for k in [N - 1, N - 2][:min(N, 2)]:
+            block = range(self.row_dyn + k * nx, self.row_dyn + (k + 1) * nx)
+            for i in range(nx):
+                r, c = block[i], self.col_x(k + 1) + i
+                for e in range(self.A_indptr[c], self.A_indptr[c + 1]):
+                    if self.A_indices[e] == r:
+                        diag.append(e)
+                    elif self.A_indices[e] not in block:
+                        pos.append(e)
+                        src.append(self.A_indices[e])
+                rows.append(r)
+                cols.append(c)
+                ptr.append(len(pos))
+        as_int = lambda v: np.array(v, dtype=np.int64)  # noqa: E731
+        self.costate_row, self.costate_col, self.costate_diag = as_int(rows), as_int(cols), as_int(diag)
+        self.costate_ptr, self.costate_pos, self.costate_src = as_int(ptr), as_int(pos), as_int(src)
+
     def matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
         """(P, A) as SciPy CSC matrices sharing the current values (P upper triangular)."""
         P = sp.csc_matrix((self.P_data.copy(), self.P_indices, self.P_indptr), shape=(self.n, self.n))
         A = sp.csc_matrix((self.A_data.copy(), self.A_indices, self.A_indptr), shape=(self.m, self.n))
         return P, A
+
+
+@nb.njit(cache=True)
+def appended_stage_duals(Ax_s, q_s, y_ws, row_term, nf, rows, cols, diag, ptr, pos, src):
+    """The dual warm start of the shifted plan's end, in place (scaled QP, after its values are written).
+
+    The shifted plan appends an interval of the terminal law, along which E decreases from a level
+    inside Omega (the feasibility argument of (10)): its terminal rows are inactive there, so their
+    duals y_ws[row_term:row_term + nf] start at 0.  The costates of the last two nodes (the duals of
+    the dynamics rows that carry dx_N and dx_{N-1}, QPLayout.costate_*) then follow from the QP's
+    stationarity at the plan (zero step), P 0 + q + A'y = 0 in each of their columns, the last node
+    first: y_r = -(q_c + sum of the column's other entries times their duals) / A_rc.  The shift's copy
+    (the last interval's duals for both) carried the old terminal multiplier into both nodes."""
+    for f in range(nf):
+        y_ws[row_term + f] = 0.0
+    for i in range(rows.shape[0]):
+        acc = q_s[cols[i]]
+        for e in range(ptr[i], ptr[i + 1]):
+            acc += Ax_s[pos[e]] * y_ws[src[e]]
+        y_ws[rows[i]] = -acc / Ax_s[diag[i]]
 
 
 @nb.njit(cache=True)

@@ -72,7 +72,8 @@ from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolv
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
                                 I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS, N_FSTATE, N_ISTATE)
-from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling, write_qp_values, write_slack_weights, write_terminal_rows
+from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
+                        write_terminal_rows)
 from rti_qih.validation import as_finite_array, positive_int
 
 if TYPE_CHECKING:
@@ -514,6 +515,8 @@ class RTIController:
             "pos_Pslack": lay.pos_Pslack, "pos_term": lay.pos_term, "pos_term_s": lay.pos_term_s,
             "row_dyn": lay.row_dyn, "row_in": lay.row_in, "row_path": lay.row_path, "row_term": lay.row_term,
             "row_slack": lay.row_slack, "col_s0": lay.col_s0, "col_sT": lay.col_sT, "dual_shift": lay.dual_shift,
+            "costate_row": lay.costate_row, "costate_col": lay.costate_col, "costate_diag": lay.costate_diag,
+            "costate_ptr": lay.costate_ptr, "costate_pos": lay.costate_pos, "costate_src": lay.costate_src,
             "Px": self.Px, "Ax": self.Ax, "q": self.q, "l": self.l, "u": self.u, "P_factor": self._P_factor,
             "A_factor": self._A_factor, "q_factor": self._q_factor, "E_row": self._E_row, "Px_s": self.Px_s,
             "Ax_s": self.Ax_s, "q_s": self.q_s, "l_s": self.l_s, "u_s": self.u_s, "H_poly": self.H_poly,
@@ -587,6 +590,10 @@ class RTIController:
         else:
             self.y_ws[:] = self.y
         self._linearise()
+        if shifted:
+            lay = self.layout
+            appended_stage_duals(self.Ax_s, self.q_s, self.y_ws, lay.row_term, lay.nf, lay.costate_row,
+                                 lay.costate_col, lay.costate_diag, lay.costate_ptr, lay.costate_pos, lay.costate_src)
         self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
         self._presolved = False
         self._presolve_iterations = 0

@@ -28,7 +28,7 @@ from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, check_solution, enforced_facets, facet_multiplier,
                                    relax_far_facets, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
-from rti_qih.qp import write_qp_values, write_slack_weights, write_terminal_rows
+from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
 #: fstate indices: terminal multiplier, L1 weights in use (path, terminal), last measured state's
 #: path violation, the step's path L1 weight, largest slack, input projection, |dE|, terminal level.
@@ -103,7 +103,8 @@ WORKSPACE_FIELDS = (
     "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law", "work",
     "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
     "pos_Pterm", "pos_Pslack", "pos_term", "pos_term_s", "row_dyn", "row_in", "row_path", "row_term", "row_slack",
-    "col_s0", "col_sT", "dual_shift",
+    "col_s0", "col_sT", "dual_shift", "costate_row", "costate_col", "costate_diag", "costate_ptr", "costate_pos",
+    "costate_src",
     "Px", "Ax", "q", "l", "u", "P_factor", "A_factor", "q_factor", "E_row", "Px_s", "Ax_s", "q_s", "l_s", "u_s",
     "H_poly", "h_poly", "D", "c", "E_x0", "D_x0", "dual_shift_ratio",
     "z_ws", "y", "y_ws", "fstate", "istate",
@@ -399,6 +400,9 @@ def prepare(ws):
     else:
         _copy(ws.y_ws, ws.y)
     linearise(ws)
+    if shifted:
+        appended_stage_duals(ws.Ax_s, ws.q_s, ws.y_ws, ws.row_term, ws.H_poly.shape[0], ws.costate_row,
+                             ws.costate_col, ws.costate_diag, ws.costate_ptr, ws.costate_pos, ws.costate_src)
     native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
     ist[I_PRESOLVE_ITERATIONS] = 0

@@ -1006,6 +1006,20 @@ static int pred_predict(void)
 
 static int solve(void);
 
+/* The dual warm start of the shifted plan's end (qp.appended_stage_duals): its terminal rows start
+   inactive, the costates of the last two nodes follow from stationarity at the plan, the last first. */
+static void appended_stage_duals(void)
+{
+    int i, e;
+    for (i = 0; i < RTI_NF; ++i) y_ws[RTI_ROW_TERM + i] = 0.0;
+    for (i = 0; i < RTI_NCOSTATE; ++i) {
+        double acc = q_s[rti_costate_col[i]];
+        for (e = rti_costate_ptr[i]; e < rti_costate_ptr[i + 1]; ++e)
+            acc += Ax_s[rti_costate_pos[e]] * y_ws[rti_costate_src[e]];
+        y_ws[rti_costate_row[i]] = -acc / Ax_s[rti_costate_diag[i]];
+    }
+}
+
 int rti_prepare(void)
 {
     double E, nrm = 0.0;
@@ -1041,6 +1055,7 @@ int rti_prepare(void)
     term_norm = dmax(sqrt(nrm), 1e-12);
     info.level = E;
     write_terminal(E);
+    if (shifted) appended_stage_duals();
     for (i = 0; i < RTI_NX; ++i) l_s[i] = u_s[i] = 0.0; /* initial-state rows: set by the feedback */
     err = (int)osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
     if (err) return err;
