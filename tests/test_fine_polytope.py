@@ -320,6 +320,26 @@ def test_startup_plan_within_one_percent_of_the_ellipsoid_optimum(config):
         assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) <= ocp.terminal.alpha * LEVEL_TARGET
 
 
+def test_first_feedback_after_reset_costs_what_the_ellipsoid_does():
+    """A-realtime, all four Table 1 states: the first feedback after reset(x0), at x0, converges within
+    one termination check (3 ADMM iterations, OSQP checks every 3rd) more than the linearised
+    ellipsoid's, whose start-up ends on its exact fixed point (measured: 3 for both on every state;
+    the polytope took 12, 9, 69, 75 while its start-up's QPs were only ADMM-accurate)."""
+    ocp = robot_problem("A", "realtime")
+    interval = RTIController(ocp, "ellipsoid").solver.settings["check_termination"]
+    first = {}
+    for terminal in ("ellipsoid", "polytope"):
+        ctrl = RTIController(ocp, terminal)
+        first[terminal] = []
+        for x0 in STATES:
+            assert ctrl.reset(x0).converged
+            ctrl.step(x0)
+            first[terminal].append(int(ctrl.records.view("iterations")[0]))
+    print(f"\n[first feedback] iterations ellipsoid {first['ellipsoid']} polytope {first['polytope']}")
+    for e, p in zip(first["ellipsoid"], first["polytope"]):
+        assert p <= e + interval
+
+
 def test_another_model_pendulum_controller_B():
     """The same default on the cart-pendulum with controller B (design_B, kappa half the LQR's slowest
     rate, delta 0.1 s, N = 10) from a state far outside Omega (E = 162 alpha): every QP solved, every plan
