@@ -10,9 +10,10 @@ rejected), and ADMM alone solves the QP only to its tolerance (1e-3): the SQP th
 whose QP step is still about 1e-3 in the inputs, with duals of that accuracy, and the first real-time
 QP starts from there (9-75 ADMM iterations instead of 3).  :func:`polish` starts from ADMM's guess
 and repeats: solve the KKT system of the working set (least squares, which takes the minimum-norm
-duals of dependent rows); if that point violates a row, has a dual of the wrong sign or cannot
-meet all its working rows, move to the best working set one change away (a row dropped, or the
-most violated row added) not visited before.  It stops at a point that satisfies every row and
+duals of dependent rows); if that point has a dual of the wrong sign, that row leaves the working
+set; if it cannot meet all its working rows, the working row of the smallest dual leaves; else the
+most violated row joins.  A change back to a working set visited before (degenerate vertices make
+these steps cycle) is replaced by the best unvisited working set one change away.  It stops at a point that satisfies every row and
 every sign to round-off, or gives up (None) after MAX_CHANGES changes or when no unvisited set is
 left; a result is then always the QP's solution, never a guess.
 
@@ -21,10 +22,11 @@ Dense linear algebra: for the start-up's QPs (tens of variables and rows), not f
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 
 #: Working-set changes before giving up.
-MAX_CHANGES = 40
+MAX_CHANGES = 20
 #: Feasibility and dual-sign tolerance, relative to the size of the data (scaled QP, entries O(1)).
 TOLERANCE = 1e-9
 
@@ -61,44 +63,70 @@ def polish(P: sp.spmatrix, q: np.ndarray, A: sp.spmatrix, l: np.ndarray, u: np.n
     visited = set()
     for _ in range(MAX_CHANGES):
         visited.add((upper.tobytes(), lower.tobytes()))
-        error, z, y, violation = _working_set_solution(P_full, q, A, l, u, equality, upper, lower)
+        error, z, y, violation, wrong, off_bound = _working_set_solution(P_full, q, A, l, u, equality, upper, lower)
         if error <= tol:
             return z, y
-        # the working sets one change away: each inequality row dropped, the most violated one added
-        candidates = []
-        for r in np.flatnonzero(upper | lower):
-            cu, cl = upper.copy(), lower.copy()
-            cu[r] = cl[r] = False
-            candidates.append((cu, cl))
-        r = int(np.argmax(violation))
-        if violation[r] > tol:
-            cu, cl = upper.copy(), lower.copy()
-            (cu if A[r] @ z > u[r] else cl)[r] = True
-            candidates.append((cu, cl))
-        best = None
-        for cu, cl in candidates:
-            if (cu.tobytes(), cl.tobytes()) in visited:
-                continue
-            e = _working_set_solution(P_full, q, A, l, u, equality, cu, cl)[0]
-            if best is None or e < best[0]:
-                best = (e, cu, cl)
-        if best is None:
-            return None
-        upper, lower = best[1], best[2]
+        step = _change(upper, lower, y, z, A, u, violation, wrong, off_bound, equality, tol)
+        if (step[0].tobytes(), step[1].tobytes()) in visited:  # a cycle: the best unvisited neighbour instead
+            step = _best_neighbour(P_full, q, A, l, u, equality, upper, lower, z, violation, visited, tol)
+            if step is None:
+                return None
+        upper, lower = step
     return None
+
+
+def _change(upper, lower, y, z, A, u, violation, wrong, off_bound, equality, tol):
+    """The next working set: drop the row whose dual's sign says most clearly that it is inactive; else,
+    for a working set no point can meet, the working row of the smallest dual; else add the most
+    violated row."""
+    upper, lower = upper.copy(), lower.copy()
+    if wrong.max(initial=0.0) > tol:
+        r = int(np.argmax(wrong))
+        upper[r] = lower[r] = False
+    elif off_bound > tol:
+        candidates = np.flatnonzero(upper | lower)
+        r = int(candidates[np.argmin(np.abs(y[candidates]))])
+        upper[r] = lower[r] = False
+    else:
+        r = int(np.argmax(violation))
+        (upper if A[r] @ z > u[r] else lower)[r] = True
+    return upper, lower
+
+
+def _best_neighbour(P_full, q, A, l, u, equality, upper, lower, z, violation, visited, tol):
+    """Of the working sets one change away (each working row dropped, the most violated row added) not
+    visited before, the one whose KKT point is nearest to the QP's solution; None when all were."""
+    candidates = []
+    for r in np.flatnonzero(upper | lower):
+        cu, cl = upper.copy(), lower.copy()
+        cu[r] = cl[r] = False
+        candidates.append((cu, cl))
+    r = int(np.argmax(violation))
+    if violation[r] > tol:
+        cu, cl = upper.copy(), lower.copy()
+        (cu if A[r] @ z > u[r] else cl)[r] = True
+        candidates.append((cu, cl))
+    best = None
+    for cu, cl in candidates:
+        if (cu.tobytes(), cl.tobytes()) in visited:
+            continue
+        e = _working_set_solution(P_full, q, A, l, u, equality, cu, cl)[0]
+        if best is None or e < best[0]:
+            best = (e, cu, cl)
+    return None if best is None else (best[1], best[2])
 
 
 def _working_set_solution(P_full, q, A, l, u, equality, upper, lower):
     """The KKT point of the working set (equality rows, upper-active and lower-active rows held at
     their bounds; least squares, minimum-norm duals of dependent rows) and how far it is from the
     QP's solution: (the largest of the rows' violations, the wrong-signed duals and the working
-    rows' distance from their bounds, z, y, the violations (m,))."""
+    rows' distance from their bounds, z, y, the violations (m,), the wrong signs (m,), that distance)."""
     n, m = P_full.shape[0], A.shape[0]
     rows = np.flatnonzero(equality | upper | lower)
     target = np.where(lower, l, u)[rows]
     Aa = A[rows]
     kkt = np.block([[P_full, Aa.T], [Aa, np.zeros((rows.size, rows.size))]])
-    solution = np.linalg.lstsq(kkt, np.concatenate([-q, target]), rcond=None)[0]
+    solution = scipy.linalg.lstsq(kkt, np.concatenate([-q, target]), lapack_driver="gelsy", check_finite=False)[0]
     z = solution[:n]
     y = np.zeros(m)
     y[rows] = solution[n:]
@@ -108,4 +136,4 @@ def _working_set_solution(P_full, q, A, l, u, equality, upper, lower):
     wrong = np.where(upper, -y, 0.0) + np.where(lower, y, 0.0)  # > 0: the dual's sign says inactive
     off_bound = np.abs(Aa @ z - target).max(initial=0.0)
     error = max(violation.max(initial=0.0), wrong.max(initial=0.0), off_bound)
-    return error, z, y, violation
+    return error, z, y, violation, wrong, off_bound

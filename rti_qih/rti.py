@@ -8,7 +8,9 @@ Per sample:
                 option; the default is docs/design.md §2's one solve per step), solve the QP at the
                 predicted state: the last measured state carried over delta
                 by the model under the applied input (the plan's first node right after a start),
-                warm-started from the shifted primal/dual solution.
+                warm-started from the shifted primal/dual solution (the appended interval's
+                terminal rows inactive, the last two nodes' costates from stationarity at the
+                shifted plan: qp.appended_stage_duals).
   feedback(x)   embed the measured state in the initial-state rows; after a presolve, first the
                 presolve's tangential predictor (rti_qih.predictor: the presolved solution moved
                 along its active set's sensitivity to the initial state), used when it passes
@@ -50,7 +52,10 @@ exact ones (30, 300, 3000, 1e4).  Slacks are warm-started from the previous solu
 Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
 with Gauss-Newton steps, an Armijo line search on the L1 merit, a homotopy on the penalty
 weights, polished QPs) from the terminal law rolled out and clipped to U, so the RTI starts on
-the optimal trajectory; its time is reported separately (``startup``).
+the optimal trajectory; its time is reported separately (``startup``).  With the fine polytope each
+solved start-up QP is polished again by rti_qih.active_set (OSQP's polish fails on the vertices of
+P_fine), so the start-up ends on the fixed point with exact duals and the first real-time QP after it
+is solved by its warm start.
 """
 from __future__ import annotations
 
