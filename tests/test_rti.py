@@ -34,11 +34,12 @@ def closed_loops(request):
 
 def test_closed_loop_respects_constraints_and_converges(closed_loops):
     """Every Table 1 state, 10 s: inputs inside U by construction (no fallback; the projection
-    into U moves the QP's input by at most OSQP's absolute primal tolerance in input units,
-    eps_abs / E_in = 1e-3 N m with the input rows' scaling E_in = 1: ADMM meets the bound rows to
-    its primal tolerance; measured at most 4.7e-4, A-paper, where the presolved feedback stops at
-    the first iteration inside the tolerance), the plant's x1 inside its bound on the fine grid up
-    to 1e-3 rad, Omega entered before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every
+    into U moves the QP's input by at most OSQP's primal tolerance in input units, (eps_abs +
+    eps_rel max(|A z|, |z|)) / E_in with the input rows' scaling E_in = 1: ADMM meets the bound rows
+    to that tolerance, and max(|A z|, |z|) reaches 19.6 on the A-paper loops; asserted: twice the
+    absolute part, 2e-3 N m; measured at most 1.34e-3, A-paper state 4, where the stationary
+    shifted warm start lets ADMM stop at the first check inside the tolerance), the plant's x1
+    inside its bound on the fine grid up to 1e-3 rad, Omega entered before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every
     step, start-up converged."""
     controller, ocp, runs = closed_loops
     ref = RTIController(ocp, None)
@@ -47,7 +48,7 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
         assert startup.converged
         assert np.all(status == SOLVED)
         assert result.max_input_violation == 0.0
-        assert projection.max() <= REALTIME_SETTINGS["eps_abs"] / E_in.min()
+        assert projection.max() <= 2 * REALTIME_SETTINGS["eps_abs"] / E_in.min()
         assert np.all(np.isfinite(result.u))
         assert result.max_state_violation <= 1e-3
         assert result.terminal_reached and result.terminal_time < 10.0
