@@ -13,7 +13,8 @@ and repeats: solve the KKT system of the working set (least squares, which takes
 duals of dependent rows); if that point has a dual of the wrong sign, that row leaves the working
 set; if it cannot meet all its working rows, the working row of the smallest dual leaves; else the
 most violated row joins.  A change back to a working set visited before (degenerate vertices make
-these steps cycle) is replaced by the best unvisited working set one change away.  It stops at a point that satisfies every row and
+these steps cycle) is replaced by the best unvisited working set one change away; when that search
+fails, it runs again from the start taking the best unvisited neighbour at every step.  It stops at a point that satisfies every row and
 every sign to round-off, or gives up (None) after MAX_CHANGES changes or when no unvisited set is
 left; a result is then always the QP's solution, never a guess.
 
@@ -26,7 +27,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 #: Working-set changes before giving up.
-MAX_CHANGES = 20
+MAX_CHANGES = 40
 #: Feasibility and dual-sign tolerance, relative to the size of the data (scaled QP, entries O(1)).
 TOLERANCE = 1e-9
 
@@ -60,14 +61,24 @@ def polish(P: sp.spmatrix, q: np.ndarray, A: sp.spmatrix, l: np.ndarray, u: np.n
     upper = ~equality & (u - Az < y)  # OSQP's own guess (its polish)
     lower = ~equality & (Az - l < -y)
     tol = TOLERANCE * max(1.0, float(np.abs(q).max(initial=0.0)))
+    for exhaustive in (False, True):
+        result = _search(P_full, q, A, l, u, equality, upper, lower, tol, exhaustive)
+        if result is not None:
+            return result
+    return None
+
+
+def _search(P_full, q, A, l, u, equality, upper, lower, tol, exhaustive):
+    """The working-set iteration of :func:`polish` from the working set (upper, lower); exhaustive:
+    move to the best unvisited neighbour at every step, not only on a cycle.  (z, y) or None."""
     visited = set()
     for _ in range(MAX_CHANGES):
         visited.add((upper.tobytes(), lower.tobytes()))
         error, z, y, violation, wrong, off_bound = _working_set_solution(P_full, q, A, l, u, equality, upper, lower)
         if error <= tol:
             return z, y
-        step = _change(upper, lower, y, z, A, u, violation, wrong, off_bound, equality, tol)
-        if (step[0].tobytes(), step[1].tobytes()) in visited:  # a cycle: the best unvisited neighbour instead
+        step = None if exhaustive else _change(upper, lower, y, z, A, u, violation, wrong, off_bound, tol)
+        if step is None or (step[0].tobytes(), step[1].tobytes()) in visited:
             step = _best_neighbour(P_full, q, A, l, u, equality, upper, lower, z, violation, visited, tol)
             if step is None:
                 return None
@@ -75,7 +86,7 @@ def polish(P: sp.spmatrix, q: np.ndarray, A: sp.spmatrix, l: np.ndarray, u: np.n
     return None
 
 
-def _change(upper, lower, y, z, A, u, violation, wrong, off_bound, equality, tol):
+def _change(upper, lower, y, z, A, u, violation, wrong, off_bound, tol):
     """The next working set: drop the row whose dual's sign says most clearly that it is inactive; else,
     for a working set no point can meet, the working row of the smallest dual; else add the most
     violated row."""
