@@ -216,8 +216,9 @@ def test_path_rows_all_closed_loop_matches_the_critical_rows():
     """path_rows="all" (a path row at every grid point) through reset and 10 s closed loops from
     the Table 1 states, A-realtime: every step solved, U kept, X to 1e-3 rad, Omega entered, and
     the closed loop of the default critical rows reproduced (the same constraint (6c) at the
-    fixed point): cost to 1e-4 relative, inputs to 1e-4 of the bound range (measured 1.9e-6 and
-    4.5e-5)."""
+    fixed point): cost to 1e-4 relative, inputs to 2.5e-4 of the bound range, 1e-2 N m (measured
+    1.9e-6 and 1.1e-4: the first shifted step, where each QP is solved to OSQP's primal tolerance
+    eps_abs + eps_rel max(|A z|, |z|), about 1e-2 there, and the two QPs differ in their rows)."""
     ocp = robot_problem("A", "realtime")
     for x0 in STATES:
         ctrl = RTIController(ocp, None, path_rows="all")
@@ -228,7 +229,7 @@ def test_path_rows_all_closed_loop_matches_the_critical_rows():
         assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
         assert res.terminal_reached
         assert abs(res.cost - ref.cost) <= 1e-4 * ref.cost
-        assert np.abs(res.u - ref.u).max() <= 1e-4 * 40.0
+        assert np.abs(res.u - ref.u).max() <= 2.5e-4 * 40.0
 
 
 def test_records_ring_buffer_keeps_the_last_steps_in_order():
