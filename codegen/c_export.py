@@ -42,12 +42,14 @@ from sympy.printing.c import C99CodePrinter
 from codegen.generate import (KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, forward_sensitivity_assignments,
                               stage_program, weighted_residual)
 from codegen.spec import ModelSpec
+from rti_qih import osqp_build
+from rti_qih.osqp_build import osqp_codegen as generate_osqp
 
 if TYPE_CHECKING:
     from rti_qih.rti import RTIController
 
 TEMPLATES = Path(__file__).with_name("templates") / "c"
-OSQP_PREFIX = "rtiq_"
+OSQP_PREFIX = osqp_build.PREFIX
 _INDEX = re.compile(r"^(\w+)\[(\d+), (\d+)\]$")
 
 
@@ -308,21 +310,17 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
 # -- OSQP -------------------------------------------------------------------------------------
 
 def osqp_codegen(controller: "RTIController", folder: Path) -> Path:
-    """OSQP's embedded solver (mode 2, matrix updates) for the controller's scaled QP and settings."""
-    import osqp
-
+    """OSQP's embedded solver (mode 2, matrix updates) for the controller's scaled QP and settings,
+    without OSQP's timers (rti_qih.osqp_build.osqp_codegen), in ``folder/osqp``."""
     lay = controller.layout
     P = sps.csc_matrix((controller.Px_s.copy(), lay.P_indices, lay.P_indptr), shape=(lay.n, lay.n))
     A = sps.csc_matrix((controller.Ax_s.copy(), lay.A_indices, lay.A_indptr), shape=(lay.m, lay.n))
     settings = dict(controller.solver.settings)
     settings.pop("time_limit", None)  # needs OSQP's timers (profiling) in embedded mode
-    problem = osqp.OSQP()
-    problem.setup(P, controller.q_s.copy(), A, controller.l_s.copy(), controller.u_s.copy(), **settings)
     out = Path(folder) / "osqp"
     if out.exists():
         shutil.rmtree(out)
-    problem.codegen(str(out), parameters="matrices", extension_name=None, force_rewrite=True,
-                    prefix=OSQP_PREFIX, printing_enable=False, profiling_enable=False, interrupt_enable=False)
+    generate_osqp(P, controller.q_s, A, controller.l_s, controller.u_s, settings, out, profiling=False)
     for extra in out.glob("*emosqp*.c"):
         extra.unlink()  # its sample main
     (out / "Makefile").unlink(missing_ok=True)

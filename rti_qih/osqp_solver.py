@@ -94,6 +94,8 @@ class QPSolver:
     settings override :data:`REALTIME_SETTINGS`.
     """
 
+    backend = "python"
+
     def __init__(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, settings: dict | None = None):
         self.settings = {**REALTIME_SETTINGS, **(settings or {})}
         check_settings(self.settings)

@@ -332,6 +332,10 @@ class RTIController:
     warning) the Python implementation over OSQP's Python API; True requires the compiled path
     (RuntimeError when it is unavailable); False selects the Python implementation.  Both give
     the same inputs, statuses and iterations (with the fine polytope also the same carried facets).
+    osqp_backend: the compiled path's OSQP: "native" (OSQP's embedded sources built on this machine
+    and cached, rti_qih.osqp_build; the default, falling back to "wheel" with a one-line warning when
+    it cannot be built or checked), "wheel" (the osqp wheel's extension); None reads the environment
+    variable RTI_QIH_OSQP_BACKEND (default "native").  :attr:`osqp_backend` reports the one in use.
     """
 
     _mu = _Slot("_fstate", F_MU, float)
@@ -352,7 +356,7 @@ class RTIController:
 
     def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
                  settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
-                 presolve: bool = False, compiled: bool | None = None):
+                 presolve: bool = False, compiled: bool | None = None, osqp_backend: str | None = None):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         polytope = _terminal_set(ocp, terminal)
@@ -361,6 +365,8 @@ class RTIController:
             raise TypeError(f"presolve: expected True or False, got {presolve!r}")
         if compiled is not None and not isinstance(compiled, (bool, np.bool_)):
             raise TypeError(f"compiled: expected None, True or False, got {compiled!r}")
+        if osqp_backend is not None:
+            osqp_native.selected_backend(osqp_backend)  # ValueError naming the argument
         self.presolve = bool(presolve)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
@@ -455,7 +461,7 @@ class RTIController:
             self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
             eps = (np.zeros(1), np.zeros(1))  # OSQP's tolerances, copied from its settings by _prepare
         else:
-            self.solver = osqp_native.NativeQPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
+            self.solver = osqp_native.make_solver(P, self.q_s, A, self.l_s, self.u_s, settings, osqp_backend)
             eps = (self.solver.eps_abs, self.solver.eps_rel)  # views of its live settings
         # the presolve's tangential predictor (rti_qih.predictor): its arrays, and the struct over them
         self._pred_arrays = predictor.predictor_values(lay, *eps)
@@ -466,6 +472,13 @@ class RTIController:
             self._prepare_entry = rti_phases.prepare.compile((ws_type,))
             self._feedback_entry = rti_phases.feedback.compile((ws_type,))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
+
+    @property
+    def osqp_backend(self) -> str:
+        """Which OSQP runs the QPs: "native" (OSQP's embedded sources built on this machine,
+        rti_qih.osqp_build), "wheel" (the osqp wheel's extension, through its C API) or "python"
+        (OSQP's Python API: the Python implementation)."""
+        return self.solver.backend
 
     @property
     def compiled(self) -> bool:
@@ -497,7 +510,7 @@ class RTIController:
         arg_types = {name: tuple(nb.typeof(a) for a in args) for name, args in arg_types.items()}
         kern = rti_phases.make_kernels(m.kernels, arg_types)
         values = {
-            "kern": kern, "solver": s.address, "sol_x": s.x, "sol_y": s.y, "osqp_status": s.status_val,
+            "kern": kern, "solver": s.handle, "sol_x": s.x, "sol_y": s.y, "osqp_status": s.status_val,
             "osqp_iter": s.iterations, "osqp_time": s.solve_time, "check_termination": s.check_termination,
             "kind": kind, "K": self.K, "P": self.P, "p": m.p, "h": h, "M": M, "W": lin.W, "w_diag": lin.w_diag,
             "u_min": o.u_min, "u_max": o.u_max, "h_min": o.h_min, "h_max": o.h_max, "alpha": float(o.terminal.alpha),
