@@ -118,6 +118,7 @@ def _build_into(final: Path, build) -> None:
     os.close(fd)
     try:
         build(Path(tmp))
+        os.chmod(tmp, 0o755 if final.suffix == ".so" else 0o644)
         os.replace(tmp, final)
     finally:
         if os.path.exists(tmp):
@@ -187,7 +188,8 @@ def load_workspace(lib: Library, generated: Path) -> tuple[ctypes.CDLL, bool]:
         raise BuildError("the generated workspace's osqp_configure.h differs from the library's")
     ws_c, ws_h = generated / f"{PREFIX}workspace.c", generated / f"{PREFIX}workspace.h"
     init = NATIVE_C / "workspace_init.c"
-    path = lib.folder / f"ws-{_digest(_text(ws_c), _text(ws_h), init.read_text(), lib.path.name)}.so"
+    key = _digest(_text(ws_c), _text(ws_h), init.read_text(), lib.path.name, " ".join(FLAGS))
+    path = lib.folder / f"ws-{key}.so"
     built = not path.exists()
 
     def build(tmp: Path) -> None:

@@ -110,8 +110,20 @@ def _native_solver_call(**bogus):
 
     if osqp_native.abi_problem() is not None:
         pytest.skip(f"OSQP's C API is not usable here: {osqp_native.abi_problem()}")
-    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", compiled=True).solver
+    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", compiled=True, osqp_backend="wheel").solver
     assert isinstance(solver, osqp_native.NativeQPSolver)
+    return solver.update_settings(**bogus)
+
+
+def _embedded_solver_call(**bogus):
+    from rti_qih import osqp_native
+    from rti_qih.robot_example import robot_problem
+    from rti_qih.rti import RTIController
+
+    if osqp_native.native_problem() is not None:
+        pytest.skip(f"the native OSQP build is not usable here: {osqp_native.native_problem()}")
+    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", osqp_backend="native").solver
+    assert isinstance(solver, osqp_native.EmbeddedQPSolver)
     return solver.update_settings(**bogus)
 
 
@@ -133,6 +145,7 @@ def _c_reset_call(**bogus):
 FORWARDING = {
     "rti_qih.osqp_solver.QPSolver.update_settings": (_solver_call, "settings"),
     "rti_qih.osqp_native.NativeQPSolver.update_settings": (_native_solver_call, "settings"),
+    "rti_qih.osqp_native.EmbeddedQPSolver.update_settings": (_embedded_solver_call, "settings"),
     "rti_qih.plots.save_region_maps": (lambda **bogus: rti_qih.plots.save_region_maps([], "unused.png", **bogus),
                                        "region_figure"),
     "rti_qih.region.robot_region": (lambda **bogus: rti_qih.region.robot_region("A", "realtime", [0.0], [0.5],

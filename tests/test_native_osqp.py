@@ -1,15 +1,18 @@
 """The compiled RTI phases over OSQP's C API (rti_qih.rti_phases, rti_qih.osqp_native) against the
-Python implementation over OSQP's Python API; the ABI check and its fallback; no per-step allocation."""
+Python implementation over OSQP's Python API; the native build (rti_qih.osqp_build) against the
+wheel's extension; the ABI checks, the build's cache and the fallbacks; no per-step allocation."""
 import tracemalloc
+import warnings
 
 import numpy as np
 import osqp
 import pytest
 from numba.core.runtime import _nrt_python as nrt
 
-from rti_qih import osqp_native
+from rti_qih import osqp_build, osqp_native
 from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
 from rti_qih.ocp import make_ocp
+from rti_qih.osqp_solver import TIME_LIMIT_REACHED
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
 from rti_qih import terminal as T
@@ -19,6 +22,8 @@ RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_x
            "predicted")
 native = pytest.mark.skipif(osqp_native.abi_problem() is not None,
                             reason=f"OSQP's C API not usable here: {osqp_native.abi_problem()}")
+built = pytest.mark.skipif(osqp_native.native_problem() is not None,
+                           reason=f"the native OSQP build is not usable here: {osqp_native.native_problem()}")
 
 
 def _plant(ocp, x, u):
@@ -27,13 +32,15 @@ def _plant(ocp, x, u):
     return out
 
 
-def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None):
+def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None, other=None):
     """Both implementations, fed the same state each step (the plant driven by the compiled one's input),
     from a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs
-    are the same bit for bit; returns the two controllers (records of the last start)."""
+    are the same bit for bit; returns the two controllers (records of the last start).  other: the
+    second controller's options (default compiled=False, the Python implementation); the first is the
+    default compiled controller."""
     c = RTIController(ocp, polytope, presolve=presolve, compiled=True)
-    p = RTIController(ocp, polytope, presolve=presolve, compiled=False)
-    assert c.compiled and not p.compiled
+    p = RTIController(ocp, polytope, presolve=presolve, **(other or {"compiled": False}))
+    assert c.compiled and p.compiled == (other is not None)
     for x0 in x0s:
         x = np.array(x0, dtype=float)
         rc, rp = c.reset(x), p.reset(x)
@@ -55,6 +62,7 @@ def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytop
             x = _plant(ocp, x, uc)
         for name in RECORDS:
             np.testing.assert_array_equal(c.records.view(name), p.records.view(name), err_msg=name)
+        assert np.all(c.records.view("osqp_solve_ns")[c.records.view("iterations") > 0] > 0)  # OSQP's timer
         assert c.warm_state()["rho"] == p.warm_state()["rho"]
         assert (c._mu, c._reselections, c._same_facets) == (p._mu, p._reselections, p._same_facets)
     return c, p
@@ -238,6 +246,130 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
                                                                                               "ellipsoid" else 4)
     assert np.all(np.isfinite(rec.view("plan_xN")))
     np.testing.assert_array_equal(rec.view("plan_xN")[-1], ctrl.xs[-1])
+
+
+# -- the native build against the wheel's extension --------------------------------------------
+@built
+@pytest.mark.parametrize("presolve", [False, True])
+def test_native_build_identical_to_the_wheel(presolve):
+    """A-realtime's four Table 1 loops on the native build and on the wheel's extension (both
+    compiled): the same inputs, statuses, ADMM and presolve iterations, plans and rho, bit for bit."""
+    c, p = _lockstep(robot_problem("A", "realtime"), STATES, 25, presolve=presolve, split=presolve,
+                     other={"osqp_backend": "wheel"})
+    assert (c.osqp_backend, p.osqp_backend) == ("native", "wheel")
+    assert np.all(c.records.view("status") == 1)
+
+
+@built
+def test_native_time_limit_honoured():
+    """OSQP's timer in the native build (native/osqp_timer.c): with a 1 ns limit every solve stops in
+    its first iteration (the limit counts the preparation's matrix update too; 0 iterations reported:
+    the first step's warm start, the start-up's converged solution, passes OSQP's approximate test,
+    the next two end time_limit_reached with the fallback applied); a 1 s limit changes nothing; the
+    wheel's extension does the same."""
+    ocp = robot_problem("A", "realtime")
+    runs = {}
+    for backend in ("native", "wheel"):
+        ctrl = RTIController(ocp, "ellipsoid", osqp_backend=backend)
+        assert ctrl.osqp_backend == backend
+        ctrl.reset(STATES[1])
+        x = STATES[1].copy()
+        for k in range(6):
+            ctrl.solver.set_time_limit(1e-9 if k < 3 else 1.0)
+            x = _plant(ocp, x, ctrl.step(x))
+        rec = ctrl.records
+        runs[backend] = [rec.status_names(), rec.view("iterations").tolist()]
+        assert rec.view("osqp_status")[1:3].tolist() == [TIME_LIMIT_REACHED] * 2
+        assert rec.view("iterations")[:3].tolist() == [0, 0, 0] and np.all(rec.view("iterations")[3:] > 0)
+        assert rec.status_names() == ["solved"] + ["fallback_shifted_plan"] * 2 + ["solved"] * 3
+        assert np.all(rec.view("osqp_solve_ns") > 0)
+    assert runs["native"] == runs["wheel"]
+
+
+@built
+def test_native_workspace_cached_and_one_solver_per_controller():
+    """A second controller of the same QP loads the cached workspace (no compilation, the file
+    untouched) into memory of its own: run interleaved from two states, each gives the inputs of a
+    controller run alone."""
+    ocp = robot_problem("A", "realtime")
+    a = RTIController(ocp, "ellipsoid")
+    files = {f: f.stat().st_mtime_ns for f in osqp_native._NATIVE.folder.glob("ws-*.so")}
+    b = RTIController(ocp, "ellipsoid")
+    assert not b.solver.compiled_now and a.solver.address != b.solver.address
+    assert {f: f.stat().st_mtime_ns for f in files} == files
+    alone = RTIController(ocp, "ellipsoid", osqp_backend="wheel")
+    for ctrl, x0 in ((a, STATES[0]), (b, STATES[3])):
+        ctrl.reset(x0)
+    xa, xb = STATES[0].copy(), STATES[3].copy()
+    ua, ub = [], []
+    for k in range(8):
+        ua.append(a.step(xa))
+        ub.append(b.step(xb))
+        xa, xb = _plant(ocp, xa, ua[-1]), _plant(ocp, xb, ub[-1])
+    for x0, inputs in ((STATES[0], ua), (STATES[3], ub)):
+        alone.reset(x0)
+        x = x0.copy()
+        for u in inputs:
+            np.testing.assert_array_equal(alone.step(x), u)
+            x = _plant(ocp, x, u)
+
+
+def test_cache_dir_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv(osqp_build.CACHE_ENV, str(tmp_path / "c"))
+    assert osqp_build.cache_dir() == tmp_path / "c" and (tmp_path / "c").is_dir()
+    monkeypatch.delenv(osqp_build.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert osqp_build.cache_dir() == tmp_path / "x" / "rti_qih"
+
+
+@built
+def test_native_abi_check_detects_layout_mismatches():
+    """The native library's compiled sizeof / offsetof table against the ctypes layout of a header."""
+    header = osqp_native.read_header()
+    assert osqp_native.native_problem(header) is None
+    assert "sizeof OSQPInfo: 152 compiled, 160" in osqp_native.native_problem(
+        header.replace("OSQPInt   iter;", "OSQPFloat iter;"))
+    swapped = header.replace("  OSQPFloat sigma;", "  OSQPFloat @;").replace("  OSQPFloat alpha;", "  OSQPFloat sigma;")
+    assert "OSQPSettings.sigma" in osqp_native.native_problem(swapped.replace("@", "alpha"))
+    assert "OSQPSolution.x: 0 compiled, None" in osqp_native.native_problem(header.replace("OSQPFloat* x;", "OSQPFloat* xx;"))
+
+
+@native
+def test_native_abi_mismatch_falls_back_to_the_wheel_with_a_warning(monkeypatch):
+    monkeypatch.setattr(osqp_native, "native_problem", lambda header=None: "OSQPInfo.iter: simulated mismatch")
+    with pytest.warns(RuntimeWarning, match=r"native OSQP build not usable \(OSQPInfo.iter: simulated mismatch\); "
+                                            r"using the osqp wheel's extension"):
+        ctrl = RTIController(robot_problem("A", "realtime"), "ellipsoid")
+    assert ctrl.compiled and ctrl.osqp_backend == "wheel"
+    ctrl.reset(STATES[0])
+    ctrl.step(STATES[0])
+    assert ctrl.records.status_names() == ["solved"]
+
+
+@built
+def test_native_build_failure_falls_back_to_the_wheel_with_a_warning(monkeypatch):
+    """A compiler error on the workspace (an unknown flag: a workspace not in the cache) falls back."""
+    monkeypatch.setattr(osqp_build, "FLAGS", (*osqp_build.FLAGS, "-fno-such-option-rtiq"))
+    with pytest.warns(RuntimeWarning, match=r"native OSQP build not usable \(compiling an OSQP workspace failed"):
+        ctrl = RTIController(robot_problem("A", "realtime"), "ellipsoid")
+    assert ctrl.osqp_backend == "wheel"
+    assert not list(osqp_native._NATIVE.folder.glob("*.tmp"))  # no partial file left
+
+
+@native
+def test_backend_selection(monkeypatch):
+    ocp = robot_problem("A", "realtime")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # forcing the wheel is no fallback: no warning
+        assert RTIController(ocp, "ellipsoid", osqp_backend="wheel").osqp_backend == "wheel"
+        monkeypatch.setenv(osqp_native.BACKEND_ENV, "wheel")
+        assert RTIController(ocp, "ellipsoid").osqp_backend == "wheel"
+    assert RTIController(ocp, "ellipsoid", compiled=False).osqp_backend == "python"
+    with pytest.raises(ValueError, match="osqp_backend: expected one of"):
+        RTIController(ocp, osqp_backend="cuda")
+    monkeypatch.setenv(osqp_native.BACKEND_ENV, "fast")
+    with pytest.raises(ValueError, match="RTI_QIH_OSQP_BACKEND: expected one of"):
+        RTIController(ocp)
 
 
 def _nrt_allocations(fn) -> int:
