@@ -541,11 +541,10 @@ class EmbeddedQPSolver:
     (rti_qih.osqp_build; ``backend = "native"``): the same methods and views; compiled code calls
     the native build on :attr:`handle` (address, :data:`NATIVE`).
 
-    An embedded build has no polishing, which the start-up SQP uses: the Python-level calls
-    (update_matrices, update_bounds, warm_start, solve, solution; the start-up's) run on a
-    :class:`NativeQPSolver` of the same problem (:attr:`startup`); settings go to both, and rho
-    follows the solver that last ran (the one rho adaptive rho moved is copied to the other, around
-    each Python-level solve: from there both factorise the same KKT matrix).  ``compiled_now``: whether
+    An embedded build has no polishing, which the start-up SQP uses: a :class:`NativeQPSolver` of the
+    same problem (:attr:`startup`) gets every Python-level update (matrices, bounds, warm start) and
+    setting too, and runs the Python-level solves with polishing on; rho follows the solver that last
+    ran (copied to the other around each such solve: from there both factorise the same KKT matrix).  ``compiled_now``: whether
     the workspace was compiled for this solver (False: from the cache).  Raises RuntimeError
     when :func:`native_problem` reports a problem, osqp_build.BuildError when the workspace does
     not build, ValueError for settings OSQP rejects.
@@ -570,6 +569,7 @@ class EmbeddedQPSolver:
             if getattr(ours, field) != getattr(theirs, field):
                 raise osqp_build.BuildError(f"the generated workspace's OSQPSettings.{field} is {getattr(ours, field)}, "
                                             f"the solver's {getattr(theirs, field)}")
+        self._polished = False  # the last Python-level solve ran on the start-up's solver
         self._time_limit = _view(ctypes.addressof(ours) + S["OSQPSettings"].time_limit.offset, OSQP_FLOAT, 1)
 
     @staticmethod
@@ -610,17 +610,25 @@ class EmbeddedQPSolver:
         self._set_rho(self._lib, self._solverp, float(self.settings.get("rho", 0.1)))
 
     def update_matrices(self, Px, Ax, q, l, u) -> None:
+        update_matrices(self.handle, Px, Ax, q, l, u)
         self.startup.update_matrices(Px, Ax, q, l, u)
 
     def update_bounds(self, l, u) -> None:
+        update_bounds(self.handle, l, u)
         self.startup.update_bounds(l, u)
 
     def warm_start(self, x, y) -> None:
+        warm_start(self.handle, x, y)
         self.startup.warm_start(x, y)
 
     def solve(self) -> SolveInfo:
-        """A Python-level solve (the start-up's) on :attr:`startup`, from the rho the compiled phases
-        left; its rho is the native solver's afterwards."""
+        """A Python-level solve: on the native solver, or with polishing on (the start-up's) on
+        :attr:`startup` from the rho the native one has (its rho is the native one's afterwards)."""
+        if not self.settings.get("polishing"):
+            self._polished = False
+            solve(self.handle)
+            return SolveInfo(int(self.status_val[0]), int(self.iterations[0]), float(self.solve_time[0]))
+        self._polished = True
         if self.startup.rho != self.rho:
             self._set_rho(self.startup._lib, self.startup._solverp, self.rho)
         info = self.startup.solve()
@@ -629,7 +637,8 @@ class EmbeddedQPSolver:
         return info
 
     def solution(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.startup.solution()
+        """Copies of the last Python-level solve's solution (x (n,), y (m,))."""
+        return self.startup.solution() if self._polished else (self.x.copy(), self.y.copy())
 
 
 def selected_backend(backend: str | None = None) -> str:
