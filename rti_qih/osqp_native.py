@@ -385,6 +385,8 @@ def _register_native(wheel: ctypes.CDLL) -> None:
             source = _NATIVE.lib
         except osqp_build.BuildError as exc:
             _NATIVE_PROBLEM = str(exc).splitlines()[0]
+        except OSError as exc:  # a source or the cache folder not readable / writable
+            _NATIVE_PROBLEM = f"{type(exc).__name__}: {exc}"
     for native_name, name in zip(NATIVE_NAMES, _HOT_PATH):
         llvm.add_symbol(native_name, ctypes.cast(getattr(source, name), ctypes.c_void_p).value)
 
@@ -661,6 +663,8 @@ def make_solver(P, q, A, l, u, settings: dict | None = None, backend: str | None
                 return EmbeddedQPSolver(P, q, A, l, u, settings)
             except osqp_build.BuildError as exc:
                 problem = str(exc).splitlines()[0]
+            except OSError as exc:  # the cache folder not writable
+                problem = f"{type(exc).__name__}: {exc}"
         if problem != f"{BACKEND_ENV}=wheel":
             warnings.warn(f"rti_qih: native OSQP build not usable ({problem}); using the osqp wheel's extension",
                           RuntimeWarning, stacklevel=3)
