@@ -11,7 +11,7 @@ library, so that every workspace's function pointers resolve to the one library.
 
 Cache: ``$RTI_QIH_CACHE_DIR`` when set, else ``$XDG_CACHE_HOME/rti_qih``, else
 ``~/.cache/rti_qih``; the library in ``osqp-<key>/`` (key: a hash of the sources, the flags, the
-compiler and ``osqp_configure.h``), each workspace beside it as ``ws-<hash>.so`` (hash of its
+compiler, the CPU and ``osqp_configure.h``), each workspace beside it as ``ws-<hash>.so`` (hash of its
 generated text).  A build goes to a temporary name and is renamed into place, so two processes
 building at once each load a complete file.  Every library and workspace loaded stays loaded for
 the process's lifetime.  Build failures raise :class:`BuildError` (callers fall back to the
@@ -22,6 +22,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import re
 import shutil
 import subprocess
@@ -34,8 +35,12 @@ import osqp
 #: Environment variable naming the cache folder (see the module docstring).
 CACHE_ENV = "RTI_QIH_CACHE_DIR"
 #: Compiler flags of the library and of the workspaces: FP contraction off keeps the results the
-#: same bit for bit as the wheel's build.
-FLAGS = ("-O3", "-fPIC", "-ffp-contract=off")
+#: same bit for bit as the wheel's build; built for this machine's CPU (-march=native: the cache key
+#: names the CPU) with unrolled loops, OSQP's solve time on A-realtime is about 0.87x the wheel's
+#: (-O3 alone: 1.2x, -march=native alone: 0.92x; one run, interleaved closed loops).
+FLAGS = ("-O3", "-fPIC", "-ffp-contract=off", "-march=native", "-funroll-loops")
+#: Link flags of the library.
+LINK_FLAGS: tuple[str, ...] = ()
 #: Prefix of every generated workspace's symbols (rtiq_solver, ...).
 PREFIX = "rtiq_"
 #: OSQP's embedded sources as the wheel ships them.
@@ -102,6 +107,15 @@ def _compiler_id(cc: str) -> str:
     return proc.stdout.splitlines()[0] if proc.stdout else cc
 
 
+def _host_id() -> str:
+    """The CPU the library is built for (-march=native): its model and feature flags."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine() + platform.processor()
+    return "\n".join(sorted({line for line in lines if line.startswith(("model name", "flags"))}))
+
+
 def _compile(args: list[str], what: str) -> None:
     proc = subprocess.run(args, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
@@ -148,7 +162,7 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
     sources = sorted((SOURCES / "src").glob("*.c")) + [NATIVE_C / "osqp_timer.c"]
     headers = sorted((SOURCES / "inc").rglob("*.h")) + [NATIVE_C / "osqp_timer.h"]
     key = _digest(*(p.name + p.read_text() for p in sources + headers), *(n + t for n, t in sorted(extra_sources.items())),
-                  configure_h, " ".join(FLAGS), _compiler_id(cc))
+                  configure_h, " ".join(FLAGS + LINK_FLAGS), _compiler_id(cc), _host_id())
     folder = cache_dir() / f"osqp-{key}"
     folder.mkdir(exist_ok=True)
     name = f"libosqp-{key}.so"
@@ -164,7 +178,7 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
             for file, text in extra_sources.items():
                 (Path(work) / file).write_text(text)
                 extra.append(str(Path(work) / file))
-            _compile([cc, *FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *map(str, sources), *extra,
+            _compile([cc, *FLAGS, *LINK_FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *map(str, sources), *extra,
                       "-o", str(tmp), "-lm"], "OSQP's embedded sources")
 
     _build_into(path, build)
