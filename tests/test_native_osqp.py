@@ -356,6 +356,13 @@ def test_native_build_failure_falls_back_to_the_wheel_with_a_warning(monkeypatch
     assert not list(osqp_native._NATIVE.folder.glob("*.tmp"))  # no partial file left
 
 
+def test_no_compiler_is_a_build_error(monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv(osqp_build.CACHE_ENV, str(tmp_path / "cache"))
+    with pytest.raises(osqp_build.BuildError, match="no C compiler"):
+        osqp_build.library("#define OSQP_EMBEDDED_MODE 2\n", {})
+
+
 @native
 def test_backend_selection(monkeypatch):
     ocp = robot_problem("A", "realtime")
