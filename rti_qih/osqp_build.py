@@ -39,8 +39,6 @@ CACHE_ENV = "RTI_QIH_CACHE_DIR"
 #: names the CPU) with unrolled loops, OSQP's solve time on A-realtime is about 0.87x the wheel's
 #: (-O3 alone: 1.2x, -march=native alone: 0.92x; one run, interleaved closed loops).
 FLAGS = ("-O3", "-fPIC", "-ffp-contract=off", "-march=native", "-funroll-loops")
-#: Link flags of the library.
-LINK_FLAGS: tuple[str, ...] = ()
 #: Prefix of every generated workspace's symbols (rtiq_solver, ...).
 PREFIX = "rtiq_"
 #: OSQP's embedded sources as the wheel ships them.
@@ -161,8 +159,9 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
         raise BuildError(f"no C compiler ({os.environ.get('CC', 'gcc')} not found; install gcc or set CC)")
     sources = sorted((SOURCES / "src").glob("*.c")) + [NATIVE_C / "osqp_timer.c"]
     headers = sorted((SOURCES / "inc").rglob("*.h")) + [NATIVE_C / "osqp_timer.h"]
-    key = _digest(*(p.name + p.read_text() for p in sources + headers), *(n + t for n, t in sorted(extra_sources.items())),
-                  configure_h, " ".join(FLAGS + LINK_FLAGS), _compiler_id(cc), _host_id())
+    key = _digest(*(p.name + p.read_text() for p in sources + headers),
+                  *(n + t for n, t in sorted(extra_sources.items())), configure_h, " ".join(FLAGS), _compiler_id(cc),
+                  _host_id())
     folder = cache_dir() / f"osqp-{key}"
     folder.mkdir(exist_ok=True)
     name = f"libosqp-{key}.so"
@@ -178,8 +177,8 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
             for file, text in extra_sources.items():
                 (Path(work) / file).write_text(text)
                 extra.append(str(Path(work) / file))
-            _compile([cc, *FLAGS, *LINK_FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *map(str, sources), *extra,
-                      "-o", str(tmp), "-lm"], "OSQP's embedded sources")
+            _compile([cc, *FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *map(str, sources),
+                      *extra, "-o", str(tmp), "-lm"], "OSQP's embedded sources")
 
     _build_into(path, build)
     try:

@@ -546,10 +546,10 @@ class EmbeddedQPSolver:
     An embedded build has no polishing, which the start-up SQP uses: a :class:`NativeQPSolver` of the
     same problem (:attr:`startup`) gets every Python-level update (matrices, bounds, warm start) and
     setting too, and runs the Python-level solves with polishing on; rho follows the solver that last
-    ran (copied to the other around each such solve: from there both factorise the same KKT matrix).  ``compiled_now``: whether
-    the workspace was compiled for this solver (False: from the cache).  Raises RuntimeError
-    when :func:`native_problem` reports a problem, osqp_build.BuildError when the workspace does
-    not build, ValueError for settings OSQP rejects.
+    ran (copied to the other around each such solve: from there both factorise the same KKT matrix).
+    ``compiled_now``: whether the workspace was compiled for this solver (False: from the cache).
+    Raises RuntimeError when :func:`native_problem` reports a problem, osqp_build.BuildError when
+    the workspace does not build, ValueError for settings OSQP rejects.
     """
 
     backend = "native"
@@ -569,8 +569,8 @@ class EmbeddedQPSolver:
         ours, theirs = self._live_settings, self.startup._live_settings
         for field, _ in S["OSQPSettings"]._fields_:  # what OSQP.codegen exported is what the start-up runs
             if getattr(ours, field) != getattr(theirs, field):
-                raise osqp_build.BuildError(f"the generated workspace's OSQPSettings.{field} is {getattr(ours, field)}, "
-                                            f"the solver's {getattr(theirs, field)}")
+                raise osqp_build.BuildError(f"the generated workspace's OSQPSettings.{field} is "
+                                            f"{getattr(ours, field)}, the solver's {getattr(theirs, field)}")
         self._polished = False  # the last Python-level solve ran on the start-up's solver
         self._time_limit = _view(ctypes.addressof(ours) + S["OSQPSettings"].time_limit.offset, OSQP_FLOAT, 1)
 

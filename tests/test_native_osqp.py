@@ -331,7 +331,8 @@ def test_native_abi_check_detects_layout_mismatches():
         header.replace("OSQPInt   iter;", "OSQPFloat iter;"))
     swapped = header.replace("  OSQPFloat sigma;", "  OSQPFloat @;").replace("  OSQPFloat alpha;", "  OSQPFloat sigma;")
     assert "OSQPSettings.sigma" in osqp_native.native_problem(swapped.replace("@", "alpha"))
-    assert "OSQPSolution.x: 0 compiled, None" in osqp_native.native_problem(header.replace("OSQPFloat* x;", "OSQPFloat* xx;"))
+    renamed = header.replace("OSQPFloat* x;", "OSQPFloat* xx;")
+    assert "OSQPSolution.x: 0 compiled, None" in osqp_native.native_problem(renamed)
 
 
 @native
