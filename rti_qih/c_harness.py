@@ -25,6 +25,7 @@ from numba import types
 from numba.experimental import structref
 
 from codegen.c_export import export_c
+from rti_qih.osqp_build import c_compiler
 from rti_qih.rti import RTIController, StepRecords
 from rti_qih.rti_phases import new_struct
 from rti_qih.validation import as_finite_array
@@ -46,10 +47,8 @@ HOST_OPT = "-O3 -march=native"
 
 def compiler() -> str | None:
     """The C compiler the Makefile will use ($CC or gcc), or None when it (or make) is missing."""
-    cc = os.environ.get("CC", "gcc")
-    if shutil.which(cc) is None or shutil.which("make") is None:
-        return None
-    return cc
+    cc = c_compiler()
+    return cc if cc is not None and shutil.which("make") is not None else None
 
 
 def build(folder, targets=("librti.so",), make_args=(), clean: bool = False) -> str:
