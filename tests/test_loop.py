@@ -105,7 +105,9 @@ def test_missed_sample_applies_the_clipped_first_input_of_the_prepared_plan(ocp)
     loop.reset(x0)
     for k in range(3):
         u = loop.step(x0 if k == 0 else ctrl.xs[0].copy())
-        np.testing.assert_allclose(u, expected[k], rtol=0, atol=1e-8)  # a late solution at 0 moves it by 3e-10
+        # a late solution at 0 (its QP solved from the exact warm start) moves it by 3.4e-8: the start-up
+        # with the fine polytope stops at a step below FINE_STARTUP_TOL, not at the ellipsoid's 1e-8
+        np.testing.assert_allclose(u, expected[k], rtol=0, atol=1e-7)
     steps = loop.steps()
     assert steps.missed.all() and steps.fallback.all() and not steps.late_solution[1:].any()
     assert np.all(steps.time_limit_s == MIN_TIME_LIMIT_S)
