@@ -11,6 +11,7 @@ Kernels emitted (shapes: nx states, nu inputs, nw = nx + nu, nh path functions, 
     path(x, p, out) / path_jac(x, p, out, dx) / path_fwd(x, p, D, out, dout)   (dout: forward sensitivity)
     stage_output(kind, x, u, p, y) / stage_output_jac(..., y, dx, du)
     stage(kind, x, u, p, D, c, W, w_diag, k, dk, wx, wu) / stage_dy(..., k, dk, dy, wx, wu)
+        (D, dk, dy as flat row-major 1-D arrays, as in the C export: constant offsets)
         one RK4 stage in one straight-line kernel: k = f, dk = f_x D + f_u [0 I] (, dy), and the
         stage cost's vector-Jacobian products wx = 2c y_x' W y, wu = 2c y_u' W y; returns c y' W y
         kind 0: y = (x, u)            (quadratic stage cost, controller B)
@@ -26,6 +27,7 @@ Run ``python -m codegen`` to regenerate every shipped model into ``rti_qih/model
 from __future__ import annotations
 
 import importlib
+import re
 from pathlib import Path
 
 import sympy as sp
@@ -74,20 +76,47 @@ class _KernelPrinter(NumericPrinting, PythonCodePrinter):
 
 
 _PRINTER = _KernelPrinter({"fully_qualified_modules": True, "standard": "python3"})
+_INDEX = re.compile(r"^(\w+)\[(\d+), (\d+)\]$")
 
 
-def _emit(assignments, indent="    "):
-    """Lines computing [(target, expr)] with shared subexpressions hoisted into temporaries."""
-    targets = [t for t, _ in assignments]
+def flat_index(name: str, cols: dict) -> str:
+    """``A[i, j]`` as ``A[i*cols + j]`` (row-major, the number computed) for the arrays named in
+    ``cols`` (array name -> columns); any other name unchanged."""
+    name = str(name)
+    match = _INDEX.match(name)
+    if match and match.group(1) in cols:
+        array, i, j = match.group(1), int(match.group(2)), int(match.group(3))
+        return f"{array}[{i * cols[array] + j}]"
+    return name
+
+
+class _FlatPrinter(_KernelPrinter):
+    """The Numba printer with the 2-D symbols ``D[i, j]`` of the arrays in ``cols`` flattened to
+    ``D[i*cols + j]``: the RK4 kernels keep these arrays as 1-D blocks of one scratch array, so
+    every access is a constant offset (no stride arithmetic)."""
+
+    def __init__(self, cols: dict):
+        super().__init__({"fully_qualified_modules": True, "standard": "python3"})
+        self.cols = cols
+
+    def _print_Symbol(self, expr):
+        return flat_index(expr.name, self.cols)
+
+
+def _emit(assignments, indent="    ", cols=None):
+    """Lines computing [(target, expr)] with shared subexpressions hoisted into temporaries; the
+    arrays named in ``cols`` (name -> columns) flat (:class:`_FlatPrinter`)."""
+    printer = _FlatPrinter(cols) if cols else _PRINTER
+    targets = [flat_index(t, cols or {}) for t, _ in assignments]
     exprs = [sp.sympify(e) for _, e in assignments]
     temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
-    lines = [f"{indent}{sym} = {_PRINTER.doprint(val)}" for sym, val in temps]
-    lines += [f"{indent}{t} = {_PRINTER.doprint(e)}" for t, e in zip(targets, reduced)]
+    lines = [f"{indent}{sym} = {printer.doprint(val)}" for sym, val in temps]
+    lines += [f"{indent}{t} = {printer.doprint(e)}" for t, e in zip(targets, reduced)]
     return lines
 
 
-def _kernel(name, args, doc, assignments):
-    body = _emit(assignments) if assignments else ["    pass"]
+def _kernel(name, args, doc, assignments, cols=None):
+    body = _emit(assignments, cols=cols) if assignments else ["    pass"]
     return ["", "", _INLINE, f"def {name}({', '.join(args)}):",
             f'    """{doc}"""'] + body
 
@@ -132,8 +161,9 @@ def _function_kernels(name, doc, exprs, sym: _Symbols, uses_u: bool, kind_prefix
                    + (f", du ({n}, nu)." if uses_u else "."), assign)
     if fwd:
         out += _kernel(f"{name}_fwd", [*xargs, "D", "out", "dout"],
-                       f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I].",
-                       forward_sensitivity_assignments(exprs, sym, uses_u))
+                       f"{doc} and its forward sensitivity dout ({n}, nw) = e_x D + e_u [0 I] "
+                       "(D (nx*nw,) flat, row-major).",
+                       forward_sensitivity_assignments(exprs, sym, uses_u), cols={"D": sym.nw})
     return out
 
 
@@ -208,11 +238,13 @@ def _stage_kernel(name, doc, rhs, output, sym: _Symbols, with_dy: bool):
     before, after = stage_program(rhs, output, sym, with_dy)
     used = {str(s) for _, v in after for s in v.free_symbols}
     diag, full, r, value = weighted_residual(len(output), lambda a, b: f"W[{a}, {b}]", used)
-    body = [f"    {n} = {_PRINTER.doprint(v)}" for n, v in before]
+    cols = {"D": sym.nw, "dk": sym.nw, "dy": sym.nw}
+    printer = _FlatPrinter(cols)
+    body = [f"    {flat_index(n, cols)} = {printer.doprint(v)}" for n, v in before]
     body += ["    if w_diag:"] + [f"        {n} = {t}" for n, t in diag]
     body += ["    else:"] + [f"        {n} = {t}" for n, t in full]
     body += [f"    {n} = {t}" for n, t in r]
-    body += [f"    {n} = {_PRINTER.doprint(v)}" for n, v in after]
+    body += [f"    {flat_index(n, cols)} = {printer.doprint(v)}" for n, v in after]
     body.append(f"    return {value}")
     args = ", ".join(["x", "u", "p", "D", "c", "W", "w_diag", "k", "dk"] + (["dy"] if with_dy else []) + ["wx", "wu"])
     return ["", "", _INLINE, f"def {name}({args}):", f'    """{doc}"""'] + body
@@ -319,7 +351,8 @@ def generate_source(spec: ModelSpec, spec_module: str) -> str:
     for suffix, with_dy in (("", False), ("_dy", True)):
         doc = ("RK4 stage at X = x with sensitivity D (nx, nw), output {out}: k (nx,) = f, dk (nx, nw) = "
                "f_x D + f_u [0 I]" + (", dy (ny, nw) = y_x D + y_u [0 I]" if with_dy else "")
-               + "; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y.")
+               + "; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y.  D, dk"
+               + (", dy" if with_dy else "") + " flat (row-major 1-D).")
         for kind, tag, out, exprs in outputs:
             lines += _stage_kernel(f"_stage_{tag}{suffix}", doc.format(out=out), spec.rhs, exprs, sym, with_dy)
         args = ["x", "u", "p", "D", "c", "W", "w_diag", "k", "dk"] + (["dy"] if with_dy else []) + ["wx", "wu"]

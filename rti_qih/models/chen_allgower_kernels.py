@@ -69,7 +69,7 @@ def path_jac(x, p, out, dx):
 
 @nb.njit(cache=True, inline='always')
 def path_fwd(x, p, D, out, dout):
-    """Path constraints h(x) and its forward sensitivity dout (0, nw) = e_x D + e_u [0 I]."""
+    """Path constraints h(x) and its forward sensitivity dout (0, nw) = e_x D + e_u [0 I] (D (nx*nw,) flat, row-major)."""
     pass
 
 
@@ -136,7 +136,7 @@ def stage_output_jac(kind, x, u, p, y, dx, du):
 
 @nb.njit(cache=True, inline='always')
 def _stage_quadratic(x, u, p, D, c, W, w_diag, k, dk, wx, wu):
-    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y."""
+    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y.  D, dk flat (row-major 1-D)."""
     t0 = p[0] - 1.0
     t1 = t0*x[0]
     t2 = 4.0*t0
@@ -145,12 +145,12 @@ def _stage_quadratic(x, u, p, D, c, W, w_diag, k, dk, wx, wu):
     t5 = t2*u[0]
     k[0] = u[0]*(p[0] - t1) + x[1]
     k[1] = t3*u[0] + x[0]
-    dk[0, 0] = -D[0, 0]*t4 + D[1, 0]
-    dk[0, 1] = -D[0, 1]*t4 + D[1, 1]
-    dk[0, 2] = -D[0, 2]*t4 + D[1, 2] + p[0] - t1
-    dk[1, 0] = D[0, 0] + D[1, 0]*t5
-    dk[1, 1] = D[0, 1] + D[1, 1]*t5
-    dk[1, 2] = D[0, 2] + D[1, 2]*t5 + t3
+    dk[0] = -D[0]*t4 + D[3]
+    dk[1] = -D[1]*t4 + D[4]
+    dk[2] = -D[2]*t4 + D[5] + p[0] - t1
+    dk[3] = D[0] + D[3]*t5
+    dk[4] = D[1] + D[4]*t5
+    dk[5] = D[2] + D[5]*t5 + t3
     y_0 = x[0]
     y_1 = x[1]
     y_2 = u[0]
@@ -182,7 +182,7 @@ def stage(kind, x, u, p, D, c, W, w_diag, k, dk, wx, wu):
 
 @nb.njit(cache=True, inline='always')
 def _stage_quadratic_dy(x, u, p, D, c, W, w_diag, k, dk, dy, wx, wu):
-    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I], dy (ny, nw) = y_x D + y_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y."""
+    """RK4 stage at X = x with sensitivity D (nx, nw), output y = (x, u): k (nx,) = f, dk (nx, nw) = f_x D + f_u [0 I], dy (ny, nw) = y_x D + y_u [0 I]; wx (nx,) = 2c y_x' W y, wu (nu,) = 2c y_u' W y; returns c y' W y.  D, dk, dy flat (row-major 1-D)."""
     t0 = p[0] - 1.0
     t1 = t0*x[0]
     t2 = 4.0*t0
@@ -191,21 +191,21 @@ def _stage_quadratic_dy(x, u, p, D, c, W, w_diag, k, dk, dy, wx, wu):
     t5 = t2*u[0]
     k[0] = u[0]*(p[0] - t1) + x[1]
     k[1] = t3*u[0] + x[0]
-    dk[0, 0] = -D[0, 0]*t4 + D[1, 0]
-    dk[0, 1] = -D[0, 1]*t4 + D[1, 1]
-    dk[0, 2] = -D[0, 2]*t4 + D[1, 2] + p[0] - t1
-    dk[1, 0] = D[0, 0] + D[1, 0]*t5
-    dk[1, 1] = D[0, 1] + D[1, 1]*t5
-    dk[1, 2] = D[0, 2] + D[1, 2]*t5 + t3
-    dy[0, 0] = D[0, 0]
-    dy[0, 1] = D[0, 1]
-    dy[0, 2] = D[0, 2]
-    dy[1, 0] = D[1, 0]
-    dy[1, 1] = D[1, 1]
-    dy[1, 2] = D[1, 2]
-    dy[2, 0] = 0.0
-    dy[2, 1] = 0.0
-    dy[2, 2] = 1.0
+    dk[0] = -D[0]*t4 + D[3]
+    dk[1] = -D[1]*t4 + D[4]
+    dk[2] = -D[2]*t4 + D[5] + p[0] - t1
+    dk[3] = D[0] + D[3]*t5
+    dk[4] = D[1] + D[4]*t5
+    dk[5] = D[2] + D[5]*t5 + t3
+    dy[0] = D[0]
+    dy[1] = D[1]
+    dy[2] = D[2]
+    dy[3] = D[3]
+    dy[4] = D[4]
+    dy[5] = D[5]
+    dy[6] = 0.0
+    dy[7] = 0.0
+    dy[8] = 1.0
     y_0 = x[0]
     y_1 = x[1]
     y_2 = u[0]
@@ -279,8 +279,25 @@ def terminal_law(kind, x, K, p, u):
 # allocates it per call.
 # ---------------------------------------------------------------------------------------------
 
+#: Offsets of the blocks of the all-intervals kernel's scratch ``work`` (each block flat, row-major,
+#: so that every access in the stage loop is a constant offset from one pointer): the four RK4
+#: stages' k (4, nx) and dk (4, nx, nw); a stage point X (nx,) and its sensitivity D (nx, nw); the
+#: output sensitivity dy (ny, nw); the vector-Jacobian products wx (nx,), wu (nu,) (one block of
+#: nw); 2c W dy (ny, nw); the grid point's state xg (nx,) and sensitivity Sg (nx, nw); the
+#: interval's cost gradient g (nw,) and Gauss-Newton Hessian H (nw, nw).
+O_K = 0
+O_DK = O_K + 4 * NX
+O_X = O_DK + 4 * NX * NW
+O_D = O_X + NX
+O_DY = O_D + NX * NW
+O_W = O_DY + NY * NW
+O_WDY = O_W + NW
+O_XG = O_WDY + NY * NW
+O_SG = O_XG + NX
+O_G = O_SG + NX * NW
+O_H = O_G + NW
 #: Scratch floats the largest ``*_work`` kernel needs.
-WORK = max(4 * NX + 4 * NX * NW + NX + NX * NW + 2 * NY * NW + NW, 5 * NX, NX + NX * NX, NX + NU)
+WORK = max(O_H + NW * NW, 5 * NX, NX + NX * NX, NX + NU)
 
 
 @intrinsic
@@ -305,48 +322,58 @@ def _borrowed(typingctx, arr):
 @nb.njit(cache=True, inline='always')
 def _accumulate_gradient(D, wx, wu, g):
     """g += D' wx + [0; wu] (nw,): the stage's 2c dy' W y from its vector-Jacobian products
-    (D (nx, nw) the stage point's sensitivity)."""
+    (D (nx*nw,) flat: the stage point's sensitivity)."""
     for a in range(NU):
         g[NX + a] += wu[a]
     for i in range(NX):
         t = wx[i]
         for a in range(NW):
-            g[a] += D[i, a] * t
+            g[a] += D[i * NW + a] * t
 
 
 @nb.njit(cache=True, inline='always')
 def _accumulate_hessian(c, dy, W, w_diag, H, wdy):
-    """H += 2c dy' W dy, upper triangle (nw, nw); wdy (ny, nw) scratch holding 2c W dy."""
+    """H += 2c dy' W dy, upper triangle (H (nw*nw,) flat); dy (ny*nw,) flat; wdy (ny*nw,) scratch
+    holding 2c W dy."""
     for r in range(NY):
         if w_diag:
             t = 2.0 * c * W[r, r]
             for a in range(NW):
-                wdy[r, a] = t * dy[r, a]
+                wdy[r * NW + a] = t * dy[r * NW + a]
         else:
             for a in range(NW):
                 wd = 0.0
                 for s_ in range(NY):
-                    wd += W[r, s_] * dy[s_, a]
-                wdy[r, a] = 2.0 * c * wd
+                    wd += W[r, s_] * dy[s_ * NW + a]
+                wdy[r * NW + a] = 2.0 * c * wd
     for a in range(NW):
         for b in range(a, NW):
-            acc = H[a, b]
+            acc = H[a * NW + b]
             for r in range(NY):
-                acc += wdy[r, a] * dy[r, b]
-            H[a, b] = acc
+                acc += wdy[r * NW + a] * dy[r * NW + b]
+            H[a * NW + b] = acc
 
 
 @nb.njit(cache=True, inline='always')
-def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, work_dk, work_X, work_D,
-                 work_dy, work_w, work_wdy):
+def _store_grid_point(xg, Sg, x_out, S_out):
+    """x_out (nx,) = xg, S_out (nx, nw) = Sg (flat)."""
+    for i in range(NX):
+        x_out[i] = xg[i]
+        for a in range(NW):
+            S_out[i, a] = Sg[i * NW + a]
+
+
+@nb.njit(cache=True, inline='always')
+def rk4_interval(x0, u, p, h, M, kind, W, w_diag, store_grid, xs, S, g, H, hs, Jh, w):
     """One sampling interval: M RK4 steps of size h [s] from x0 (nx,) with constant u (nu,).
 
-    Writes xs (M+1, nx) states at the integration grid points (xs[0] = x0) and S (M+1, nx, nw)
-    their exact sensitivities d xs[j] / d(x0, u); g (nw,) the exact gradient of the RK4
-    stage-cost quadrature and H (nw, nw) its Gauss-Newton Hessian (full, symmetric); hs (M, nh)
-    the path functions at grid points 1..M and Jh (M, nh, nw) their sensitivities.
-    Returns the stage-cost integral q.  kind selects the stage output (0 quadratic, 1 FL);
-    W (ny, ny) is the weight, w_diag True when W is diagonal.
+    Writes the end state xs[M] (nx,) and its exact sensitivity S[M] (nx, nw) = d xs[M] / d(x0, u)
+    (xs (M+1, nx), S (M+1, nx, nw)), with ``store_grid`` also every grid point's (xs[0] = x0);
+    g (nw,) the exact gradient of the RK4 stage-cost quadrature and H (nw, nw) its Gauss-Newton
+    Hessian (full, symmetric); hs (M, nh) the path functions at grid points 1..M and Jh (M, nh, nw)
+    their sensitivities.  Returns the stage-cost integral q.  kind selects the stage output
+    (0 quadratic, 1 FL); W (ny, ny) is the weight, w_diag True when W is diagonal; w (>= WORK,)
+    scratch (the blocks O_*), the grid point and its sensitivity kept there, not in xs, S.
 
     Each RK4 stage is one generated straight-line kernel (``stage``; ``stage_dy`` at the grid
     points): f, its forward sensitivity and the stage cost's vector-Jacobian products
@@ -354,52 +381,73 @@ def rk4_interval(x0, u, p, h, M, kind, W, w_diag, xs, S, g, H, hs, Jh, work_k, w
     needs no output sensitivity dy.  The Hessian is the Gauss-Newton matrix of the rectangle rule at the grid points,
     sum_j 2h dy_j' W dy_j, not of the RK4 quadrature itself: the gradient (which fixes the
     SQP solution) is exact, the Hessian (which only steers convergence) costs 4x less, and dy is
-    formed at the grid points (stage 0) only.
-    work_*: scratch arrays (4, nx), (4, nx, nw), (nx,), (nx, nw), (ny, nw), (nw,), (ny, nw).
+    formed at the grid points (stage 0, whose stage point is the grid point itself) only.
     """
-    k, dk, X, D, dy, wdy = work_k, work_dk, work_X, work_D, work_dy, work_wdy
-    wx, wu = work_w[:NX], work_w[NX:]
+    k, dk, X, D = w[O_K:O_DK], w[O_DK:O_X], w[O_X:O_D], w[O_D:O_DY]
+    dy, wx, wu, wdy = w[O_DY:O_W], w[O_W:O_W + NX], w[O_W + NX:O_WDY], w[O_WDY:O_XG]
+    xg, Sg, gw, Hw = w[O_XG:O_SG], w[O_SG:O_G], w[O_G:O_H], w[O_H:O_H + NW * NW]
     for i in range(NX):
-        xs[0, i] = x0[i]
+        xg[i] = x0[i]
         for a in range(NW):
-            S[0, i, a] = 1.0 if a == i else 0.0
+            Sg[i * NW + a] = 1.0 if a == i else 0.0
     for a in range(NW):
-        g[a] = 0.0
+        gw[a] = 0.0
         for b in range(NW):
-            H[a, b] = 0.0
+            Hw[a * NW + b] = 0.0
+    if store_grid:
+        _store_grid_point(xg, Sg, xs[0], S[0])
     q = 0.0
     for j in range(M):
         for st in range(4):
-            if st == 0:
-                for i in range(NX):
-                    X[i] = xs[j, i]
-                    for a in range(NW):
-                        D[i, a] = S[j, i, a]
-            else:
-                cst = h if st == 3 else 0.5 * h
-                for i in range(NX):
-                    X[i] = xs[j, i] + cst * k[st - 1, i]
-                    for a in range(NW):
-                        D[i, a] = S[j, i, a] + cst * dk[st - 1, i, a]
+            k_st, dk_st = k[st * NX:(st + 1) * NX], dk[st * NX * NW:(st + 1) * NX * NW]
             c = h / 6.0 if (st == 0 or st == 3) else h / 3.0
             if st == 0:
-                q += stage_dy(kind, X, u, p, D, c, W, w_diag, k[st], dk[st], dy, wx, wu)
-                _accumulate_hessian(h, dy, W, w_diag, H, wdy)
+                q += stage_dy(kind, xg, u, p, Sg, c, W, w_diag, k_st, dk_st, dy, wx, wu)
+                _accumulate_hessian(h, dy, W, w_diag, Hw, wdy)
+                _accumulate_gradient(Sg, wx, wu, gw)
             else:
-                q += stage(kind, X, u, p, D, c, W, w_diag, k[st], dk[st], wx, wu)
-            _accumulate_gradient(D, wx, wu, g)
+                cst = h if st == 3 else 0.5 * h
+                o, od = (st - 1) * NX, (st - 1) * NX * NW
+                for i in range(NX):
+                    X[i] = xg[i] + cst * k[o + i]
+                for e in range(NX * NW):
+                    D[e] = Sg[e] + cst * dk[od + e]
+                q += stage(kind, X, u, p, D, c, W, w_diag, k_st, dk_st, wx, wu)
+                _accumulate_gradient(D, wx, wu, gw)
         h6 = h / 6.0
         for i in range(NX):
-            xs[j + 1, i] = xs[j, i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-            for a in range(NW):
-                S[j + 1, i, a] = S[j, i, a] + h6 * (dk[0, i, a] + 2.0 * dk[1, i, a]
-                                                     + 2.0 * dk[2, i, a] + dk[3, i, a])
+            xg[i] = xg[i] + h6 * (k[i] + 2.0 * k[NX + i] + 2.0 * k[2 * NX + i] + k[3 * NX + i])
+        for e in range(NX * NW):
+            Sg[e] = Sg[e] + h6 * (dk[e] + 2.0 * dk[NX * NW + e] + 2.0 * dk[2 * NX * NW + e] + dk[3 * NX * NW + e])
+        if store_grid:
+            _store_grid_point(xg, Sg, xs[j + 1], S[j + 1])
         if NH > 0:
-            path_fwd(xs[j + 1], p, S[j + 1], hs[j], Jh[j])
+            path_fwd(xg, p, Sg, hs[j], Jh[j])
+    if not store_grid:
+        _store_grid_point(xg, Sg, xs[M], S[M])
     for a in range(NW):
-        for b in range(a):
-            H[a, b] = H[b, a]
+        g[a] = gw[a]
+        for b in range(a, NW):
+            H[a, b] = Hw[a * NW + b]
+            H[b, a] = Hw[a * NW + b]
     return q
+
+
+@nb.njit(cache=True, inline='always')
+def _linearize_intervals(xs, us, p, h, M, kind, W, w_diag, store_grid, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
+                         work):
+    """The all-intervals linearisation (linearize_all), every grid point stored or only the ends."""
+    xs, us, p, W, work = _borrowed(xs), _borrowed(us), _borrowed(p), _borrowed(W), _borrowed(work)
+    xsub, Ssub, q, g, H = _borrowed(xsub), _borrowed(Ssub), _borrowed(q), _borrowed(g), _borrowed(H)
+    hsub, Jhsub, defects = _borrowed(hsub), _borrowed(Jhsub), _borrowed(defects)
+    total = 0.0
+    for kk in range(us.shape[0]):
+        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, store_grid, xsub[kk], Ssub[kk], g[kk], H[kk],
+                             hsub[kk], Jhsub[kk], work)
+        total += q[kk]
+        for i in range(NX):
+            defects[kk, i] = work[O_XG + i] - xs[kk + 1, i]
+    return total
 
 
 # error_model='numpy': IEEE division (a zero denominator gives inf/NaN, which the controller's
@@ -414,39 +462,17 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
     and Gauss-Newton Hessians, hsub (N, M, nh), Jhsub (N, M, nh, nw) path values and sensitivities,
     defects (N, nx) = x_end(k) - xs[k+1].  Returns the total stage cost.
     """
-    return linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
-                              np.empty(WORK))
+    return _linearize_intervals(xs, us, p, h, M, kind, W, w_diag, True, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
+                                np.empty(WORK))
 
 
 @nb.njit(cache=True, error_model='numpy')
 def linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects, work):
-    """linearize_all with the caller's scratch work (WORK,)."""
-    xs, us, p, W, work = _borrowed(xs), _borrowed(us), _borrowed(p), _borrowed(W), _borrowed(work)
-    xsub, Ssub, q, g, H = _borrowed(xsub), _borrowed(Ssub), _borrowed(q), _borrowed(g), _borrowed(H)
-    hsub, Jhsub, defects = _borrowed(hsub), _borrowed(Jhsub), _borrowed(defects)
-    N = us.shape[0]
-    o = 0
-    work_k = _borrowed(work[o:o + 4 * NX].reshape((4, NX)))  # reshape's result is not borrowed
-    o += 4 * NX
-    work_dk = _borrowed(work[o:o + 4 * NX * NW].reshape((4, NX, NW)))
-    o += 4 * NX * NW
-    work_X = work[o:o + NX]
-    o += NX
-    work_D = _borrowed(work[o:o + NX * NW].reshape((NX, NW)))
-    o += NX * NW
-    work_dy = _borrowed(work[o:o + NY * NW].reshape((NY, NW)))
-    o += NY * NW
-    work_w = work[o:o + NW]
-    o += NW
-    work_wdy = _borrowed(work[o:o + NY * NW].reshape((NY, NW)))
-    total = 0.0
-    for kk in range(N):
-        q[kk] = rk4_interval(xs[kk], us[kk], p, h, M, kind, W, w_diag, xsub[kk], Ssub[kk], g[kk], H[kk],
-                             hsub[kk], Jhsub[kk], work_k, work_dk, work_X, work_D, work_dy, work_w, work_wdy)
-        total += q[kk]
-        for i in range(NX):
-            defects[kk, i] = xsub[kk, M, i] - xs[kk + 1, i]
-    return total
+    """linearize_all with the caller's scratch work (WORK,), for the real-time path: of the grid
+    states and sensitivities only the interval ends xsub[k, M], Ssub[k, M] are written (what the QP
+    reads; the grid points between stay in work); the other outputs as linearize_all's."""
+    return _linearize_intervals(xs, us, p, h, M, kind, W, w_diag, False, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
+                                work)
 
 
 @nb.njit(cache=True)
