@@ -1098,8 +1098,9 @@ def terminal_cost(kind, x, P, p, dE, HE):
 @nb.njit(cache=True)
 def terminal_cost_work(kind, x, P, p, dE, HE, work):
     """terminal_cost with the caller's scratch work (WORK,)."""
+    x, P, p, dE, HE, work = _borrowed(x), _borrowed(P), _borrowed(p), _borrowed(dE), _borrowed(HE), _borrowed(work)
     y = work[:NX]
-    J = work[NX:NX + NX * NX].reshape((NX, NX))
+    J = _borrowed(work[NX:NX + NX * NX].reshape((NX, NX)))
     terminal_output_jac(kind, x, p, y, J)
     E = 0.0
     for i in range(NX):
@@ -1116,11 +1117,14 @@ def terminal_cost_work(kind, x, P, p, dE, HE, work):
             acc += J[i, a] * py
         dE[a] = 2.0 * acc
         for b in range(NX):
-            acc = 0.0
-            for i in range(NX):
-                for j in range(NX):
-                    acc += J[i, a] * P[i, j] * J[j, b]
-            HE[a, b] = 2.0 * acc
+            HE[a, b] = 0.0
+        for i in range(NX):  # the row's NX sums (each in the order of i, j) advance side by side
+            for j in range(NX):
+                t = J[i, a] * P[i, j]
+                for b in range(NX):
+                    HE[a, b] += t * J[j, b]
+        for b in range(NX):
+            HE[a, b] = 2.0 * HE[a, b]
     return E
 
 
