@@ -176,3 +176,34 @@ def test_linearisation_matches_the_dense_stagewise_formula(name, kind, w_diag):
             assert err <= 1e-12, (key, err)
     assert abs(total - ref["q"].sum()) <= 1e-12 * abs(ref["q"].sum())
     np.testing.assert_array_equal(lin.H, np.transpose(lin.H, (0, 2, 1)))
+
+
+@pytest.mark.parametrize("name, kind", [("robot_arm_cart", 1), ("cart_pendulum", 0), ("chen_allgower", 0)])
+def test_real_time_form_writes_the_interval_ends_only_and_the_same_values(name, kind):
+    """linearize_all_work (the compiled phases' form, scratch from the caller): the QP values agree
+    with the dense stagewise formula and bit for bit with linearize_all's (the Python path's); of
+    the grid states only the interval ends are written, the points between keep what was there."""
+    model = importlib.import_module(f"rti_qih.models.{name}").model()
+    kern = model.kernels
+    nx, nu, nh, nw = model.nx, model.nu, model.nh, model.nx + model.nu
+    N, M, h = 3, 4, 0.025
+    rng = np.random.default_rng(5)
+    xs = rng.uniform(-0.5, 0.5, (N + 1, nx))
+    us = rng.uniform(model.u_min, model.u_max, (N, nu)) * 0.5
+    W = np.diag(rng.uniform(0.1, 1.0, nw))
+    full = IntervalLinearisation(model, N, M, kind, W)
+    full.evaluate(xs, us, h)
+    out = [np.full((N, M + 1, nx), np.nan), np.full((N, M + 1, nx, nw), np.nan), np.zeros(N), np.zeros((N, nw)),
+           np.zeros((N, nw, nw)), np.zeros((N, M, nh)), np.zeros((N, M, nh, nw)), np.zeros((N, nx))]
+    kern.linearize_all_work(xs, us, model.p, h, M, kind, W, True, *out, np.full(kern.WORK, np.nan))
+    xsub, Ssub, q, g, H, hsub, Jhsub, defects = out
+    assert np.isnan(xsub[:, :M]).all() and np.isnan(Ssub[:, :M]).all()
+    np.testing.assert_array_equal(xsub[:, M], full.xsub[:, M])
+    np.testing.assert_array_equal(Ssub[:, M], full.Ssub[:, M])
+    for got, want in ((q, full.q), (g, full.g), (H, full.H), (hsub, full.hsub), (Jhsub, full.Jhsub),
+                      (defects, full.defects)):
+        np.testing.assert_array_equal(got, want)
+    ref = _dense_linearisation(kern, model.p, xs, us, h, M, kind, W)
+    for key, val in (("A", Ssub[:, M, :, :nx]), ("B", Ssub[:, M, :, nx:]), ("g", g), ("H", H), ("q", q),
+                     ("defects", defects)):
+        assert np.abs(val - ref[key]).max() <= 1e-12 * np.abs(ref[key]).max(), key
