@@ -31,6 +31,9 @@ class IntervalLinearisation:
     (M+1, nx, nw) their sensitivities to w_k = (x_k, u_k), ``q[k]`` the stage-cost integral,
     ``g[k]`` (nw,) its gradient, ``H[k]`` (nw, nw) its Gauss-Newton Hessian, ``hsub[k]`` (M, nh)
     and ``Jhsub[k]`` (M, nh, nw) the path functions at grid points 1..M, ``defects[k]`` (nx,).
+    A controller's compiled phases (rti_qih.rti_phases) refill these arrays through the kernel's
+    real-time form ``linearize_all_work``, which writes of the grid states only the interval ends
+    ``xsub[k, M]``, ``Ssub[k, M]`` (the points between then hold an earlier evaluation's).
     """
 
     def __init__(self, model: Model, N: int, M: int, kind=0, W=None):
