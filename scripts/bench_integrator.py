@@ -11,7 +11,9 @@ with an empty Numba cache (compilation) and with a warm cache.  Prints one JSON 
 ``--baseline FILE`` also times the ``linearize_all`` of another generated kernel module of the robot
 (e.g. one of an earlier revision: ``git show REV:rti_qih/models/robot_arm_cart_kernels.py > old.py``),
 interleaved with the current one in the same process, and reports the ratio current / baseline of
-the p50s and the largest relative difference of the outputs.  ``--skip-fresh`` skips the
+the p50s and the largest relative difference of the outputs; with ``--work`` the comparison times
+the real-time form ``linearize_all_work`` (scratch from the caller, what the compiled RTI phases
+call; of the grid states only the interval ends compared).  ``--skip-fresh`` skips the
 fresh-process timings.
 """
 from __future__ import annotations
@@ -87,8 +89,9 @@ def load_module(path: str):
     return module
 
 
-def compare_baseline(baseline, model, rng, rounds: int = 30, calls: int = 300) -> list:
-    """Current vs baseline linearize_all on the benchmark cases, interleaved rounds of ``calls``."""
+def compare_baseline(baseline, model, rng, rounds: int = 30, calls: int = 300, work: bool = False) -> list:
+    """Current vs baseline linearize_all (``work``: linearize_all_work) on the benchmark cases,
+    interleaved rounds of ``calls``."""
     out = []
     for config, N, M, h in CASES:
         xs = rng.uniform(-0.5, 0.5, (N + 1, 4))
@@ -98,15 +101,21 @@ def compare_baseline(baseline, model, rng, rounds: int = 30, calls: int = 300) -
             lin = IntervalLinearisation(model, N, M, OutputKind.FEEDBACK_LINEARISED, W)
             args = (xs, us, model.p, h, M, lin.kind, lin.W, lin.w_diag, lin.xsub, lin.Ssub, lin.q, lin.g, lin.H,
                     lin.hsub, lin.Jhsub, lin.defects)
-            kern.linearize_all(*args)
-            runs[label] = (kern.linearize_all, args, lin)
+            fn = kern.linearize_all_work if work else kern.linearize_all
+            args = (*args, np.zeros(kern.WORK)) if work else args
+            fn(*args)
+            runs[label] = (fn, args, lin)
         med = {label: [] for label in runs}
         for _ in range(rounds):
             for label, (fn, args, _) in runs.items():
                 med[label].append(np.median(time_calls(lambda: fn(*args), samples=calls)))
         p50 = {label: float(np.median(v)) / 1e3 for label, v in med.items()}
-        diff = max(float(np.abs(getattr(runs["current"][2], a) - getattr(runs["baseline"][2], a)).max()
-                         / max(np.abs(getattr(runs["baseline"][2], a)).max(), 1e-300))
+        def output(label, name):
+            value = getattr(runs[label][2], name)
+            return value[:, M] if work and name in ("xsub", "Ssub") else value
+
+        diff = max(float(np.abs(output("current", a) - output("baseline", a)).max()
+                         / max(np.abs(output("baseline", a)).max(), 1e-300))
                    for a in ("xsub", "Ssub", "q", "g", "H", "hsub", "Jhsub", "defects"))
         out.append({"config": config, "N": N, "substeps": M, "current_p50_us": p50["current"],
                     "baseline_p50_us": p50["baseline"], "ratio_current_to_baseline": p50["current"] / p50["baseline"],
@@ -117,6 +126,8 @@ def compare_baseline(baseline, model, rng, rounds: int = 30, calls: int = 300) -
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default=None, help="a generated robot kernel module to compare against")
+    parser.add_argument("--work", action="store_true",
+                        help="compare the real-time form linearize_all_work instead of linearize_all")
     parser.add_argument("--skip-fresh", action="store_true", help="skip the fresh-process compile timings")
     args = parser.parse_args(argv)
     model = robot_arm_cart.model()
@@ -147,7 +158,8 @@ def main(argv=None) -> None:
     report = {"linearize_all": results}
     if args.baseline:
         report["baseline"] = {"module": args.baseline,
-                              "cases": compare_baseline(load_module(args.baseline), model, rng)}
+                              "kernel": "linearize_all_work" if args.work else "linearize_all",
+                              "cases": compare_baseline(load_module(args.baseline), model, rng, work=args.work)}
     if not args.skip_fresh:
         report["fresh_process"] = fresh_process_times()
     print(json.dumps(report, indent=1))
