@@ -39,8 +39,8 @@ import scipy.sparse as sps
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from codegen.generate import (KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, forward_sensitivity_assignments,
-                              stage_program, weighted_residual)
+from codegen.generate import (KIND_FEEDBACK_LINEARISED, NumericPrinting, _Symbols, flat_index,
+                              forward_sensitivity_assignments, stage_program, weighted_residual)
 from codegen.spec import ModelSpec
 
 if TYPE_CHECKING:
@@ -48,12 +48,12 @@ if TYPE_CHECKING:
 
 TEMPLATES = Path(__file__).with_name("templates") / "c"
 OSQP_PREFIX = "rtiq_"
-_INDEX = re.compile(r"^(\w+)\[(\d+), (\d+)\]$")
 
 
 class _CKernelPrinter(NumericPrinting, C99CodePrinter):
     """C99 printer with the Numba printer's numeric rules (codegen.generate.NumericPrinting);
-    ``D[i, j]`` symbols flattened to row-major ``D[i*cols + j]``."""
+    ``D[i, j]`` symbols of the arrays in ``cols`` flattened to row-major ``D[i*cols + j]``
+    (codegen.generate.flat_index, as the Numba RK4 kernels' flat arrays)."""
 
     sqrt_function = "sqrt"
 
@@ -62,19 +62,8 @@ class _CKernelPrinter(NumericPrinting, C99CodePrinter):
         self.cols = cols
 
     def _print_Symbol(self, expr):
-        match = _INDEX.match(expr.name)
-        if match:
-            name, i, j = match.group(1), int(match.group(2)), int(match.group(3))
-            return f"{name}[{i * self.cols[name] + j}]"
-        return super()._print_Symbol(expr)
-
-
-def _c_target(target: str, cols: dict) -> str:
-    match = _INDEX.match(target)
-    if match:
-        name, i, j = match.group(1), int(match.group(2)), int(match.group(3))
-        return f"{name}[{i * cols[name] + j}]"
-    return target
+        flat = flat_index(expr.name, self.cols)
+        return flat if flat != expr.name else super()._print_Symbol(expr)
 
 
 def _c_kernel(name: str, args: str, doc: str, assignments, cols: dict) -> list[str]:
@@ -86,7 +75,7 @@ def _c_kernel(name: str, args: str, doc: str, assignments, cols: dict) -> list[s
         exprs = [sp.sympify(e) for _, e in assignments]
         temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
         lines += [f"    const double {s} = {printer.doprint(v)};" for s, v in temps]
-        lines += [f"    {_c_target(t, cols)} = {printer.doprint(e)};" for (t, _), e in zip(assignments, reduced)]
+        lines += [f"    {flat_index(t, cols)} = {printer.doprint(e)};" for (t, _), e in zip(assignments, reduced)]
     used = {a.split()[-1].lstrip("*") for a in args.split(",")}
     body = "\n".join(lines[4:])
     for arg in sorted(used):
@@ -112,7 +101,9 @@ def _c_stage_kernel(name: str, doc: str, rhs, output, sym: _Symbols, with_dy: bo
 
     def assign(target, text):
         target = str(target)
-        return f"    const double {target} = {text};" if local.match(target) else f"    {_c_target(target, cols)} = {text};"
+        if local.match(target):
+            return f"    const double {target} = {text};"
+        return f"    {flat_index(target, cols)} = {text};"
 
     lines += [assign(n, printer.doprint(v)) for n, v in before]
     lines += ["#if RTI_W_DIAG"] + [f"    const double {n} = {t};" for n, t in diag]
