@@ -43,7 +43,6 @@ def kkt_residual(P_full: np.ndarray, q: np.ndarray, A: np.ndarray, l: np.ndarray
     gap_u = np.where(u < 1e29, u - Az, np.inf)
     gap_l = np.where(l > -1e29, Az - l, np.inf)
     comp = np.where(y > 0, y * np.minimum(gap_u, 1e30), -y * np.minimum(gap_l, 1e30))
-    comp = np.where(np.isfinite(comp), comp, np.abs(y) * 1e30)
     return float(max(stationarity, feasibility, comp.max(initial=0.0)))
 
 
@@ -96,6 +95,8 @@ def _change(upper, lower, y, z, A, u, violation, wrong, off_bound, tol):
         upper[r] = lower[r] = False
     elif off_bound > tol:
         candidates = np.flatnonzero(upper | lower)
+        if candidates.size == 0:  # only equality rows, and they cannot be met: no change of this kind
+            return None
         r = int(candidates[np.argmin(np.abs(y[candidates]))])
         upper[r] = lower[r] = False
     else:
@@ -131,7 +132,8 @@ def _working_set_solution(P_full, q, A, l, u, equality, upper, lower):
     """The KKT point of the working set (equality rows, upper-active and lower-active rows held at
     their bounds; least squares, minimum-norm duals of dependent rows) and how far it is from the
     QP's solution: (the largest of the rows' violations, the wrong-signed duals and the working
-    rows' distance from their bounds, z, y, the violations (m,), the wrong signs (m,), that distance)."""
+    rows' distance from their bounds and the stationarity residual, z, y, the violations (m,), the
+    wrong signs (m,), the distance from the bounds)."""
     n, m = P_full.shape[0], A.shape[0]
     rows = np.flatnonzero(equality | upper | lower)
     target = np.where(lower, l, u)[rows]
@@ -146,5 +148,8 @@ def _working_set_solution(P_full, q, A, l, u, equality, upper, lower):
     violation[rows] = 0.0
     wrong = np.where(upper, -y, 0.0) + np.where(lower, y, 0.0)  # > 0: the dual's sign says inactive
     off_bound = np.abs(Aa @ z - target).max(initial=0.0)
-    error = max(violation.max(initial=0.0), wrong.max(initial=0.0), off_bound)
+    # least squares may leave a residual in stationarity (P only semidefinite on the working rows'
+    # null space): such a point is not the QP's solution either
+    stationarity = np.abs(P_full @ z + q + Aa.T @ solution[n:]).max(initial=0.0)
+    error = max(violation.max(initial=0.0), wrong.max(initial=0.0), off_bound, stationarity)
     return error, z, y, violation, wrong, off_bound

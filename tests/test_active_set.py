@@ -11,8 +11,9 @@ from rti_qih.active_set import kkt_residual, polish
 
 def degenerate_qp(seed: int):
     """min 1/2 |z - c|^2 over n = 3 with six rows a_i'z <= 1 whose normals lie within 0.05 rad of
-    e_1 + e_2 + e_3 (all active at their common point z* = (1/3)(1, 1, 1) scaled per row), c far
-    outside along that direction, plus a box -5 <= z <= 5 (inactive) and one equality row."""
+    e_1 + e_2 + e_3, all through the common point ``vertex`` (the rows active at the solution depend on
+    the seed), c far outside along that direction, plus a box -5 <= z <= 5 (inactive) and one
+    equality row."""
     rng = np.random.default_rng(seed)
     n = 3
     d = np.ones(n) / np.sqrt(n)
@@ -55,7 +56,7 @@ def brute_force(P, q, A, l, u):
 
 
 def test_polish_finds_the_solution_on_a_degenerate_vertex():
-    """Seeds 0, 3, 4: all six rows active at the vertex (seven rows for three variables); 1, 2: one."""
+    """Five seeds, each solution on or next to the vertex where the six nearly parallel rows meet."""
     for seed in range(5):
         P, q, A, l, u = degenerate_qp(seed)
         res, z_ref = brute_force(P, q, A, l, u)
@@ -89,3 +90,20 @@ def test_polish_leaves_an_inconsistent_start_guess():
     assert out is not None
     np.testing.assert_allclose(out[0], [0.75, 0.75], atol=1e-12)
     np.testing.assert_allclose(out[1], [0.0, 0.0, 2.25], atol=1e-12)
+
+
+def test_polish_rejects_a_point_that_is_not_stationary():
+    """P only semidefinite: min z_2 + z_1^2/2 subject to -1 <= z_2 <= 1.  From a start with no active
+    row the working set's KKT system is inconsistent (least squares leaves the residual 1 in the
+    stationarity of z_2 at a feasible point); the solution is z = (0, -1) with y = -1 (lower bound
+    active), which stationarity alone tells apart."""
+    P = sp.csc_matrix(np.diag([1.0, 0.0]))
+    q = np.array([0.0, 1.0])
+    A = sp.csc_matrix(np.array([[0.0, 1.0]]))
+    l, u = np.array([-1.0]), np.array([1.0])
+    out = polish(P, q, A, l, u, np.zeros(2), np.zeros(1))
+    assert out is not None
+    z, y = out
+    np.testing.assert_allclose(z, [0.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(y, [-1.0], atol=1e-12)
+    assert kkt_residual(P.toarray(), q, A.toarray(), l, u, z, y) < 1e-12
