@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import osqp
 
-#: Environment variable naming the cache folder (see the module docstring).
-CACHE_ENV = "RTI_QIH_CACHE_DIR"
+from codegen.kernel_cache import CACHE_ENV, default_cache_dir
+
 #: Compiler flags of the library and of the workspaces: FP contraction off keeps the results the
 #: same bit for bit as the wheel's build; built for this machine's CPU (-march=native: the cache key
 #: names the CPU) with unrolled loops, OSQP's solve time on A-realtime is about 0.87x the wheel's
@@ -62,13 +62,13 @@ def c_compiler() -> str | None:
 
 
 def cache_dir() -> Path:
-    """The cache folder (see the module docstring); created when missing."""
-    root = os.environ.get(CACHE_ENV)
-    if not root:
-        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-        root = str(Path(base) / "rti_qih")
-    path = Path(root)
-    path.mkdir(parents=True, exist_ok=True)
+    """The cache folder (codegen.kernel_cache.default_cache_dir, where generated user models are
+    cached too); created when missing.  Raises BuildError when it cannot be created."""
+    path = default_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BuildError(f"the cache folder {path} cannot be created ({exc}; set {CACHE_ENV})") from None
     return path
 
 
@@ -146,8 +146,8 @@ class Library:
     """The compiled OSQP library (``path``, loaded as ``lib``) and its folder (``folder``, with its
     ``osqp_configure.h``), where its workspaces are cached.  Built by :func:`library`."""
 
-    def __init__(self, folder: Path, path: Path, lib: ctypes.CDLL, cc: str, built: bool):
-        self.folder, self.path, self.lib, self.cc, self.built = folder, path, lib, cc, built
+    def __init__(self, folder: Path, path: Path, lib: ctypes.CDLL, cc: str):
+        self.folder, self.path, self.lib, self.cc = folder, path, lib, cc
 
 
 def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
@@ -169,7 +169,6 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
     configure = folder / "osqp_configure.h"
     if not configure.exists():
         _build_into(configure, lambda tmp: tmp.write_text(configure_h))
-    built = not path.exists()
 
     def build(tmp: Path) -> None:
         with tempfile.TemporaryDirectory(dir=folder) as work:
@@ -186,7 +185,7 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
     except OSError as exc:
         raise BuildError(f"loading {path} failed ({exc})") from None
     _KEEP.append(lib)
-    return Library(folder, path, lib, cc, built)
+    return Library(folder, path, lib, cc)
 
 
 _LOADED: dict[Path, int] = {}  # workspace file -> instances loaded in this process

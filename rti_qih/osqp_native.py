@@ -319,7 +319,7 @@ def _layout(structs: dict[str, type], name: str) -> int | None:
     return getattr(getattr(cls, field, None), "offset", None)
 
 
-def _native_check(lib: ctypes.CDLL, names: list[str], S: dict[str, type]) -> str | None:
+def _native_check(library: osqp_build.Library, lib: ctypes.CDLL, names: list[str], S: dict[str, type]) -> str | None:
     """None when the native library's layout table matches the ctypes layout S entry by entry and
     the round trip (default settings; the one-variable QP's embedded workspace: a settings update
     read back, the known solution) passes; else the first difference."""
@@ -332,22 +332,19 @@ def _native_check(lib: ctypes.CDLL, names: list[str], S: dict[str, type]) -> str
         if ours != value:
             return f"{name}: {value} compiled, {ours} in the ctypes layout"
     _declare(lib, S, embedded=True)
-    return _defaults_problem(lib, S) or _solve_problem(lib, S, _embedded_solver(S, *_tiny_matrices(),
+    return _defaults_problem(lib, S) or _solve_problem(lib, S, _embedded_solver(library, S, *_tiny_matrices(),
                                                                                *_TINY_QP, _TINY_SETTINGS)[1])
 
 
-def _embedded_solver(S, P, A, q, l, u, settings):
+def _embedded_solver(library: osqp_build.Library, S, P, A, q, l, u, settings):
     """(loaded workspace, its initialised solver as a ctypes pointer, whether it was compiled now)
-    of the QP built natively (rti_qih.osqp_build)."""
+    of the QP built natively against ``library`` (rti_qih.osqp_build)."""
     with tempfile.TemporaryDirectory(prefix="rtiq_codegen_") as tmp:
         osqp_build.osqp_codegen(P, q, A, l, u, settings, tmp, profiling=True, include_sources=False)
-        ws, built = osqp_build.load_workspace(_NATIVE_LIBRARY[0], Path(tmp))
+        ws, built = osqp_build.load_workspace(library, Path(tmp))
     ws.rtiq_workspace_init.restype = ctypes.c_void_p
     ws.rtiq_workspace_init.argtypes = []
     return ws, ctypes.cast(ws.rtiq_workspace_init(), ctypes.POINTER(S["OSQPSolver"])), built
-
-
-_NATIVE_LIBRARY: list = [None]  # the loaded osqp_build.Library once built (read by _embedded_solver)
 
 
 def _build_native(S: dict[str, type]) -> osqp_build.Library:
@@ -359,13 +356,11 @@ def _build_native(S: dict[str, type]) -> osqp_build.Library:
         configure_h = osqp_build._text(Path(tmp) / "osqp_configure.h")
     text, names = abi_source(S)
     library = osqp_build.library(configure_h, {"rtiq_abi.c": text})
-    _NATIVE_LIBRARY[0] = library
     try:
-        problem = _native_check(library.lib, names, S)
+        problem = _native_check(library, library.lib, names, S)
     except (OSError, AttributeError, ValueError, TypeError) as exc:
         problem = f"{type(exc).__name__}: {exc}"
     if problem is not None:
-        _NATIVE_LIBRARY[0] = None
         raise osqp_build.BuildError(f"the native build's ABI check failed: {problem}")
     return library
 
@@ -385,7 +380,8 @@ def _register_native(wheel: ctypes.CDLL) -> None:
             source = _NATIVE.lib
         except osqp_build.BuildError as exc:
             _NATIVE_PROBLEM = str(exc).splitlines()[0]
-        except OSError as exc:  # a source or the cache folder not readable / writable
+        except Exception as exc:  # anything else the optional build raises (a source or the cache folder
+            # not readable / writable, OSQP.codegen's own checks): the wheel's extension, as for a build error
             _NATIVE_PROBLEM = f"{type(exc).__name__}: {exc}"
     for native_name, name in zip(NATIVE_NAMES, _HOT_PATH):
         llvm.add_symbol(native_name, ctypes.cast(getattr(source, name), ctypes.c_void_p).value)
@@ -404,7 +400,7 @@ def native_problem(header: str | None = None) -> str | None:
     S = parse_structs(header, _PACKED[0])
     try:
         lib = ctypes.CDLL(str(_NATIVE.path), mode=osqp_build.DLOPEN_MODE)  # function objects of its own
-        return _native_check(lib, abi_source(_STRUCTS)[1], S)
+        return _native_check(_NATIVE, lib, abi_source(_STRUCTS)[1], S)
     except (OSError, AttributeError, ValueError, TypeError) as exc:
         return f"{type(exc).__name__}: {exc}"
 
@@ -563,7 +559,7 @@ class EmbeddedQPSolver:
         self.n, self.m, self.nnz_P, self.nnz_A = self.startup.n, self.startup.m, P.nnz, A.nnz
         lib, S = _NATIVE.lib, _STRUCTS
         self._lib = lib
-        self._workspace, solverp, self.compiled_now = _embedded_solver(S, P, A, q, l, u, self.settings)
+        self._workspace, solverp, self.compiled_now = _embedded_solver(_NATIVE, S, P, A, q, l, u, self.settings)
         self._solverp = solverp
         _bind_views(self, S, solverp, NATIVE)
         ours, theirs = self._live_settings, self.startup._live_settings
