@@ -661,7 +661,7 @@ def make_solver(P, q, A, l, u, settings: dict | None = None, backend: str | None
                 problem = str(exc).splitlines()[0]
             except OSError as exc:  # the cache folder not writable
                 problem = f"{type(exc).__name__}: {exc}"
-        if problem != f"{BACKEND_ENV}=wheel":
+        if backend is not None or problem != f"{BACKEND_ENV}=wheel":  # silent only when the environment chose
             warnings.warn(f"rti_qih: native OSQP build not usable ({problem}); using the osqp wheel's extension",
                           RuntimeWarning, stacklevel=3)
     return NativeQPSolver(P, q, A, l, u, settings)

@@ -1,6 +1,9 @@
 """The compiled RTI phases over OSQP's C API (rti_qih.rti_phases, rti_qih.osqp_native) against the
 Python implementation over OSQP's Python API; the native build (rti_qih.osqp_build) against the
 wheel's extension; the ABI checks, the build's cache and the fallbacks; no per-step allocation."""
+import os
+import subprocess
+import sys
 import tracemalloc
 import warnings
 
@@ -378,6 +381,21 @@ def test_backend_selection(monkeypatch):
     monkeypatch.setenv(osqp_native.BACKEND_ENV, "fast")
     with pytest.raises(ValueError, match="RTI_QIH_OSQP_BACKEND: expected one of"):
         RTIController(ocp)
+
+
+def test_an_explicit_native_request_warns_when_the_environment_turned_the_build_off():
+    """RTI_QIH_OSQP_BACKEND=wheel skips the build for the whole process; a controller that asks for the
+    native backend by name then gets the wheel's extension, with the one-line warning (a fresh process:
+    the build is decided once per process)."""
+    code = ("import warnings; from rti_qih.robot_example import robot_problem; from rti_qih.rti import RTIController\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    c = RTIController(robot_problem('A', 'realtime'), 'ellipsoid', osqp_backend='native')\n"
+            "print(c.osqp_backend, sum('native OSQP build not usable' in str(x.message) for x in w))\n")
+    env = {**os.environ, osqp_native.BACKEND_ENV: "wheel"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["wheel", "1"]
 
 
 def _nrt_allocations(fn) -> int:
