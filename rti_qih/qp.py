@@ -228,12 +228,17 @@ class QPLayout:
             block = range(self.row_dyn + k * nx, self.row_dyn + (k + 1) * nx)
             for i in range(nx):
                 r, c = block[i], self.col_x(k + 1) + i
+                in_block = []
                 for e in range(self.A_indptr[c], self.A_indptr[c + 1]):
-                    if self.A_indices[e] == r:
-                        diag.append(e)
-                    elif self.A_indices[e] not in block:
+                    if self.A_indices[e] in block:
+                        in_block.append(e)
+                    else:
                         pos.append(e)
                         src.append(self.A_indices[e])
+                if [self.A_indices[e] for e in in_block] != [r]:  # dx_{k+1} enters its own block by the identity
+                    raise RuntimeError(f"QP layout: column {c} of dx_{k + 1} has entries in rows "
+                                       f"{[int(self.A_indices[e]) for e in in_block]} of its dynamics block, [{r}] expected")
+                diag.append(in_block[0])
                 rows.append(r)
                 cols.append(c)
                 ptr.append(len(pos))
