@@ -100,7 +100,8 @@ class _FlatPrinter(_KernelPrinter):
         self.cols = cols
 
     def _print_Symbol(self, expr):
-        return flat_index(expr.name, self.cols)
+        flat = flat_index(expr.name, self.cols)
+        return flat if flat != expr.name else super()._print_Symbol(expr)
 
 
 def _emit(assignments, indent="    ", cols=None):

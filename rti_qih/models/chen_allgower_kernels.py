@@ -470,7 +470,8 @@ def linearize_all(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, J
 def linearize_all_work(xs, us, p, h, M, kind, W, w_diag, xsub, Ssub, q, g, H, hsub, Jhsub, defects, work):
     """linearize_all with the caller's scratch work (WORK,), for the real-time path: of the grid
     states and sensitivities only the interval ends xsub[k, M], Ssub[k, M] are written (what the QP
-    reads; the grid points between stay in work); the other outputs as linearize_all's."""
+    reads; work holds only the current grid point, the ones between are not kept); the other outputs
+    as linearize_all's."""
     return _linearize_intervals(xs, us, p, h, M, kind, W, w_diag, False, xsub, Ssub, q, g, H, hsub, Jhsub, defects,
                                 work)
 
