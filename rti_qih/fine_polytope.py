@@ -490,6 +490,16 @@ def facet_multiplier(y, E_row, row_term, nf, c):
 
 
 @nb.njit(cache=True)
+def linearised_output(ybar, J, xbar, x, out):
+    """out (n,) = ybar + J (x - xbar): the terminal output linearised at xbar (ybar (n,), J (n, nx)), at x (nx,)."""
+    for i in range(ybar.shape[0]):
+        acc = ybar[i]
+        for j in range(xbar.shape[0]):
+            acc += J[i, j] * (x[j] - xbar[j])
+        out[i] = acc
+
+
+@nb.njit(cache=True)
 def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin, top_H, top_h, top_id, work, iwork):
     """A QP solution's terminal node against P_fine (rti_qih.rti, "Terminal set"); in place.
 
@@ -511,11 +521,7 @@ def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin
         x[i] = xbar[i] + zhat[c0 + i] * D[c0 + i]
     moved = False
     for step in range(PROJECTION_STEPS):
-        for i in range(n):
-            acc = ybar[i]
-            for j in range(nx):
-                acc += J[i, j] * (x[j] - xbar[j])
-            ylin[i] = acc
+        linearised_output(ybar, J, xbar, x, ylin)
         level = 0.0
         for i in range(n):
             acc = 0.0

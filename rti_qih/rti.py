@@ -56,6 +56,22 @@ the optimal trajectory; its time is reported separately (``startup``).  With the
 solved start-up QP is polished again by rti_qih.active_set (OSQP's polish fails on the vertices of
 P_fine), so the start-up ends on the fixed point with exact duals and the first real-time QP after it
 is solved by its warm start.
+
+Start-up rehearsal.  In the first samples after a start-up the QP solutions move the most: a start
+near the edge of the feasible set has a large terminal multiplier, which falls by an order of
+magnitude within a few samples, so the shifted solution is a poor warm start (A-realtime, Table 1:
+21-75 ADMM iterations in steps 1 and 2, 6 at the median).  :meth:`reset` therefore ends by rehearsing
+the first ``rehearsal_steps`` real-time steps (default N) on the model itself: from x0, the inputs this
+controller computes carried over delta by its own integrator, each step solved as in the loop.  It
+keeps each solved step's solution (plan, scaled duals and primal, the facets of its duals) and
+restores the start-up's state.  Real-time step k = 1 .. rehearsal_steps after the start-up (counted in
+feedbacks) is then warm-started from the rehearsal's solution of step k, its plan taken as a deviation
+from the step's own linearisation point, instead of the shifted solution; with the fine polytope it
+carries the facets nearest the rehearsal's terminal node, its duals carried over from the rehearsal's
+facets.  The QPs are unchanged: each is still the RTI's linearisation at its own trajectory, and only
+ADMM's starting point differs, so solutions agree to OSQP's tolerance.  When the plant follows the
+model the warm start is that step's solution; when it does not, the warm start is off by how far the
+state has departed from the rehearsal.
 """
 from __future__ import annotations
 
@@ -70,13 +86,14 @@ import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, enforced_facets, facet_multiplier,
-                                   fine_polytope, relax_far_facets, select_facets)
+                                   fine_polytope, linearised_output, relax_far_facets, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
-                                I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS, N_FSTATE, N_ISTATE)
+                                I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS, I_STEPS, N_FSTATE,
+                                N_ISTATE, rehearsed_step, rehearsed_warm_start)
 from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
                         write_terminal_rows)
 from rti_qih.validation import as_finite_array, positive_int
@@ -115,10 +132,12 @@ STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polish
 def _shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
     """Warm start after a shift (scaled space, qp.QPScaling): duals y_ws[r] = y[src[r]] * ratio[r];
     path slacks z_ws[col_s0 + k] = z_ws[col_s0 + k + 1] (the last interval's and the terminal
-    slack keep their values).  The trajectory part of z_ws is a deviation from the shifted plan
-    and stays 0 (the initial-state entries are written by the feedback)."""
+    slack keep their values).  The trajectory part of z_ws, a deviation from the shifted plan, is 0
+    (the initial-state entries are written by the feedback, a rehearsed step writes the rest)."""
     for r in range(y_ws.shape[0]):
         y_ws[r] = y[src[r]] * ratio[r]
+    for c in range(col_s0):
+        z_ws[c] = 0.0
     for c in range(col_s0, z_ws.shape[0] - 2):
         z_ws[c] = z_ws[c + 1]
 
@@ -342,6 +361,8 @@ class RTIController:
     and cached, rti_qih.osqp_build; the default, falling back to "wheel" with a one-line warning when
     it cannot be built or checked), "wheel" (the osqp wheel's extension); None reads the environment
     variable RTI_QIH_OSQP_BACKEND (default "native").  :attr:`osqp_backend` reports the one in use.
+    rehearsal_steps: real-time steps after each start-up warm-started from the start-up rehearsal
+    (module docstring, "Start-up rehearsal"); None (default) the horizon's N, 0 none.
     """
 
     _mu = _Slot("_fstate", F_MU, float)
@@ -359,10 +380,13 @@ class RTIController:
     _prepare_ns = _Slot("_istate", I_PREPARE_NS, int)
     _same_facets = _Slot("_istate", I_SAME_FACETS, int)  # linearisations carrying the last QP's active facets
     _reselections = _Slot("_istate", I_RESELECTIONS, int)  # within-step reselections of the fine polytope's facets
+    _steps = _Slot("_istate", I_STEPS, int)  # feedbacks since the last start-up
+    _rehearsed = _Slot("_istate", I_REHEARSED, int)  # steps of the start-up rehearsal held
 
     def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
                  settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
-                 presolve: bool = False, compiled: bool | None = None, osqp_backend: str | None = None):
+                 presolve: bool = False, compiled: bool | None = None, osqp_backend: str | None = None,
+                 rehearsal_steps: int | None = None):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         polytope = _terminal_set(ocp, terminal)
@@ -373,6 +397,12 @@ class RTIController:
             raise TypeError(f"compiled: expected None, True or False, got {compiled!r}")
         if osqp_backend is not None:
             osqp_native.selected_backend(osqp_backend)  # ValueError naming the argument
+        if rehearsal_steps is None:
+            rehearsal_steps = ocp.N
+        elif isinstance(rehearsal_steps, (bool, np.bool_)) or not isinstance(rehearsal_steps, (int, np.integer)) \
+                or rehearsal_steps < 0:
+            raise ValueError(f"rehearsal_steps: expected None or an integer >= 0, got {rehearsal_steps!r}")
+        self.rehearsal_steps = int(rehearsal_steps)
         self.presolve = bool(presolve)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
@@ -411,6 +441,11 @@ class RTIController:
         self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
         self._check_work = np.zeros(nx + 3)
         self._check_z, self._check_y = np.zeros(lay.n), np.zeros(lay.m)  # the solution checked (compiled path)
+        # the start-up rehearsal's solution of each rehearsed step: plan, scaled duals and primal (slacks), facets
+        R = self.rehearsal_steps
+        self._reh_xs, self._reh_us = np.zeros((R, N + 1, nx)), np.zeros((R, N, nu))
+        self._reh_y, self._reh_z = np.zeros((R, lay.m)), np.zeros((R, lay.n))
+        self._reh_ids = -np.ones((R, lay.nf), dtype=np.int64)
         self._in_startup = False
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
@@ -551,20 +586,22 @@ class RTIController:
             "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
             "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
             "rec_presolve_iterations": rec.presolve_iterations, "pred": self._pred, "rec_predicted": rec.predicted,
+            "reh_xs": self._reh_xs, "reh_us": self._reh_us, "reh_y": self._reh_y, "reh_z": self._reh_z,
+            "reh_ids": self._reh_ids,
         }
         return rti_phases.make_workspace(values)
 
     # -- phases --------------------------------------------------------------------------
-    def _linearise(self) -> None:
+    def _linearise(self, rehearsed: int = -1) -> None:
         """Linearise at (xs, us) and write all QP values (unscaled and scaled for OSQP) except
-        the initial-state rows."""
+        the initial-state rows; rehearsed: the start-up rehearsal's entry of this step, or -1."""
         o, lay, lin = self.ocp, self.layout, self.lin
         lin.evaluate(self.xs, self.us, o.h)
         self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
                                                             self.dE, self.HE)
         mu = self._mu
         if self.fine is not None:
-            if self._select_facets() == 0:
+            if self._select_facets(rehearsed) == 0:
                 self._same_facets += 1
             else:
                 self._same_facets = 0
@@ -576,14 +613,22 @@ class RTIController:
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 
-    def _select_facets(self) -> int:
-        """The fine polytope's facets carried at the linearisation point (rows H_poly, h_poly and
-        the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets); returns how many
-        facets with a nonzero dual in the QP of the duals y are no longer carried."""
+    def _select_facets(self, rehearsed: int = -1) -> int:
+        """The fine polytope's facets carried at the linearisation point, or for a rehearsed step
+        (entry rehearsed >= 0) at the rehearsal's terminal node with the duals of its facets (rows
+        H_poly, h_poly and the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets);
+        returns how many facets with a nonzero dual in the QP of the duals y_ws are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
-        return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids,
-                             self.H_poly, self.h_poly, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
+        if rehearsed < 0:
+            return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids,
+                                 self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
+                                 self._sel_work, self._sel_iwork)
+        self._sel_x[:] = self._reh_xs[rehearsed, self.ocp.N]
+        linearised_output(self._yN, self._JN, xN, self._sel_x, self._sel_y)
+        return select_facets(self._sel_y, self._JN, self._sel_x, fp.geometry, fp.igeometry, self._reh_ids[rehearsed],
+                             self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
+                             self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
@@ -599,16 +644,22 @@ class RTIController:
         t0 = time.perf_counter_ns()
         o = self.ocp
         shifted = self._shift_pending
+        rehearsed = rehearsed_step(self._istate) if shifted else -1
         if self._shift_pending:
             self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
                                                 o.u_min, o.u_max)
-            _shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
-                              self.layout.col_s0)
+            if rehearsed >= 0:
+                rehearsed_warm_start(self._reh_xs[rehearsed], self._reh_us[rehearsed], self._reh_y[rehearsed],
+                                     self._reh_z[rehearsed], self.xs, self.us, self.scaling.D, self.layout.col_s0,
+                                     self.y_ws, self.z_ws)
+            else:
+                _shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
+                                  self.layout.col_s0)
             self._shift_pending = False
         else:
             self.y_ws[:] = self.y
-        self._linearise()
-        if shifted:
+        self._linearise(rehearsed)
+        if shifted and rehearsed < 0:
             lay = self.layout
             appended_stage_duals(self.Ax_s, self.q_s, self.y_ws, lay.row_term, lay.nf, lay.costate_row,
                                  lay.costate_col, lay.costate_diag, lay.costate_ptr, lay.costate_pos, lay.costate_src)
@@ -664,6 +715,7 @@ class RTIController:
         if self.presolve:  # the next prediction starts here
             self._x_last[:] = x
         self._shift_pending = True
+        self._steps += 1
         elapsed = time.perf_counter_ns() - t0
         self._record(info, elapsed)
         return self.u_apply.copy()
@@ -892,6 +944,7 @@ class RTIController:
         self._start_plan(x0)
         self._mu = 0.0
         self._shift_pending = False
+        self._steps, self._rehearsed = 0, 0
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
         startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
         run_settings = self.solver.current_settings([*startup_settings, "adaptive_rho", "rho"])
@@ -941,9 +994,41 @@ class RTIController:
         self.solver.update_settings(**run_settings)
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
+        self._rehearse(x0)
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters, retries)
         self.records.clear()
         return self.startup
+
+    def _rehearse(self, x0) -> None:
+        """The start-up rehearsal (module docstring): the first rehearsal_steps real-time steps after
+        the start-up, run on the model from x0 (the controller's integrator over delta under the inputs
+        they compute) up to the first one not solved; each solved step's solution (plan, scaled duals
+        and primal, the facets of its duals) is kept, then the start-up's state is restored."""
+        if self.rehearsal_steps == 0:
+            return
+        state = (self.xs, self.us, self.y, self.y_ws, self.z_ws, self.u_apply, self.facet_ids, self._y_facet_ids,
+                 self._fstate, self._istate, self._x_last, self._x_pred, self.H_poly, self.h_poly)
+        saved, rho = [a.copy() for a in state], self.solver.rho
+        o, kernels = self.ocp, self.model.kernels
+        x, held = np.array(x0, dtype=float), 0
+        u = self.step(x)
+        for k in range(self.rehearsal_steps):
+            if self._status != SOLVED:
+                break
+            x_next = np.empty_like(x)
+            kernels.rk4_simulate(x, u, self.model.p, o.h, o.M, x_next)
+            x = x_next
+            u = self.step(x)
+            if self._status != SOLVED:
+                break
+            self._reh_xs[k], self._reh_us[k], self._reh_y[k], self._reh_z[k] = self.xs, self.us, self.y, self.z_ws
+            self._reh_ids[k] = self._y_facet_ids
+            held = k + 1
+        for a, v in zip(state, saved):
+            a[...] = v
+        if self.solver.rho != rho:
+            self.solver.update_settings(rho=rho)
+        self._rehearsed = held
 
     def _line_search(self, xs_old, us_old, grad, defect_norm) -> float:
         """Armijo backtracking on the L1 merit along the QP step (start-up only).
@@ -993,13 +1078,16 @@ class RTIController:
         export): plan xs (N+1, nx), us (N, nu), scaled duals y (m,), terminal multiplier mu, OSQP's
         current rho, whether a plan exists, whether a shift is pending before the next linearisation,
         the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), the last
-        measured state and applied input (the presolve's prediction when a shift is pending), and for
-        the fine polytope the facets the duals belong to."""
+        measured state and applied input (the presolve's prediction when a shift is pending), for
+        the fine polytope the facets the duals belong to, the feedbacks since the start-up and the
+        start-up rehearsal (its steps held, their plans, scaled duals and primal, facets)."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
                 "weights": [float(w) for w in self._weights], "slacks": self.z_ws[self.layout.col_s0:].copy(),
                 "x_last": self._x_last.copy(), "u_last": self.u_apply.copy(),
-                "facet_ids": self._y_facet_ids.copy()}
+                "facet_ids": self._y_facet_ids.copy(), "steps": int(self._steps), "rehearsed": int(self._rehearsed),
+                "rehearsal": {"xs": self._reh_xs.copy(), "us": self._reh_us.copy(), "y": self._reh_y.copy(),
+                              "z": self._reh_z.copy(), "facet_ids": self._reh_ids.copy()}}
 
     @property
     def recovery_weights(self) -> list[float]:

@@ -26,7 +26,7 @@ from numba.experimental import structref
 from rti_qih import osqp_native as native
 from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, check_solution, enforced_facets, facet_multiplier,
-                                   relax_far_facets, select_facets)
+                                   linearised_output, relax_far_facets, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -36,10 +36,11 @@ F_MU, F_W_PATH, F_W_TERM, F_VIOLATION, F_SOLVED_L1, F_SLACK, F_PROJECTION, F_TER
 N_FSTATE = 9
 #: istate indices: a plan exists, a shift is pending, the QP was presolved, presolve iterations,
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
-#: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative).
+#: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
+#: feedbacks since the last start-up, the start-up rehearsal's steps held (rti_qih.rti, "Start-up rehearsal").
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
- I_RESELECTIONS) = range(8)
-N_ISTATE = 8
+ I_RESELECTIONS, I_STEPS, I_REHEARSED) = range(10)
+N_ISTATE = 10
 
 
 
@@ -112,7 +113,7 @@ WORKSPACE_FIELDS = (
     "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
     "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
-    "pred", "rec_predicted",
+    "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -171,6 +172,35 @@ def _copy(dst, src):
         dst[i] = src[i]
 
 
+@nb.njit(cache=True)
+def rehearsed_step(istate) -> int:
+    """The start-up rehearsal's entry for the preparation after a shift (istate[I_STEPS] feedbacks
+    since the start-up), or -1 when there is none (rti_qih.rti, "Start-up rehearsal")."""
+    k = istate[I_STEPS]
+    return k - 1 if 1 <= k <= istate[I_REHEARSED] else -1
+
+
+@nb.njit(cache=True)
+def rehearsed_warm_start(reh_xs, reh_us, reh_y, reh_z, xs, us, D, col_s0, y_ws, z_ws):
+    """The warm start of a rehearsed step (scaled space, qp.QPScaling): the rehearsal's solution of
+    that step, its plan reh_xs (N+1, nx), reh_us (N, nu) as the deviation from the linearisation
+    point (xs, us) in z_ws[:col_s0] (the initial-state entries are rewritten by the feedback), its
+    slacks reh_z[col_s0:] (reh_z (n,)) and scaled duals reh_y (m,) copied."""
+    N, nx, nu = us.shape[0], xs.shape[1], us.shape[1]
+    nw = nx + nu
+    for k in range(N):
+        for i in range(nx):
+            z_ws[k * nw + i] = (reh_xs[k, i] - xs[k, i]) / D[k * nw + i]
+        for j in range(nu):
+            z_ws[k * nw + nx + j] = (reh_us[k, j] - us[k, j]) / D[k * nw + nx + j]
+    for i in range(nx):
+        z_ws[N * nw + i] = (reh_xs[N, i] - xs[N, i]) / D[N * nw + i]
+    for c in range(col_s0, z_ws.shape[0]):
+        z_ws[c] = reh_z[c]
+    for r in range(y_ws.shape[0]):
+        y_ws[r] = reh_y[r]
+
+
 @nb.njit(cache=True, inline="always")
 def _all_finite(a) -> bool:
     for v in a.ravel():
@@ -224,8 +254,9 @@ def embed(ws, x) -> float:
 
 
 @nb.njit(cache=True)
-def linearise(ws):
-    """Linearise at (xs, us) and write the QP values (as RTIController._linearise)."""
+def linearise(ws, rehearsed):
+    """Linearise at (xs, us) and write the QP values (as RTIController._linearise); rehearsed: the
+    start-up rehearsal's entry of this step (its facets carried), or -1."""
     k = ws.kern
     N = ws.us.shape[0]
     k.linearize_all_work(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost,
@@ -233,7 +264,7 @@ def linearise(ws):
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
     if ws.fine:
-        _select_carried_facets(ws)
+        _select_carried_facets(ws, rehearsed)
     fs[F_TERM_NORM] = write_qp_values(
         fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
         ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
@@ -244,14 +275,21 @@ def linearise(ws):
 
 
 @nb.njit(cache=True)
-def _select_carried_facets(ws):
-    """The fine polytope's facets carried at the linearisation point, those after the nearest relaxed
-    away from the boundary (as RTIController._select_facets, its count of linearisations carrying the
-    active facets and the real-time steps' relax_far_facets)."""
+def _select_carried_facets(ws, rehearsed):
+    """The fine polytope's facets carried at the linearisation point, or for a rehearsed step (entry
+    rehearsed >= 0) at the rehearsal's terminal node with the duals of its facets, those after the
+    nearest relaxed away from the boundary (as RTIController._select_facets, its count of
+    linearisations carrying the active facets and the real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
-    lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
-                         ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    if rehearsed < 0:
+        lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
+                             ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    else:
+        _copy(ws.sel_x, ws.reh_xs[rehearsed, ws.us.shape[0]])
+        linearised_output(ws.yN, ws.JN, xN, ws.sel_x, ws.sel_y)
+        lost = select_facets(ws.sel_y, ws.JN, ws.sel_x, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
+                             ws.facet_ids, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     if lost == 0:
         ws.istate[I_SAME_FACETS] += 1
     else:
@@ -390,17 +428,24 @@ def prepare(ws):
     stands, after the fine polytope's reselections)."""
     ist = ws.istate
     shifted = ist[I_SHIFT_PENDING] != 0
+    rehearsed = rehearsed_step(ist) if shifted else -1
     if shifted:
         ws.kern.shift_trajectory_work(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.work)
-        for r in range(ws.y_ws.shape[0]):
-            ws.y_ws[r] = ws.y[ws.dual_shift[r]] * ws.dual_shift_ratio[r]
-        for c in range(ws.col_s0, ws.z_ws.shape[0] - 2):
-            ws.z_ws[c] = ws.z_ws[c + 1]
+        if rehearsed >= 0:
+            rehearsed_warm_start(ws.reh_xs[rehearsed], ws.reh_us[rehearsed], ws.reh_y[rehearsed],
+                                 ws.reh_z[rehearsed], ws.xs, ws.us, ws.D, ws.col_s0, ws.y_ws, ws.z_ws)
+        else:
+            for r in range(ws.y_ws.shape[0]):
+                ws.y_ws[r] = ws.y[ws.dual_shift[r]] * ws.dual_shift_ratio[r]
+            for c in range(ws.col_s0):
+                ws.z_ws[c] = 0.0
+            for c in range(ws.col_s0, ws.z_ws.shape[0] - 2):
+                ws.z_ws[c] = ws.z_ws[c + 1]
         ist[I_SHIFT_PENDING] = 0
     else:
         _copy(ws.y_ws, ws.y)
-    linearise(ws)
-    if shifted:
+    linearise(ws, rehearsed)
+    if shifted and rehearsed < 0:
         appended_stage_duals(ws.Ax_s, ws.q_s, ws.y_ws, ws.row_term, ws.H_poly.shape[0], ws.costate_row,
                              ws.costate_col, ws.costate_diag, ws.costate_ptr, ws.costate_pos, ws.costate_src)
     native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
@@ -483,6 +528,7 @@ def feedback(ws):
     if ws.presolve:
         _copy(ws.x_last, x)
     ist[I_SHIFT_PENDING] = 1
+    ist[I_STEPS] += 1
     # the record (feedback_ns is written by the caller, which times this call)
     cap = ws.rec_status.shape[0]
     i = ws.rec_count[0] % cap

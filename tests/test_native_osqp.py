@@ -35,19 +35,24 @@ def _plant(ocp, x, u):
     return out
 
 
-def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None, other=None):
+def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None, other=None,
+              rehearsal_steps=None):
     """Both implementations, fed the same state each step (the plant driven by the compiled one's input),
     from a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs
     are the same bit for bit; returns the two controllers (records of the last start).  other: the
     second controller's options (default compiled=False, the Python implementation); the first is the
-    default compiled controller."""
-    c = RTIController(ocp, polytope, presolve=presolve, compiled=True)
-    p = RTIController(ocp, polytope, presolve=presolve, **(other or {"compiled": False}))
+    default compiled controller; rehearsal_steps: both controllers' (None: the default)."""
+    c = RTIController(ocp, polytope, presolve=presolve, compiled=True, rehearsal_steps=rehearsal_steps)
+    p = RTIController(ocp, polytope, presolve=presolve, rehearsal_steps=rehearsal_steps,
+                      **(other or {"compiled": False}))
     assert c.compiled and p.compiled == (other is not None)
     for x0 in x0s:
         x = np.array(x0, dtype=float)
         rc, rp = c.reset(x), p.reset(x)
         assert (rc.iterations, rc.qp_iterations, rc.step_norm) == (rp.iterations, rp.qp_iterations, rp.step_norm)
+        assert c._rehearsed == p._rehearsed
+        for name in ("_reh_xs", "_reh_us", "_reh_y", "_reh_z", "_reh_ids"):  # the start-up rehearsal's solutions
+            np.testing.assert_array_equal(getattr(c, name), getattr(p, name), err_msg=name)
         if split:
             c.prepare(), p.prepare()
         for k in range(steps):
@@ -84,16 +89,19 @@ def test_table1_loops_identical(controller, config, steps, presolve):
 
 
 @native
-@pytest.mark.parametrize("controller, config, states, steps, presolve", [
-    ("A", "realtime", STATES, 30, False), ("A", "realtime", STATES, 30, True), ("B", "paper", STATES[:1], 40, False)])
-def test_fine_polytope_loops_identical(controller, config, states, steps, presolve):
+@pytest.mark.parametrize("controller, config, states, steps, presolve, rehearsal", [
+    ("A", "realtime", STATES, 30, False, 0), ("A", "realtime", STATES, 30, True, 0),
+    ("A", "realtime", STATES, 30, False, None), ("B", "paper", STATES[:1], 40, False, None)])
+def test_fine_polytope_loops_identical(controller, config, states, steps, presolve, rehearsal):
     """The default terminal set (the fine polytope: facet selection, solution check and reselection,
-    projection, facet-wise dual carry) compiled against Python on the Table 1 loops: the same inputs,
-    statuses, iterations, carried facets and plans, bit for bit; A-realtime reselects within steps."""
+    projection, facet-wise dual carry, the rehearsed steps' facets) compiled against Python on the
+    Table 1 loops: the same inputs, statuses, iterations, carried facets and plans, bit for bit;
+    without the start-up rehearsal A-realtime reselects within steps."""
     c, p = _lockstep(robot_problem(controller, config), states, steps, presolve=presolve, split=presolve,
-                     polytope="polytope")
+                     polytope="polytope", rehearsal_steps=rehearsal)
     assert c.fine is not None and np.all(c.records.view("status") == 1)
-    assert c._reselections > 0 or controller != "A"
+    assert c._reselections > 0 or controller != "A" or rehearsal != 0
+    assert c._rehearsed == (c.ocp.N if rehearsal is None else 0)
     assert not presolve or 0.5 < c.records.view("predicted").mean() < 1.0
 
 
@@ -268,12 +276,13 @@ def test_native_time_limit_honoured():
     """OSQP's timer in the native build (native/osqp_timer.c): with a 1 ns limit every solve stops in
     its first iteration (the limit counts the preparation's matrix update too; 0 iterations reported:
     the first step's warm start, the start-up's converged solution, passes OSQP's approximate test,
-    the next two end time_limit_reached with the fallback applied); a 1 s limit changes nothing; the
-    wheel's extension does the same."""
+    the next two end time_limit_reached with the fallback applied; without the start-up rehearsal,
+    whose warm starts pass that test too); a 1 s limit changes nothing; the wheel's extension does the
+    same."""
     ocp = robot_problem("A", "realtime")
     runs = {}
     for backend in ("native", "wheel"):
-        ctrl = RTIController(ocp, "ellipsoid", osqp_backend=backend)
+        ctrl = RTIController(ocp, "ellipsoid", osqp_backend=backend, rehearsal_steps=0)
         assert ctrl.osqp_backend == backend
         ctrl.reset(STATES[1])
         x = STATES[1].copy()

@@ -302,9 +302,10 @@ def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
 def test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan(terminal, compiled):
     """After a shift the dual warm start has zero terminal duals and satisfies the QP's stationarity
     P 0 + q + A'y = 0 in the columns of dx_N and dx_{N-1} (checked with SciPy's product of the scaled
-    QP handed to OSQP); the shift's plain copy does not (measured residual O(1))."""
+    QP handed to OSQP); the shift's plain copy does not (measured residual O(1)).  No start-up
+    rehearsal: its steps are warm-started from the rehearsal instead of the shift."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, terminal, compiled=compiled)
+    ctrl = RTIController(ocp, terminal, compiled=compiled, rehearsal_steps=0)
     x = STATES[2]
     ctrl.reset(x)
     ctrl.step(x)
