@@ -146,6 +146,8 @@ class CController:
         lib.rti_set_last.argtypes = [dp, dp]
         lib.rti_set_facets.argtypes = [ctypes.POINTER(ctypes.c_longlong)]
         lib.rti_set_facets.restype = ctypes.c_int
+        lib.rti_set_rehearsal.argtypes = [ctypes.c_int, ctypes.c_int, dp, dp, dp, dp, ctypes.POINTER(ctypes.c_longlong)]
+        lib.rti_set_rehearsal.restype = ctypes.c_int
         lib.rti_set_last.restype = None
         lib.rti_set_penalty.restype = None
         lib.rti_prepare.restype = ctypes.c_int
@@ -192,7 +194,8 @@ class CController:
     # -- start ----------------------------------------------------------------------------
     def load_plan(self, controller: RTIController | None = None) -> None:
         """Continue from the state of a Python controller (default: the reference): its plan,
-        duals, terminal multiplier, OSQP rho, pending shift, L1 weights and slack warm start."""
+        duals, terminal multiplier, OSQP rho, pending shift, L1 weights, slack warm start and start-up
+        rehearsal."""
         s = (self.reference if controller is None else controller).warm_state()
         xs, us, y = (np.ascontiguousarray(s[k], dtype=float) for k in ("xs", "us", "y"))
         self._check(self.lib.rti_set_plan(_ptr(xs), _ptr(us), _ptr(y), s["mu"], s["rho"], int(s["has_plan"]),
@@ -205,6 +208,12 @@ class CController:
             ids = np.ascontiguousarray(s["facet_ids"], dtype=np.int64)
             self._check(self.lib.rti_set_facets(ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))),
                         "rti_set_facets")
+        r = s["rehearsal"]
+        xr, ur, yr, zr = (np.ascontiguousarray(r[k], dtype=float) for k in ("xs", "us", "y", "z"))
+        ids = np.ascontiguousarray(r["facet_ids"], dtype=np.int64)
+        self._check(self.lib.rti_set_rehearsal(s["rehearsed"], s["steps"], _ptr(xr), _ptr(ur), _ptr(yr), _ptr(zr),
+                                               ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))),
+                    "rti_set_rehearsal")
         self.records.clear()
 
     def reset(self, x0, **startup_options):

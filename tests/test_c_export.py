@@ -30,11 +30,12 @@ STATES = robot_arm_cart.table1_states()
 TOL = 1e-6  # inputs, relative to the bound range
 
 
-def _pair(controller, config, polytope=None, settings=None, presolve=False):
+def _pair(controller, config, polytope=None, settings=None, presolve=False, rehearsal_steps=None):
     ocp = robot_problem(controller, config)
     poly = terminal_polytope(controller) if polytope else None
-    python = RTIController(ocp, poly, settings=settings, presolve=presolve)
-    c = CController(RTIController(ocp, poly, settings=settings, presolve=presolve))
+    options = {"settings": settings, "presolve": presolve, "rehearsal_steps": rehearsal_steps}
+    python = RTIController(ocp, poly, **options)
+    c = CController(RTIController(ocp, poly, **options))
     return ocp, python, c
 
 
@@ -95,23 +96,26 @@ def test_polytope_terminal_set_matches():
     np.testing.assert_array_equal(run["status_c"], run["status_py"])
 
 
-@pytest.mark.parametrize("controller,config,index,presolve", [("A", "realtime", 3, False), ("B", "paper", 2, False),
-                                                              ("A", "paper", 2, True)])
-def test_fine_polytope_terminal_set_matches(controller, config, index, presolve):
-    """The default terminal set, the fine polytope (4 s): the facets selected per step, the second
-    solves after a cap escape (A-realtime state 4) and the projection of the terminal node give the
-    Python controller's inputs, statuses and ADMM iterations bit for bit, with the presolve too."""
+@pytest.mark.parametrize("controller,config,index,presolve,rehearsal", [
+    ("A", "realtime", 3, False, 0), ("A", "realtime", 3, False, None), ("B", "paper", 2, False, None),
+    ("A", "paper", 2, True, None)])
+def test_fine_polytope_terminal_set_matches(controller, config, index, presolve, rehearsal):
+    """The default terminal set, the fine polytope (4 s): the facets selected per step (at the start-up
+    rehearsal's terminal node in its steps), the second solves after a cap escape (A-realtime state 4
+    without the rehearsal) and the projection of the terminal node give the Python controller's
+    inputs, statuses and ADMM iterations bit for bit, with the presolve too."""
     ocp = robot_problem(controller, config)
-    python = RTIController(ocp, presolve=presolve)
-    c = CController(RTIController(ocp, presolve=presolve))
+    python = RTIController(ocp, presolve=presolve, rehearsal_steps=rehearsal)
+    c = CController(RTIController(ocp, presolve=presolve, rehearsal_steps=rehearsal))
     assert c.reference.fine is not None and c.reference.layout.nf == 8
     run = lockstep(python, c, STATES[index], 4.0)
+    assert python._rehearsed == (ocp.N if rehearsal is None else 0)
     assert run["max_rel_input_error"] == 0.0
     np.testing.assert_array_equal(run["status_c"], run["status_py"])
     np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
     np.testing.assert_array_equal(c.records.view("predicted"), python.records.view("predicted"))
     assert not presolve or python.records.view("predicted").mean() > 0.5
-    assert python._reselections > 0 or controller != "A" or config != "realtime"
+    assert python._reselections > 0 or controller != "A" or config != "realtime" or rehearsal != 0
 
 
 def test_fallback_decisions_match():
@@ -196,8 +200,8 @@ def test_time_limit(pair):
 
 def test_rollout_start_matches_an_uniterated_python_start():
     """rti_set_rollout (pure-C start: terminal law rolled out, no SQP) against the Python
-    controller started with zero SQP iterations: the same inputs and statuses."""
-    ocp, python, c = _pair("A", "realtime")
+    controller started with zero SQP iterations and no start-up rehearsal: the same inputs and statuses."""
+    ocp, python, c = _pair("A", "realtime", rehearsal_steps=0)
     x = STATES[0]
     python.reset(x, max_iterations=0)
     c.reset_rollout(x)

@@ -50,6 +50,14 @@ static double H_fine[RTI_NF * RTI_NX], h_fine[RTI_NF];
 static double yN[RTI_NX], JN[RTI_NX * RTI_NX]; /* terminal output at xbar_N and its Jacobian */
 static double zsol[RTI_NV], ysol[RTI_NC]; /* a solution, its terminal node projected */
 #endif
+/* The start-up rehearsal (rti_qih/rti.py, "Start-up rehearsal"): the solution of each rehearsed step
+ * (plan, scaled duals and primal, the facets of its duals), the entries held, feedbacks since the start. */
+static double reh_xs[RTI_REHEARSAL_CAP * (RTI_N + 1) * RTI_NX], reh_us[RTI_REHEARSAL_CAP * RTI_N * RTI_NU];
+static double reh_y[RTI_REHEARSAL_CAP * RTI_NC], reh_z[RTI_REHEARSAL_CAP * RTI_NV];
+#if RTI_FINE_POLYTOPE
+static long long reh_ids[RTI_REHEARSAL_CAP * RTI_NF];
+#endif
+static int rehearsed, steps_since_start;
 static rti_info_t info;
 static double time_limit;               /* [s] of ADMM per feedback, 0: none (rti_set_time_limit) */
 
@@ -665,6 +673,7 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     mu = mu_in;
     has_plan = has_plan_in;
     shift_pending = shift_pending_in;
+    rehearsed = steps_since_start = 0;
     info.mu = mu;
     info.rho = SOLVER->settings->rho;
     if (rho > 0.0) {
@@ -686,6 +695,46 @@ int rti_set_facets(const long long *y_ids)
 #endif
 }
 
+int rti_set_rehearsal(int held, int steps, const double *xs_r, const double *us_r, const double *y_r,
+                      const double *z_r, const long long *ids_r)
+{
+    if (held < 0 || held > RTI_REHEARSAL || steps < 0 || (held > 0 && !(xs_r && us_r && y_r && z_r))) return -1;
+#if RTI_FINE_POLYTOPE
+    if (held > 0 && !ids_r) return -1;
+    if (held > 0) memcpy(reh_ids, ids_r, sizeof(long long) * held * RTI_NF);
+#else
+    (void)ids_r;
+#endif
+    if (held > 0) {
+        memcpy(reh_xs, xs_r, sizeof(double) * held * (RTI_N + 1) * RTI_NX);
+        memcpy(reh_us, us_r, sizeof(double) * held * RTI_N * RTI_NU);
+        memcpy(reh_y, y_r, sizeof(double) * held * RTI_NC);
+        memcpy(reh_z, z_r, sizeof(double) * held * RTI_NV);
+    }
+    rehearsed = held;
+    steps_since_start = steps;
+    return 0;
+}
+
+/* The warm start of rehearsed step e (rti_phases.rehearsed_warm_start): the rehearsal's plan as the
+ * deviation from the linearisation point, its slacks and scaled duals. */
+static void rehearsed_warm_start(int e)
+{
+    const double *xr = reh_xs + e * (RTI_N + 1) * RTI_NX, *ur = reh_us + e * RTI_N * RTI_NU;
+    const double *zr = reh_z + e * RTI_NV;
+    int k, i;
+    for (k = 0; k < RTI_N; ++k) {
+        for (i = 0; i < RTI_NX; ++i)
+            z_ws[k * RTI_NW + i] = (xr[k * RTI_NX + i] - xs[k * RTI_NX + i]) / rti_D[k * RTI_NW + i];
+        for (i = 0; i < RTI_NU; ++i)
+            z_ws[k * RTI_NW + RTI_NX + i] = (ur[k * RTI_NU + i] - us[k * RTI_NU + i]) / rti_D[k * RTI_NW + RTI_NX + i];
+    }
+    for (i = 0; i < RTI_NX; ++i)
+        z_ws[RTI_N * RTI_NW + i] = (xr[RTI_N * RTI_NX + i] - xs[RTI_N * RTI_NX + i]) / rti_D[RTI_N * RTI_NW + i];
+    for (i = RTI_COL_S0; i < RTI_NV; ++i) z_ws[i] = zr[i];
+    memcpy(y_ws, reh_y + e * RTI_NC, sizeof y_ws);
+}
+
 void rti_set_last(const double *x, const double *u)
 {
     memcpy(x_last, x, sizeof x_last);
@@ -704,6 +753,8 @@ int rti_init(void)
 {
     int err = rti_set_plan(rti_plan_xs, rti_plan_us, rti_plan_y, rti_plan_mu, rti_plan_rho, RTI_PLAN_HAS_PLAN, 0);
     rti_set_penalty(rti_plan_l1[0], rti_plan_l1[1], rti_plan_slacks);
+    rti_set_rehearsal(RTI_PLAN_REHEARSED, RTI_PLAN_STEPS, rti_plan_reh_xs, rti_plan_reh_us, rti_plan_reh_y,
+                      rti_plan_reh_z, rti_plan_reh_ids);
     return err;
 }
 
@@ -1024,11 +1075,18 @@ int rti_prepare(void)
 {
     double E, nrm = 0.0;
     const int shifted = shift_pending;
+    /* the start-up rehearsal's entry of this step, or -1 */
+    const int rehearsal = shifted && steps_since_start >= 1 && steps_since_start <= rehearsed ? steps_since_start - 1 : -1;
     int k, i, err;
     if (shift_pending) {
         shift_trajectory();
-        for (i = 0; i < RTI_NC; ++i) y_ws[i] = y[rti_dual_src[i]] * rti_dual_ratio[i];
-        for (i = RTI_COL_S0; i < RTI_NV - 2; ++i) z_ws[i] = z_ws[i + 1]; /* path slacks shift */
+        if (rehearsal >= 0) {
+            rehearsed_warm_start(rehearsal);
+        } else {
+            for (i = 0; i < RTI_NC; ++i) y_ws[i] = y[rti_dual_src[i]] * rti_dual_ratio[i];
+            for (i = 0; i < RTI_COL_S0; ++i) z_ws[i] = 0.0;                  /* deviations from the shifted plan */
+            for (i = RTI_COL_S0; i < RTI_NV - 2; ++i) z_ws[i] = z_ws[i + 1]; /* path slacks shift */
+        }
         shift_pending = 0;
     } else {
         memcpy(y_ws, y, sizeof y_ws);
@@ -1043,7 +1101,22 @@ int rti_prepare(void)
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
-    select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
+    if (rehearsal < 0) {
+        select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
+                      RTI_NF);
+    } else { /* at the rehearsal's terminal node, the duals carried from its facets */
+        double xr[RTI_NX], yr[RTI_NX];
+        const double *xN = xs + RTI_N * RTI_NX;
+        memcpy(xr, reh_xs + rehearsal * (RTI_N + 1) * RTI_NX + RTI_N * RTI_NX, sizeof xr);
+        for (i = 0; i < RTI_NX; ++i) { /* the terminal output linearised at xbar_N (fine_polytope.linearised_output) */
+            double acc = yN[i];
+            int j;
+            for (j = 0; j < RTI_NX; ++j) acc += JN[i * RTI_NX + j] * (xr[j] - xN[j]);
+            yr[i] = acc;
+        }
+        select_facets(yr, JN, xr, reh_ids + rehearsal * RTI_NF, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
+                      RTI_NF);
+    }
     if (E < RTI_FINE_RELAX_LEVEL * rti_alpha) /* away from the boundary: the nearest facet only (relax_far_facets) */
         for (i = 1; i < RTI_NF; ++i) {
             h_fine[i] = RTI_FINE_RELAXED_OFFSET;
@@ -1055,7 +1128,7 @@ int rti_prepare(void)
     term_norm = dmax(sqrt(nrm), 1e-12);
     info.level = E;
     write_terminal(E);
-    if (shifted) appended_stage_duals();
+    if (shifted && rehearsal < 0) appended_stage_duals();
     for (i = 0; i < RTI_NX; ++i) l_s[i] = u_s[i] = 0.0; /* initial-state rows: set by the feedback */
     err = (int)osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
     if (err) return err;
@@ -1262,6 +1335,7 @@ int rti_feedback(const double *x, double *u)
         }
     }
     shift_pending = 1;
+    steps_since_start += 1;
     info.mu = mu;
     info.rho = SOLVER->settings->rho;
     info.steps += 1;

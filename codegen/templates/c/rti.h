@@ -46,7 +46,8 @@ int rti_init(void);
 /* Start from a given plan: xs (RTI_N+1)*RTI_NX, us RTI_N*RTI_NU, y RTI_NC scaled duals (NULL: the
  * duals of unused slacks), the terminal multiplier mu, OSQP's rho (<= 0: keep), has_plan (0: the
  * fallback before the first solved QP is the terminal law), shift_pending (1: the plan is that of
- * the previous sample, shift it at the next prepare).  Returns 0 or OSQP's error code. */
+ * the previous sample, shift it at the next prepare); clears the start-up rehearsal (rti_set_rehearsal).
+ * Returns 0 or OSQP's error code. */
 int rti_set_plan(const double *xs, const double *us, const double *y, double mu, double rho,
                  int has_plan, int shift_pending);
 
@@ -61,6 +62,15 @@ void rti_set_last(const double *x, const double *u);
 /* With the fine polytope as the terminal set: the facets (RTI_NF ids) the duals of rti_set_plan belong
  * to; -1 for another terminal set. */
 int rti_set_facets(const long long *y_ids);
+
+/* The start-up rehearsal (RTIController.reset) to continue from, loaded after rti_set_plan (which
+ * clears it): held (<= RTI_REHEARSAL) rehearsed steps, their solutions xs held*(RTI_N+1)*RTI_NX,
+ * us held*RTI_N*RTI_NU, scaled duals y held*RTI_NC, scaled primal z held*RTI_NV (its slacks are used)
+ * and, with the fine polytope, the facets of the duals ids held*RTI_NF (ignored otherwise); steps:
+ * the feedbacks since the start-up.  Feedback k = 1 .. held after the start-up is warm-started from
+ * entry k - 1.  Returns 0, or -1 for counts out of range or a missing array. */
+int rti_set_rehearsal(int held, int steps, const double *xs, const double *us, const double *y, const double *z,
+                      const long long *ids);
 
 /* Start without a plan: the terminal law rolled out from x0 and clipped to U (the start-up guess
  * of the Python controller, without its SQP iterations). */
