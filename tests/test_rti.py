@@ -319,3 +319,68 @@ def test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan(ter
     assert np.abs(stationarity[cols]).max() <= 1e-12 * max(1.0, np.abs(ctrl.q_s).max())
     copied = ctrl.y[lay.dual_shift] * ctrl.dual_shift_ratio  # the shift's copy alone
     assert np.abs((ctrl.q_s + A.T @ copied)[cols]).max() > 1e-3
+
+
+def _model_step(ocp, x, u):
+    """The controller's own integrator over delta (the start-up rehearsal's plant)."""
+    out = np.empty_like(x)
+    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.h, ocp.M, out)
+    return out
+
+
+@pytest.mark.parametrize("controller, config, terminal", [("A", "realtime", "polytope"), ("A", "realtime", "ellipsoid"),
+                                                          ("B", "paper", "polytope")])
+def test_startup_rehearsal_holds_the_loops_steps_on_the_model_and_restores_the_start(controller, config, terminal):
+    """reset's rehearsal against an unrehearsed controller run by hand on the model for N + 1 steps:
+    entry k - 1 holds step k's plan, scaled duals and primal and the facets of its duals, bit for bit;
+    after reset the controller's state is the unrehearsed start-up's (warm_state, weights, rho)."""
+    ocp = robot_problem(controller, config)
+    ctrl = RTIController(ocp, terminal)
+    ref = RTIController(ocp, terminal, rehearsal_steps=0)
+    x = STATES[3].copy()
+    ctrl.reset(x), ref.reset(x)
+    N = ocp.N
+    assert ctrl.rehearsal_steps == N and ctrl._rehearsed == N and ref._rehearsed == 0
+    a, b = ctrl.warm_state(), ref.warm_state()
+    for key in ("xs", "us", "y", "slacks", "x_last", "u_last", "facet_ids"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert (a["mu"], a["rho"], a["weights"], a["has_plan"], a["shift_pending"], a["steps"]) == \
+           (b["mu"], b["rho"], b["weights"], b["has_plan"], b["shift_pending"], b["steps"])
+    assert ctrl.records.count == 0
+    u = ref.step(x)
+    for k in range(N):
+        x = _model_step(ocp, x, u)
+        u = ref.step(x)
+        for name, held in (("xs", ref.xs), ("us", ref.us), ("y", ref.y), ("z", ref.z_ws), ("ids", ref._y_facet_ids)):
+            np.testing.assert_array_equal(getattr(ctrl, "_reh_" + name)[k], held, err_msg=f"{name} of step {k + 1}")
+
+
+def test_startup_rehearsal_cuts_the_first_steps_iterations_not_the_closed_loop():
+    """A-realtime, Table 1 (plant: the model at 40 steps per sample, not the controller's 10): the
+    largest ADMM iteration count of steps 1 .. N after the start-up is at most 0.4 of the unrehearsed
+    one from every state (measured 6 / 9 / 18 / 9 against 24 / 27 / 63 / 75), the inputs differ by
+    OSQP's tolerance only (measured 4.1e-3 of the bound range; asserted 1e-2)."""
+    ocp = robot_problem("A", "realtime")
+    runs = {}
+    for steps in (None, 0):
+        ctrl = RTIController(ocp, rehearsal_steps=steps)
+        runs[steps] = []
+        for x0 in STATES:
+            ctrl.reset(x0)
+            x, us = x0.copy(), []
+            for k in range(ocp.N + 2):
+                us.append(ctrl.step(x))
+                out = np.empty_like(x)
+                ocp.model.kernels.rk4_simulate(x, us[-1], ocp.model.p, ocp.delta / 40, 40, out)
+                x = out
+            assert np.all(ctrl.records.view("status") == SOLVED)
+            runs[steps].append((np.array(us), ctrl.records.view("iterations")[1:ocp.N + 1].max()))
+    for (u_with, its_with), (u_without, its_without) in zip(runs[None], runs[0]):
+        assert its_with <= 0.4 * its_without
+        assert np.max(np.abs(u_with - u_without) / (ocp.u_max - ocp.u_min)) <= 1e-2
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "3"])
+def test_rehearsal_steps_is_checked(bad):
+    with pytest.raises(ValueError, match="rehearsal_steps"):
+        RTIController(robot_problem("A", "realtime"), "ellipsoid", rehearsal_steps=bad)
