@@ -308,7 +308,7 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     centres = geometry[3 + n * n + G:3 + n * n + 2 * G]
     nx = x.shape[0]
     K = ids.shape[0]
-    w, score, ytmp = work[:n], work[n:n + K], work[n + K:n + 2 * K]
+    w, score = work[:n], work[n:n + K]
     base, cell = iwork[:n], iwork[n:2 * n]
     m = n - 1
     Gm = 1
@@ -394,6 +394,25 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
                     break
                 cell[k] = -reach
                 k += 1
+    return carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork)
+
+
+@nb.njit(cache=True)
+def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork):
+    """The rows of the facets ids (K,) at a linearisation point and the dual carry of
+    :func:`select_facets` (its arguments, same meaning); returns how many facets with a nonzero dual
+    in the QP of the facets y_ids are not among ids.  No allocation."""
+    n, G = igeometry[0], igeometry[1]
+    offset = geometry[0]
+    S = geometry[2:2 + n * n].reshape((n, n))
+    centres = geometry[3 + n * n + G:3 + n * n + 2 * G]
+    nx = x.shape[0]
+    K = ids.shape[0]
+    w, ytmp = work[:n], work[n + K:n + 2 * K]
+    base = iwork[:n]
+    Gm = 1
+    for _ in range(n - 1):
+        Gm *= G
     for f in range(K):  # rows: the linearised facet d' S (y + J (x - xbar)) <= c, unit normal
         fid = ids[f]
         face = fid // Gm
@@ -490,16 +509,6 @@ def facet_multiplier(y, E_row, row_term, nf, c):
 
 
 @nb.njit(cache=True)
-def linearised_output(ybar, J, xbar, x, out):
-    """out (n,) = ybar + J (x - xbar): the terminal output linearised at xbar (ybar (n,), J (n, nx)), at x (nx,)."""
-    for i in range(ybar.shape[0]):
-        acc = ybar[i]
-        for j in range(xbar.shape[0]):
-            acc += J[i, j] * (x[j] - xbar[j])
-        out[i] = acc
-
-
-@nb.njit(cache=True)
 def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin, top_H, top_h, top_id, work, iwork):
     """A QP solution's terminal node against P_fine (rti_qih.rti, "Terminal set"); in place.
 
@@ -521,7 +530,11 @@ def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin
         x[i] = xbar[i] + zhat[c0 + i] * D[c0 + i]
     moved = False
     for step in range(PROJECTION_STEPS):
-        linearised_output(ybar, J, xbar, x, ylin)
+        for i in range(n):
+            acc = ybar[i]
+            for j in range(nx):
+                acc += J[i, j] * (x[j] - xbar[j])
+            ylin[i] = acc
         level = 0.0
         for i in range(n):
             acc = 0.0

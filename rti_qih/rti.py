@@ -67,11 +67,12 @@ keeps each solved step's solution (plan, scaled duals and primal, the facets of 
 restores the start-up's state.  Real-time step k = 1 .. rehearsal_steps after the start-up (counted in
 feedbacks) is then warm-started from the rehearsal's solution of step k, its plan taken as a deviation
 from the step's own linearisation point, instead of the shifted solution; with the fine polytope it
-carries the facets nearest the rehearsal's terminal node, its duals carried over from the rehearsal's
-facets.  The QPs are unchanged: each is still the RTI's linearisation at its own trajectory, and only
-ADMM's starting point differs, so solutions agree to OSQP's tolerance.  When the plant follows the
-model the warm start is that step's solution; when it does not, the warm start is off by how far the
-state has departed from the rehearsal.
+carries the facets the rehearsal's solution of step k was computed with (instead of selecting them at
+the linearisation point; the solution check and its reselection follow as in any step).  Each QP is
+still the RTI's linearisation at the step's own trajectory: only ADMM's starting point (and which
+facets of P_fine are carried) differs, so solutions agree to OSQP's tolerance.  When the plant follows
+the model the warm start is that step's solution; when it does not, the warm start is off by how far
+the state has departed from the rehearsal.
 """
 from __future__ import annotations
 
@@ -85,8 +86,8 @@ import numba as nb
 import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, check_solution, enforced_facets, facet_multiplier,
-                                   fine_polytope, linearised_output, relax_far_facets, select_facets)
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carry_facets, check_solution, enforced_facets,
+                                   facet_multiplier, fine_polytope, relax_far_facets, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -614,21 +615,19 @@ class RTIController:
                                           *self._write_args)
 
     def _select_facets(self, rehearsed: int = -1) -> int:
-        """The fine polytope's facets carried at the linearisation point, or for a rehearsed step
-        (entry rehearsed >= 0) at the rehearsal's terminal node with the duals of its facets (rows
-        H_poly, h_poly and the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets);
-        returns how many facets with a nonzero dual in the QP of the duals y_ws are no longer carried."""
+        """The fine polytope's facets carried at the linearisation point, for a rehearsed step (entry
+        rehearsed >= 0) the rehearsal's (rows H_poly, h_poly and the terminal rows' dual warm start,
+        rti_qih.fine_polytope.select_facets, carry_facets); returns how many facets with a nonzero
+        dual in the QP of the duals y_ws are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
         if rehearsed < 0:
             return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids,
                                  self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
                                  self._sel_work, self._sel_iwork)
-        self._sel_x[:] = self._reh_xs[rehearsed, self.ocp.N]
-        linearised_output(self._yN, self._JN, xN, self._sel_x, self._sel_y)
-        return select_facets(self._sel_y, self._JN, self._sel_x, fp.geometry, fp.igeometry, self._reh_ids[rehearsed],
-                             self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
-                             self._sel_work, self._sel_iwork)
+        self.facet_ids[:] = self._reh_ids[rehearsed]
+        return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._reh_ids[rehearsed],
+                            self.H_poly, self.h_poly, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with

@@ -25,8 +25,8 @@ from numba.experimental import structref
 
 from rti_qih import osqp_native as native
 from rti_qih import predictor
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, check_solution, enforced_facets, facet_multiplier,
-                                   linearised_output, relax_far_facets, select_facets)
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, carry_facets, check_solution, enforced_facets,
+                                   facet_multiplier, relax_far_facets, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -276,20 +276,19 @@ def linearise(ws, rehearsed):
 
 @nb.njit(cache=True)
 def _select_carried_facets(ws, rehearsed):
-    """The fine polytope's facets carried at the linearisation point, or for a rehearsed step (entry
-    rehearsed >= 0) at the rehearsal's terminal node with the duals of its facets, those after the
-    nearest relaxed away from the boundary (as RTIController._select_facets, its count of
-    linearisations carrying the active facets and the real-time steps' relax_far_facets)."""
+    """The fine polytope's facets carried at the linearisation point, for a rehearsed step (entry
+    rehearsed >= 0) the rehearsal's, those after the nearest relaxed away from the boundary (as
+    RTIController._select_facets, its count of linearisations carrying the active facets and the
+    real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
     if rehearsed < 0:
         lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
                              ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     else:
-        _copy(ws.sel_x, ws.reh_xs[rehearsed, ws.us.shape[0]])
-        linearised_output(ws.yN, ws.JN, xN, ws.sel_x, ws.sel_y)
-        lost = select_facets(ws.sel_y, ws.JN, ws.sel_x, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
-                             ws.facet_ids, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+        _copy(ws.facet_ids, ws.reh_ids[rehearsed])
+        lost = carry_facets(ws.facet_ids, ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
+                            ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     if lost == 0:
         ws.istate[I_SAME_FACETS] += 1
     else:

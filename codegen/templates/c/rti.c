@@ -298,6 +298,9 @@ static void write_slack_entries(void)
 #if RTI_FINE_POLYTOPE
 static int solve(void);
 
+static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
+                        const long long *y_ids, double *H, double *h, double *y_w, int K);
+
 /* The K facets of P_fine carried at (y, J, x): rti_qih.fine_polytope.select_facets, operation for
  * operation.  ids, H (K x nx), h; the terminal rows' duals y_w carried over by facet from y_ids.
  * Returns how many facets with a nonzero dual in that QP are no longer carried. */
@@ -305,14 +308,14 @@ static int select_facets(const double *yv, const double *J, const double *x, con
                          double *H, double *h, double *y_w, int K)
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS, reach = RTI_FINE_REACH, m = RTI_NX - 1;
-    const double offset = rti_fine_geometry[0], edge_ratio = rti_fine_geometry[1];
+    const double edge_ratio = rti_fine_geometry[1];
     const double *S = rti_fine_geometry + 2;
     const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
     const double *centres = edges + G + 1;
-    double w[RTI_NX], score[RTI_NF] = {0.0}, ytmp[RTI_NF]; /* score: zeroed only to quiet -Wmaybe-uninitialized (count < K guards every read) */
+    double w[RTI_NX], score[RTI_NF] = {0.0}; /* score: zeroed only to quiet -Wmaybe-uninitialized (count < K guards every read) */
     long long base[RTI_NX], cell[RTI_NX], Gm = 1;
-    int i, j, a = 0, b, f, g, count = 0, lost = 0;
-    double wa, mass = 0.0;
+    int i, j, a = 0, b, count = 0;
+    double wa;
     for (i = 0; i < m; ++i) Gm *= G;
     for (i = 0; i < n; ++i) {
         double acc = 0.0;
@@ -393,6 +396,24 @@ static int select_facets(const double *yv, const double *J, const double *x, con
             }
         }
     }
+    return carry_facets(ids, yv, J, x, y_ids, H, h, y_w, K);
+}
+
+/* The rows of the facets ids (K) at (y, J, x) and the dual carry of select_facets
+ * (rti_qih.fine_polytope.carry_facets); returns how many facets with a nonzero dual in the QP of the
+ * facets y_ids are not among ids. */
+static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
+                        const long long *y_ids, double *H, double *h, double *y_w, int K)
+{
+    const int n = RTI_NX, G = RTI_FINE_CELLS;
+    const double offset = rti_fine_geometry[0];
+    const double *S = rti_fine_geometry + 2;
+    const double *centres = rti_fine_geometry + 2 + RTI_NX * RTI_NX + G + 1;
+    double w[RTI_NX], ytmp[RTI_NF];
+    long long base[RTI_NX], Gm = 1;
+    int i, f, g, lost = 0;
+    double mass = 0.0;
+    for (i = 0; i < n - 1; ++i) Gm *= G;
     for (f = 0; f < K; ++f) {
         const long long fid = ids[f];
         const long long face = fid / Gm;
@@ -1104,18 +1125,10 @@ int rti_prepare(void)
     if (rehearsal < 0) {
         select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
                       RTI_NF);
-    } else { /* at the rehearsal's terminal node, the duals carried from its facets */
-        double xr[RTI_NX], yr[RTI_NX];
-        const double *xN = xs + RTI_N * RTI_NX;
-        memcpy(xr, reh_xs + rehearsal * (RTI_N + 1) * RTI_NX + RTI_N * RTI_NX, sizeof xr);
-        for (i = 0; i < RTI_NX; ++i) { /* the terminal output linearised at xbar_N (fine_polytope.linearised_output) */
-            double acc = yN[i];
-            int j;
-            for (j = 0; j < RTI_NX; ++j) acc += JN[i * RTI_NX + j] * (xr[j] - xN[j]);
-            yr[i] = acc;
-        }
-        select_facets(yr, JN, xr, reh_ids + rehearsal * RTI_NF, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
-                      RTI_NF);
+    } else { /* the facets of the rehearsal's solution */
+        memcpy(facet_ids, reh_ids + rehearsal * RTI_NF, sizeof facet_ids);
+        carry_facets(facet_ids, yN, JN, xs + RTI_N * RTI_NX, reh_ids + rehearsal * RTI_NF, H_fine, h_fine,
+                     y_ws + RTI_ROW_TERM, RTI_NF);
     }
     if (E < RTI_FINE_RELAX_LEVEL * rti_alpha) /* away from the boundary: the nearest facet only (relax_far_facets) */
         for (i = 1; i < RTI_NF; ++i) {
