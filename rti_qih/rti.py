@@ -1010,14 +1010,19 @@ class RTIController:
         saved, rho = [a.copy() for a in state], self.solver.rho
         o, kernels = self.ocp, self.model.kernels
         x, held = np.array(x0, dtype=float), 0
-        u = self.step(x)
+
+        def step(x):  # this class's phases: a subclass's hooks see only the loop's own steps
+            RTIController.prepare(self)
+            return RTIController.feedback(self, x)
+
+        u = step(x)
         for k in range(self.rehearsal_steps):
             if self._status != SOLVED:
                 break
             x_next = np.empty_like(x)
             kernels.rk4_simulate(x, u, self.model.p, o.h, o.M, x_next)
             x = x_next
-            u = self.step(x)
+            u = step(x)
             if self._status != SOLVED:
                 break
             self._reh_xs[k], self._reh_us[k], self._reh_y[k], self._reh_z[k] = self.xs, self.us, self.y, self.z_ws

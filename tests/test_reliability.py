@@ -485,9 +485,10 @@ class FailingSteps:
 def test_forced_solver_failures_fall_back_are_counted_and_recover(ocp, bad, time_limit, osqp_status):
     """Steps 3-5 of a 4 s closed loop from Table 1 state 3 fail in OSQP: each applies the first input
     of the shifted previous plan clipped to U, is recorded as fallback_shifted_plan with OSQP's status,
-    the next step is solved, and the loop still enters Omega."""
+    the next step is solved, and the loop still enters Omega.  No start-up rehearsal: its warm starts
+    are solutions, which pass OSQP's test within the 1 iteration or the time limit forced here."""
     fail = (3, 4, 5)
-    wrapped = FailingSteps(RTIController(ocp), fail, bad, time_limit)
+    wrapped = FailingSteps(RTIController(ocp, rehearsal_steps=0), fail, bad, time_limit)
     res = simulate(wrapped, ocp, STATES[2], 4.0, plant_substeps=40)
     ctrl = wrapped.ctrl
     counts = step_counts(ctrl, res)

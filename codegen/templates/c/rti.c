@@ -410,7 +410,7 @@ static int carry_facets(const long long *ids, const double *yv, const double *J,
     const double *S = rti_fine_geometry + 2;
     const double *centres = rti_fine_geometry + 2 + RTI_NX * RTI_NX + G + 1;
     double w[RTI_NX], ytmp[RTI_NF];
-    long long base[RTI_NX], Gm = 1;
+    long long base[RTI_NX] = {0}, Gm = 1; /* base: zeroed only to quiet -Wmaybe-uninitialized (o != bb guards every read) */
     int i, f, g, lost = 0;
     double mass = 0.0;
     for (i = 0; i < n - 1; ++i) Gm *= G;
