@@ -58,8 +58,9 @@ def _open_loop_inputs(ocp, x0, K):
 def test_impossible_budget_misses_every_sample_with_finite_inputs_in_U(ocp, x0):
     """A 1 us budget: OSQP's time limit is the smallest one (the reserve alone exceeds the budget),
     OSQP stops before a solution in every sample, so the loop runs open-loop on the start-up plan:
-    every input is that plan's clipped input, then the terminal law along its prediction."""
-    ctrl = RTIController(ocp)
+    every input is that plan's clipped input, then the terminal law along its prediction.  No start-up
+    rehearsal: its warm starts are solutions, which pass OSQP's test within any time limit."""
+    ctrl = RTIController(ocp, rehearsal_steps=0)
     res = run_loop(ctrl, ocp, x0, 10.0, budget_s=1e-6)
     s, u = res.steps, res.closed_loop.u
     assert s.missed.all() and s.fallback.all()
@@ -168,7 +169,8 @@ def test_presolve_inside_the_budgeted_loop(ocp):
     budget less the feedback reserve, does not bind) a presolve runs in every preparation and up to
     the first fallback (normally the whole loop) the inputs are those of the unbudgeted presolve closed loop; with a 1 us budget
     the presolve and the feedback stop at the smallest time limit and the loop runs open-loop on
-    the start-up plan, as without the presolve."""
+    the start-up plan, as without the presolve (no start-up rehearsal there: its warm starts are
+    solutions, which pass OSQP's test within any time limit)."""
     x0 = robot_arm_cart.table1_states()[3]
     ctrl = RTIController(ocp, presolve=True)
     res = run_loop(ctrl, ocp, x0, 10.0)
@@ -179,7 +181,7 @@ def test_presolve_inside_the_budgeted_loop(ocp):
     np.testing.assert_allclose(res.closed_loop.u[:first], ref.u[:first], rtol=0, atol=1e-6)
     assert np.all(ctrl.records.view("presolve_iterations") > 0)
     assert ctrl.solver.settings["time_limit"] == NO_TIME_LIMIT_S  # restored after the loop
-    tight = run_loop(RTIController(ocp, presolve=True), ocp, x0, 10.0, budget_s=1e-6)
+    tight = run_loop(RTIController(ocp, presolve=True, rehearsal_steps=0), ocp, x0, 10.0, budget_s=1e-6)
     assert tight.steps.missed.all() and tight.steps.fallback.all()
     np.testing.assert_allclose(tight.closed_loop.u, _open_loop_inputs(ocp, x0, 50), rtol=0, atol=1e-6)
 
