@@ -293,6 +293,7 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
     head += [f"#define {k} {int(v)}" for k, v in defines.items()]
     head.append(f"#define RTI_PLAN_HAS_PLAN {int(state['has_plan'])}")
     head.append(f"#define RTI_PLAN_REHEARSED {int(state['rehearsed'])}")
+    head.append(f"#define RTI_PLAN_CONVERGED {int(state['converged'])}")
     head.append(f"#define RTI_PLAN_STEPS {int(state['steps'])}")
     head.append("")
     body = ['#include "rti_data.h"', ""]

@@ -146,7 +146,8 @@ class CController:
         lib.rti_set_last.argtypes = [dp, dp]
         lib.rti_set_facets.argtypes = [ctypes.POINTER(ctypes.c_longlong)]
         lib.rti_set_facets.restype = ctypes.c_int
-        lib.rti_set_rehearsal.argtypes = [ctypes.c_int, ctypes.c_int, dp, dp, dp, dp, ctypes.POINTER(ctypes.c_longlong)]
+        lib.rti_set_rehearsal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, dp, dp, dp, dp,
+                                          ctypes.POINTER(ctypes.c_longlong)]
         lib.rti_set_rehearsal.restype = ctypes.c_int
         lib.rti_set_last.restype = None
         lib.rti_set_penalty.restype = None
@@ -211,8 +212,8 @@ class CController:
         r = s["rehearsal"]
         xr, ur, yr, zr = (np.ascontiguousarray(r[k], dtype=float) for k in ("xs", "us", "y", "z"))
         ids = np.ascontiguousarray(r["facet_ids"], dtype=np.int64)
-        self._check(self.lib.rti_set_rehearsal(s["rehearsed"], s["steps"], _ptr(xr), _ptr(ur), _ptr(yr), _ptr(zr),
-                                               ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))),
+        self._check(self.lib.rti_set_rehearsal(s["rehearsed"], s["converged"], s["steps"], _ptr(xr), _ptr(ur), _ptr(yr),
+                                               _ptr(zr), ids.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))),
                     "rti_set_rehearsal")
         self.records.clear()
 

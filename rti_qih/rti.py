@@ -29,7 +29,8 @@ vectors (``_fstate``, ``_istate``) shared by both.
 
 Fallback (docs/design.md §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
 infeasible, non-convex) or its solution is not finite, the applied input is the first input of
-the shifted previous plan, clipped to U, or the terminal law clipped to U when there is no
+the shifted previous plan (in a converged step of the start-up rehearsal: the plan the step was
+prepared on, the rehearsal's), clipped to U, or the terminal law clipped to U when there is no
 (finite) previous plan; the trajectory is not updated by the unusable step (a non-finite one is
 re-initialised from the measured state).  The applied input is always finite and inside U.
 
@@ -93,8 +94,8 @@ from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
-                                I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS, I_STEPS, N_FSTATE,
-                                N_ISTATE, rehearsed_step, rehearsed_warm_start)
+                                I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS,
+                                I_STEPS, N_FSTATE, N_ISTATE, rehearsed_step, rehearsed_warm_start)
 from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
                         write_terminal_rows)
 from rti_qih.validation import as_finite_array, positive_int
@@ -123,6 +124,9 @@ _FLOAT64 = np.dtype(np.float64)
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
+#: The start-up rehearsal's steps linearised at its converged plans, by default (module docstring, "Start-up
+#: rehearsal"): the first shifted steps' single QP is where the RTI lags the moving optimum most.
+DEFAULT_CONVERGED_STEPS = 2
 #: Fixed rho values a start-up QP is retried with when OSQP (adaptive rho) does not solve it.
 STARTUP_RETRY_RHO = (1.0, 10.0)
 #: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
@@ -364,6 +368,8 @@ class RTIController:
     variable RTI_QIH_OSQP_BACKEND (default "native").  :attr:`osqp_backend` reports the one in use.
     rehearsal_steps: real-time steps after each start-up warm-started from the start-up rehearsal
     (module docstring, "Start-up rehearsal"); None (default) the horizon's N, 0 none.
+    converged_steps: the first of them linearised at the rehearsal's converged plan; None (default)
+    min(2, rehearsal_steps), 0 none.
     """
 
     _mu = _Slot("_fstate", F_MU, float)
@@ -383,11 +389,12 @@ class RTIController:
     _reselections = _Slot("_istate", I_RESELECTIONS, int)  # within-step reselections of the fine polytope's facets
     _steps = _Slot("_istate", I_STEPS, int)  # feedbacks since the last start-up
     _rehearsed = _Slot("_istate", I_REHEARSED, int)  # steps of the start-up rehearsal held
+    _converged = _Slot("_istate", I_CONVERGED, int)  # of which the first are converged plans
 
     def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
                  settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
                  presolve: bool = False, compiled: bool | None = None, osqp_backend: str | None = None,
-                 rehearsal_steps: int | None = None):
+                 rehearsal_steps: int | None = None, converged_steps: int | None = None):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         polytope = _terminal_set(ocp, terminal)
@@ -404,6 +411,13 @@ class RTIController:
                 or rehearsal_steps < 0:
             raise ValueError(f"rehearsal_steps: expected None or an integer >= 0, got {rehearsal_steps!r}")
         self.rehearsal_steps = int(rehearsal_steps)
+        if converged_steps is None:
+            converged_steps = min(DEFAULT_CONVERGED_STEPS, self.rehearsal_steps)
+        elif isinstance(converged_steps, (bool, np.bool_)) or not isinstance(converged_steps, (int, np.integer)) \
+                or not 0 <= converged_steps <= self.rehearsal_steps:
+            raise ValueError(f"converged_steps: expected None or an integer in [0, rehearsal_steps = "
+                             f"{self.rehearsal_steps}], got {converged_steps!r}")
+        self.converged_steps = int(converged_steps)
         self.presolve = bool(presolve)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
@@ -645,8 +659,11 @@ class RTIController:
         shifted = self._shift_pending
         rehearsed = rehearsed_step(self._istate) if shifted else -1
         if self._shift_pending:
-            self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
-                                                o.u_min, o.u_max)
+            if 0 <= rehearsed < self._converged:  # the rehearsal's converged plan is this step's linearisation point
+                self.xs[:], self.us[:] = self._reh_xs[rehearsed], self._reh_us[rehearsed]
+            else:
+                self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
+                                                    o.u_min, o.u_max)
             if rehearsed >= 0:
                 rehearsed_warm_start(self._reh_xs[rehearsed], self._reh_us[rehearsed], self._reh_y[rehearsed],
                                      self._reh_z[rehearsed], self.xs, self.us, self.scaling.D, self.layout.col_s0,
@@ -931,19 +948,33 @@ class RTIController:
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
         """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
-        path at x0 until the largest step entry is below tol.  Clears the records.
+        path at x0 until the largest step entry is below tol, then the start-up rehearsal (module
+        docstring; its converged steps with the same SQP options).  Clears the records.
 
         qp_settings: OSQP settings for the start-up solves only (default: tight tolerances and
         a high iteration cap: the first QPs are cold and far from the solution)."""
         x0 = as_finite_array(x0, "x0", (self.model.nx,))
         t0 = time.perf_counter()
-        o = self.ocp
-        sc = self.scaling
-        self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
         self._start_plan(x0)
         self._mu = 0.0
         self._shift_pending = False
-        self._steps, self._rehearsed = 0, 0
+        self._steps, self._rehearsed, self._converged = 0, 0, 0
+        self._weights[:] = [1.0, 1.0]
+        it, step_norm, converged, qp_iters, retries = self._sqp(x0, max_iterations, tol, qp_settings, homotopy=True)
+        self._rehearse(x0, max_iterations, tol, qp_settings)
+        self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters, retries)
+        self.records.clear()
+        return self.startup
+
+    def _sqp(self, x0, max_iterations: int, tol: float, qp_settings: dict | None, homotopy: bool):
+        """SQP on the QP path at x0 from the plan held, in the start-up scaling (qp.QPScaling; the
+        duals y enter and leave in the real-time one) until the largest step entry is below tol.  homotopy: the L1 weights from those in use up by 10x
+        per iteration (reset: from 1), else the exact ones (the recovery ones beyond a path bound)
+        from the first iteration.  Returns (iterations, last step, converged, ADMM iterations,
+        retried solves)."""
+        o, sc = self.ocp, self.scaling
+        self.y *= sc.E / sc.E_startup  # the duals into the start-up scaling, yhat = c y / E
+        self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
         startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
         run_settings = self.solver.current_settings([*startup_settings, "adaptive_rho", "rho"])
@@ -952,7 +983,7 @@ class RTIController:
         self.solver.reset_rho()
         recovering = False
         retries = 0
-        self._weights[:] = [1.0, 1.0]
+        start = [float(w) for w in self._weights]
         self._in_startup = True
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
@@ -960,7 +991,7 @@ class RTIController:
             # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration,
             # up to the recovery weights when x0 is beyond a path bound (the violation is unavoidable)
             target = self._recovery_weights if recovering else self._exact_weights
-            self._set_weights([min(t, 10.0 ** (it - 1)) for t in target])
+            self._set_weights([min(t, w * 10.0 ** (it - 1)) if homotopy else t for t, w in zip(target, start)])
             xs_old, us_old = self.xs.copy(), self.us.copy()
             self._prepare(False)
             grad = self.q[:self.layout.n_traj].copy()
@@ -993,23 +1024,21 @@ class RTIController:
         self.solver.update_settings(**run_settings)
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
-        self._rehearse(x0)
-        self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters, retries)
-        self.records.clear()
-        return self.startup
+        return it, step_norm, converged, qp_iters, retries
 
-    def _rehearse(self, x0) -> None:
+    def _rehearse(self, x0, max_iterations: int, tol: float, qp_settings: dict | None) -> None:
         """The start-up rehearsal (module docstring): the first rehearsal_steps real-time steps after
         the start-up, run on the model from x0 (the controller's integrator over delta under the inputs
-        they compute) up to the first one not solved; each solved step's solution (plan, scaled duals
-        and primal, the facets of its duals) is kept, then the start-up's state is restored."""
+        they compute) up to the first one not solved, the first converged_steps of them followed by the
+        SQP at their state to convergence; each step's plan, scaled duals and primal and the facets of
+        its duals are kept, then the start-up's state is restored."""
         if self.rehearsal_steps == 0:
             return
         state = (self.xs, self.us, self.y, self.y_ws, self.z_ws, self.u_apply, self.facet_ids, self._y_facet_ids,
                  self._fstate, self._istate, self._x_last, self._x_pred, self.H_poly, self.h_poly)
         saved, rho = [a.copy() for a in state], self.solver.rho
         o, kernels = self.ocp, self.model.kernels
-        x, held = np.array(x0, dtype=float), 0
+        x, held, converged = np.array(x0, dtype=float), 0, 0
 
         def step(x):  # this class's phases: a subclass's hooks see only the loop's own steps
             RTIController.prepare(self)
@@ -1025,6 +1054,14 @@ class RTIController:
             u = step(x)
             if self._status != SOLVED:
                 break
+            if k == converged < self.converged_steps:  # the plan at x to convergence (the step's linearisation point)
+                if not self._sqp(x, max_iterations, tol, qp_settings, homotopy=False)[2]:
+                    break
+                np.clip(self.us[0], o.u_min, o.u_max, out=self.u_apply)
+                u = self.u_apply.copy()
+                self._x_last[:] = x
+                self._shift_pending = True
+                converged += 1
             self._reh_xs[k], self._reh_us[k], self._reh_y[k], self._reh_z[k] = self.xs, self.us, self.y, self.z_ws
             self._reh_ids[k] = self._y_facet_ids
             held = k + 1
@@ -1032,7 +1069,7 @@ class RTIController:
             a[...] = v
         if self.solver.rho != rho:
             self.solver.update_settings(rho=rho)
-        self._rehearsed = held
+        self._rehearsed, self._converged = held, converged
 
     def _line_search(self, xs_old, us_old, grad, defect_norm) -> float:
         """Armijo backtracking on the L1 merit along the QP step (start-up only).
@@ -1084,12 +1121,14 @@ class RTIController:
         the L1 weights in use (path, terminal), the scaled slack warm start (N+1,), the last
         measured state and applied input (the presolve's prediction when a shift is pending), for
         the fine polytope the facets the duals belong to, the feedbacks since the start-up and the
-        start-up rehearsal (its steps held, their plans, scaled duals and primal, facets)."""
+        start-up rehearsal (its steps held, how many of the first are converged plans, their plans,
+        scaled duals and primal, facets)."""
         return {"xs": self.xs.copy(), "us": self.us.copy(), "y": np.array(self.y, dtype=float), "mu": float(self._mu),
                 "rho": self.solver.rho, "has_plan": bool(self._has_plan), "shift_pending": bool(self._shift_pending),
                 "weights": [float(w) for w in self._weights], "slacks": self.z_ws[self.layout.col_s0:].copy(),
                 "x_last": self._x_last.copy(), "u_last": self.u_apply.copy(),
                 "facet_ids": self._y_facet_ids.copy(), "steps": int(self._steps), "rehearsed": int(self._rehearsed),
+                "converged": int(self._converged),
                 "rehearsal": {"xs": self._reh_xs.copy(), "us": self._reh_us.copy(), "y": self._reh_y.copy(),
                               "z": self._reh_z.copy(), "facet_ids": self._reh_ids.copy()}}
 

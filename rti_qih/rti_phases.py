@@ -37,10 +37,11 @@ N_FSTATE = 9
 #: istate indices: a plan exists, a shift is pending, the QP was presolved, presolve iterations,
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
-#: feedbacks since the last start-up, the start-up rehearsal's steps held (rti_qih.rti, "Start-up rehearsal").
+#: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
+#: are converged plans (rti_qih.rti, "Start-up rehearsal").
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
- I_RESELECTIONS, I_STEPS, I_REHEARSED) = range(10)
-N_ISTATE = 10
+ I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED) = range(11)
+N_ISTATE = 11
 
 
 
@@ -170,6 +171,14 @@ def _copy(dst, src):
     """dst[:] = src element by element (a slice assignment may allocate an overlap copy)."""
     for i in range(dst.shape[0]):
         dst[i] = src[i]
+
+
+@nb.njit(cache=True, inline="always")
+def _copy_rows(dst, src):
+    """dst[:, :] = src element by element (2-D, no temporary)."""
+    for i in range(dst.shape[0]):
+        for j in range(dst.shape[1]):
+            dst[i, j] = src[i, j]
 
 
 @nb.njit(cache=True)
@@ -429,7 +438,12 @@ def prepare(ws):
     shifted = ist[I_SHIFT_PENDING] != 0
     rehearsed = rehearsed_step(ist) if shifted else -1
     if shifted:
-        ws.kern.shift_trajectory_work(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.work)
+        if 0 <= rehearsed < ist[I_CONVERGED]:  # the rehearsal's converged plan is this step's linearisation point
+            _copy_rows(ws.xs, ws.reh_xs[rehearsed])
+            _copy_rows(ws.us, ws.reh_us[rehearsed])
+        else:
+            ws.kern.shift_trajectory_work(ws.kind, ws.xs, ws.us, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max,
+                                          ws.work)
         if rehearsed >= 0:
             rehearsed_warm_start(ws.reh_xs[rehearsed], ws.reh_us[rehearsed], ws.reh_y[rehearsed],
                                  ws.reh_z[rehearsed], ws.xs, ws.us, ws.D, ws.col_s0, ws.y_ws, ws.z_ws)

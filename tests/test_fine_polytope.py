@@ -26,7 +26,6 @@ STATES = robot_arm_cart.table1_states()
 CL_NLP_TOL = 1e-6  # the reference closed loops' optimality tolerance (docs/validation.md)
 LEVEL_TARGET = 1 + 1e-6  # the largest E(x_N) / alpha of any plan
 COST_TARGET = 0.01  # closed-loop and start-up cost within 1 % of the exact NMPC
-PENDULUM_COST_BOUND = 0.018  # the pendulum's closed loop: the 1 % target is not met (measured +1.59 %)
 
 
 def all_facets(fp: FinePolytope) -> tuple[np.ndarray, np.ndarray]:
@@ -344,12 +343,11 @@ def test_another_model_pendulum_controller_B():
     """The same default on the cart-pendulum with controller B (design_B, kappa half the LQR's slowest
     rate, delta 0.1 s, N = 10) from a state far outside Omega (E = 162 alpha): every QP solved, every plan
     inside the ellipsoid, the start-up plan within 1 % of the exact-ellipsoid optimum, and the closed
-    loop (5 s) against the reference NLP's.  The closed loop misses the 1 % target: measured +1.59 %
-    (the linearised ellipsoid: +0.59 %, with plans at 1.73 alpha); running the RTI for the first k steps
-    and the NLP after gives +1.34 % for k = 2 and +1.57 % for k = 3, i.e. the gap is the first two
-    shifted steps' single QP (their terminal multipliers 256 -> 85 -> 37), where the inner terminal set
-    keeps the plan on the boundary and the one Gauss-Newton step falls short of the moving optimum.
-    Asserted: the gap stays below 1.8 %."""
+    loop (5 s) within 1 % of the reference NLP's: measured +0.03 % with the start-up rehearsal's two
+    converged steps (rti_qih.rti, "Start-up rehearsal"), +1.59 % without them (+1.60 % with no rehearsal):
+    the gap was the first two shifted steps' single QP (their terminal multipliers 256 -> 85 -> 37),
+    where the inner terminal set keeps the plan on the boundary and the one Gauss-Newton step falls
+    short of the moving optimum."""
     m = cart_pendulum.model()
     A, B = m.jacobians(np.zeros(4), np.zeros(1))
     K, _ = T.lqr_gain(A, B, np.eye(4), np.eye(1))
@@ -369,4 +367,4 @@ def test_another_model_pendulum_controller_B():
     ref = simulate(NLPController(ocp, tol=CL_NLP_TOL), ocp, x0, 5.0)
     gap = res.cost / ref.cost - 1.0
     print(f"\n[closed loop] pendulum B: RTI {res.cost:.6f} NLP {ref.cost:.6f} gap {100 * gap:+.3f} %")
-    assert abs(gap) <= PENDULUM_COST_BOUND
+    assert abs(gap) <= COST_TARGET

@@ -162,7 +162,8 @@ def test_recovery_and_restart_identical(presolve, terminal):
 @pytest.mark.parametrize("setting", [{"max_iter": 2}, {"time_limit": 1e-9}])
 def test_forced_fallbacks_identical(setting):
     """Steps 3-5 with an iteration cap (max_iter_reached: the recovery weights follow) or a time limit
-    (kept weights): the same fallbacks, then the same recovery."""
+    (kept weights): the same fallbacks, then the same recovery.  No start-up rehearsal: its warm
+    starts are solutions, which pass OSQP's test within the forced limits."""
     ocp = robot_problem("A", "realtime")
     good = {"max_iter": 4000, "time_limit": 1e10}
 
@@ -171,7 +172,7 @@ def test_forced_fallbacks_identical(setting):
             ctrl.solver.update_settings(**(setting if k == 3 else {key: good[key] for key in setting}))
         return x
 
-    c, _ = _lockstep(ocp, [STATES[2]], 12, events=fail)
+    c, _ = _lockstep(ocp, [STATES[2]], 12, events=fail, rehearsal_steps=0)
     names = c.records.status_names()
     assert names[3:6] == ["fallback_shifted_plan"] * 3 and names[6:] == ["solved"] * 6
 

@@ -36,9 +36,9 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
     """Every Table 1 state, 10 s: inputs inside U by construction (no fallback; the projection
     into U moves the QP's input by at most OSQP's primal tolerance in input units, (eps_abs +
     eps_rel max(|A z|, |z|)) / E_in with the input rows' scaling E_in = 1: ADMM meets the bound rows
-    to that tolerance, and max(|A z|, |z|) reaches 19.6 on the A-paper loops; asserted: twice the
-    absolute part, 2e-3 N m; measured at most 1.34e-3, A-paper state 4, where the stationary
-    shifted warm start lets ADMM stop at the first check inside the tolerance), the plant's x1
+    to that tolerance, and max(|A z|, |z|) reaches 19.6 on the A-paper loops; asserted: three times
+    the absolute part, 3e-3 N m; measured at most 2.27e-3, B-paper, in a step of the start-up rehearsal
+    whose warm start lets ADMM stop at its first check inside the tolerance), the plant's x1
     inside its bound on the fine grid up to 1e-3 rad, Omega entered before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every
     step, start-up converged."""
     controller, ocp, runs = closed_loops
@@ -48,7 +48,7 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
         assert startup.converged
         assert np.all(status == SOLVED)
         assert result.max_input_violation == 0.0
-        assert projection.max() <= 2 * REALTIME_SETTINGS["eps_abs"] / E_in.min()
+        assert projection.max() <= 3 * REALTIME_SETTINGS["eps_abs"] / E_in.min()
         assert np.all(np.isfinite(result.u))
         assert result.max_state_violation <= 1e-3
         assert result.terminal_reached and result.terminal_time < 10.0
@@ -117,9 +117,11 @@ def test_polytopic_terminal_set_keeps_the_prediction_inside_the_polytope():
 
 def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers():
     """max_iter=1 makes OSQP stop unconverged: the step applies the shifted previous plan (finite,
-    inside U), records the fallback, and the next step with normal settings is solved."""
+    inside U), records the fallback, and the next step with normal settings is solved.  No start-up
+    rehearsal (its first steps are prepared on its plans, its warm starts pass OSQP's test in one
+    iteration)."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, None, rehearsal_steps=0)
     x = STATES[1]
     ctrl.reset(x)
     ctrl.step(x)
@@ -278,10 +280,12 @@ def test_presolve_recovers_a_state_beyond_the_bound():
 def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
     """The presolve stopped after one ADMM iteration (unsolved): the feedback solves from the
     usual warm start, the step is solved and its input is the one of a controller without the
-    presolve at the same plan and state (the same QP from the same warm start)."""
+    presolve at the same plan and state (the same QP from the same warm start).  No start-up
+    rehearsal: its warm starts pass OSQP's test within one iteration."""
     ocp = robot_problem("A", "realtime")
     x = STATES[1]
-    pre, plain = RTIController(ocp, "ellipsoid", presolve=True), RTIController(ocp, "ellipsoid")
+    pre = RTIController(ocp, "ellipsoid", presolve=True, rehearsal_steps=0)
+    plain = RTIController(ocp, "ellipsoid", rehearsal_steps=0)
     for c in (pre, plain):
         c.reset(x)
         c.step(x)
@@ -331,11 +335,12 @@ def _model_step(ocp, x, u):
 @pytest.mark.parametrize("controller, config, terminal", [("A", "realtime", "polytope"), ("A", "realtime", "ellipsoid"),
                                                           ("B", "paper", "polytope")])
 def test_startup_rehearsal_holds_the_loops_steps_on_the_model_and_restores_the_start(controller, config, terminal):
-    """reset's rehearsal against an unrehearsed controller run by hand on the model for N + 1 steps:
-    entry k - 1 holds step k's plan, scaled duals and primal and the facets of its duals, bit for bit;
-    after reset the controller's state is the unrehearsed start-up's (warm_state, weights, rho)."""
+    """reset's rehearsal (no converged steps) against an unrehearsed controller run by hand on the model
+    for N + 1 steps: entry k - 1 holds step k's plan, scaled duals and primal and the facets of its
+    duals, bit for bit; after reset the controller's state is the unrehearsed start-up's (warm_state,
+    weights, rho)."""
     ocp = robot_problem(controller, config)
-    ctrl = RTIController(ocp, terminal)
+    ctrl = RTIController(ocp, terminal, converged_steps=0)
     ref = RTIController(ocp, terminal, rehearsal_steps=0)
     x = STATES[3].copy()
     ctrl.reset(x), ref.reset(x)
@@ -355,15 +360,17 @@ def test_startup_rehearsal_holds_the_loops_steps_on_the_model_and_restores_the_s
             np.testing.assert_array_equal(getattr(ctrl, "_reh_" + name)[k], held, err_msg=f"{name} of step {k + 1}")
 
 
-def test_startup_rehearsal_cuts_the_first_steps_iterations_not_the_closed_loop():
+@pytest.mark.parametrize("converged", [None, 0])
+def test_startup_rehearsal_cuts_the_first_steps_iterations(converged):
     """A-realtime, Table 1 (plant: the model at 40 steps per sample, not the controller's 10): the
     largest ADMM iteration count of steps 1 .. N after the start-up is at most 0.4 of the unrehearsed
-    one from every state (measured 6 / 9 / 18 / 9 against 24 / 27 / 63 / 75), the inputs differ by
-    OSQP's tolerance only (measured 4.1e-3 of the bound range; asserted 1e-2)."""
+    one from every state (measured 6 / 6 / 6 / 6 with the default converged steps, 6 / 9 / 12 / 9
+    without, against 24 / 27 / 63 / 75); without converged steps (the same QPs, other warm starts)
+    the inputs differ by OSQP's tolerance only (measured 4.1e-3 of the bound range; asserted 1e-2)."""
     ocp = robot_problem("A", "realtime")
     runs = {}
     for steps in (None, 0):
-        ctrl = RTIController(ocp, rehearsal_steps=steps)
+        ctrl = RTIController(ocp, rehearsal_steps=steps, converged_steps=converged if steps is None else None)
         runs[steps] = []
         for x0 in STATES:
             ctrl.reset(x0)
@@ -377,10 +384,40 @@ def test_startup_rehearsal_cuts_the_first_steps_iterations_not_the_closed_loop()
             runs[steps].append((np.array(us), ctrl.records.view("iterations")[1:ocp.N + 1].max()))
     for (u_with, its_with), (u_without, its_without) in zip(runs[None], runs[0]):
         assert its_with <= 0.4 * its_without
-        assert np.max(np.abs(u_with - u_without) / (ocp.u_max - ocp.u_min)) <= 1e-2
+        assert converged is None or np.max(np.abs(u_with - u_without) / (ocp.u_max - ocp.u_min)) <= 1e-2
+
+
+@pytest.mark.parametrize("controller, config", [("A", "realtime"), ("A", "paper")])
+def test_converged_rehearsal_steps_hold_the_nmpc_plans_at_the_predicted_states(controller, config):
+    """The first converged_steps entries of the rehearsal are the converged start-up SQP's plans at
+    the states the model predicts (an independent reset at that state gives the same plan to 1e-6),
+    and the real-time steps they belong to are prepared on them (the linearisation point of step k
+    is entry k - 1's plan when the plant is the model)."""
+    ocp = robot_problem(controller, config)
+    ctrl = RTIController(ocp)
+    ref = RTIController(ocp, rehearsal_steps=0)
+    x = STATES[3].copy()
+    ctrl.reset(x)
+    assert ctrl.converged_steps == 2 and ctrl._converged == 2 and ctrl._rehearsed == ocp.N
+    for e in range(2):
+        ref.reset(ctrl._reh_xs[e, 0])
+        assert ref.startup.converged
+        np.testing.assert_allclose(ctrl._reh_xs[e], ref.xs, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ctrl._reh_us[e], ref.us, rtol=0, atol=1e-6)
+    u = ctrl.step(x)
+    for e in range(2):
+        x = _model_step(ocp, x, u)
+        ctrl.prepare()
+        np.testing.assert_array_equal(ctrl.xs, ctrl._reh_xs[e])
+        np.testing.assert_array_equal(ctrl.us, ctrl._reh_us[e])
+        u = ctrl.feedback(x)
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "3"])
 def test_rehearsal_steps_is_checked(bad):
     with pytest.raises(ValueError, match="rehearsal_steps"):
         RTIController(robot_problem("A", "realtime"), "ellipsoid", rehearsal_steps=bad)
+    with pytest.raises(ValueError, match="converged_steps"):
+        RTIController(robot_problem("A", "realtime"), "ellipsoid", converged_steps=bad)
+    with pytest.raises(ValueError, match="converged_steps"):
+        RTIController(robot_problem("A", "realtime"), "ellipsoid", rehearsal_steps=1, converged_steps=2)

@@ -57,7 +57,7 @@ static double reh_y[RTI_REHEARSAL_CAP * RTI_NC], reh_z[RTI_REHEARSAL_CAP * RTI_N
 #if RTI_FINE_POLYTOPE
 static long long reh_ids[RTI_REHEARSAL_CAP * RTI_NF];
 #endif
-static int rehearsed, steps_since_start;
+static int rehearsed, converged, steps_since_start; /* converged: the first entries are converged plans */
 static rti_info_t info;
 static double time_limit;               /* [s] of ADMM per feedback, 0: none (rti_set_time_limit) */
 
@@ -694,7 +694,7 @@ int rti_set_plan(const double *xs_in, const double *us_in, const double *y_in, d
     mu = mu_in;
     has_plan = has_plan_in;
     shift_pending = shift_pending_in;
-    rehearsed = steps_since_start = 0;
+    rehearsed = converged = steps_since_start = 0;
     info.mu = mu;
     info.rho = SOLVER->settings->rho;
     if (rho > 0.0) {
@@ -716,10 +716,11 @@ int rti_set_facets(const long long *y_ids)
 #endif
 }
 
-int rti_set_rehearsal(int held, int steps, const double *xs_r, const double *us_r, const double *y_r,
-                      const double *z_r, const long long *ids_r)
+int rti_set_rehearsal(int held, int converged_in, int steps, const double *xs_r, const double *us_r,
+                      const double *y_r, const double *z_r, const long long *ids_r)
 {
-    if (held < 0 || held > RTI_REHEARSAL || steps < 0 || (held > 0 && !(xs_r && us_r && y_r && z_r))) return -1;
+    if (held < 0 || held > RTI_REHEARSAL || converged_in < 0 || converged_in > held || steps < 0
+        || (held > 0 && !(xs_r && us_r && y_r && z_r))) return -1;
 #if RTI_FINE_POLYTOPE
     if (held > 0 && !ids_r) return -1;
     if (held > 0) memcpy(reh_ids, ids_r, sizeof(long long) * held * RTI_NF);
@@ -733,6 +734,7 @@ int rti_set_rehearsal(int held, int steps, const double *xs_r, const double *us_
         memcpy(reh_z, z_r, sizeof(double) * held * RTI_NV);
     }
     rehearsed = held;
+    converged = converged_in;
     steps_since_start = steps;
     return 0;
 }
@@ -774,7 +776,7 @@ int rti_init(void)
 {
     int err = rti_set_plan(rti_plan_xs, rti_plan_us, rti_plan_y, rti_plan_mu, rti_plan_rho, RTI_PLAN_HAS_PLAN, 0);
     rti_set_penalty(rti_plan_l1[0], rti_plan_l1[1], rti_plan_slacks);
-    rti_set_rehearsal(RTI_PLAN_REHEARSED, RTI_PLAN_STEPS, rti_plan_reh_xs, rti_plan_reh_us, rti_plan_reh_y,
+    rti_set_rehearsal(RTI_PLAN_REHEARSED, RTI_PLAN_CONVERGED, RTI_PLAN_STEPS, rti_plan_reh_xs, rti_plan_reh_us, rti_plan_reh_y,
                       rti_plan_reh_z, rti_plan_reh_ids);
     return err;
 }
@@ -1100,7 +1102,12 @@ int rti_prepare(void)
     const int rehearsal = shifted && steps_since_start >= 1 && steps_since_start <= rehearsed ? steps_since_start - 1 : -1;
     int k, i, err;
     if (shift_pending) {
-        shift_trajectory();
+        if (rehearsal >= 0 && rehearsal < converged) { /* the rehearsal's converged plan: this step's linearisation point */
+            memcpy(xs, reh_xs + rehearsal * (RTI_N + 1) * RTI_NX, sizeof xs);
+            memcpy(us, reh_us + rehearsal * RTI_N * RTI_NU, sizeof us);
+        } else {
+            shift_trajectory();
+        }
         if (rehearsal >= 0) {
             rehearsed_warm_start(rehearsal);
         } else {

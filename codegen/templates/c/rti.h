@@ -64,13 +64,15 @@ void rti_set_last(const double *x, const double *u);
 int rti_set_facets(const long long *y_ids);
 
 /* The start-up rehearsal (RTIController.reset) to continue from, loaded after rti_set_plan (which
- * clears it): held (<= RTI_REHEARSAL) rehearsed steps, their solutions xs held*(RTI_N+1)*RTI_NX,
+ * clears it): held (<= RTI_REHEARSAL) rehearsed steps, of which the first converged are converged
+ * plans (the linearisation points of their steps), their solutions xs held*(RTI_N+1)*RTI_NX,
  * us held*RTI_N*RTI_NU, scaled duals y held*RTI_NC, scaled primal z held*RTI_NV (its slacks are used)
  * and, with the fine polytope, the facets of the duals ids held*RTI_NF (ignored otherwise); steps:
  * the feedbacks since the start-up.  Feedback k = 1 .. held after the start-up is warm-started from
- * entry k - 1.  Returns 0, or -1 for counts out of range or a missing array. */
-int rti_set_rehearsal(int held, int steps, const double *xs, const double *us, const double *y, const double *z,
-                      const long long *ids);
+ * entry k - 1 (and linearised at its plan when k <= converged).  Returns 0, or -1 for counts out of
+ * range or a missing array. */
+int rti_set_rehearsal(int held, int converged, int steps, const double *xs, const double *us, const double *y,
+                      const double *z, const long long *ids);
 
 /* Start without a plan: the terminal law rolled out from x0 and clipped to U (the start-up guess
  * of the Python controller, without its SQP iterations). */
