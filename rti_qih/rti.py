@@ -63,17 +63,23 @@ near the edge of the feasible set has a large terminal multiplier, which falls b
 magnitude within a few samples, so the shifted solution is a poor warm start (A-realtime, Table 1:
 21-75 ADMM iterations in steps 1 and 2, 6 at the median).  :meth:`reset` therefore ends by rehearsing
 the first ``rehearsal_steps`` real-time steps (default N) on the model itself: from x0, the inputs this
-controller computes carried over delta by its own integrator, each step solved as in the loop.  It
-keeps each solved step's solution (plan, scaled duals and primal, the facets of its duals) and
-restores the start-up's state.  Real-time step k = 1 .. rehearsal_steps after the start-up (counted in
+controller computes carried over delta by its own integrator, each step solved as in the loop, and
+the first ``converged_steps`` (default 2) of them followed by the start-up SQP at their state to
+convergence (from the step's plan, at the exact weights).  It keeps each step's solution (plan,
+scaled duals and primal, the facets of its duals) and restores the start-up's state.  A converged
+step's plan becomes the linearisation point of that real-time step in place of the shifted plan: the
+first shifted steps' single QP is where the RTI lags the moving optimum most (cart-pendulum, controller
+B, from 162 alpha: closed loop +1.59 % above the exact NMPC's without the converged steps, +0.03 % with
+two).  Real-time step k = 1 .. rehearsal_steps after the start-up (counted in
 feedbacks) is then warm-started from the rehearsal's solution of step k, its plan taken as a deviation
 from the step's own linearisation point, instead of the shifted solution; with the fine polytope it
 carries the facets the rehearsal's solution of step k was computed with (instead of selecting them at
 the linearisation point; the solution check and its reselection follow as in any step).  Each QP is
 still the RTI's linearisation at the step's own trajectory: only ADMM's starting point (and which
-facets of P_fine are carried) differs, so solutions agree to OSQP's tolerance.  When the plant follows
-the model the warm start is that step's solution; when it does not, the warm start is off by how far
-the state has departed from the rehearsal.
+facets of P_fine are carried) differs, so solutions agree to OSQP's tolerance; a converged step's QP
+is linearised at the exact NMPC plan for the state the model predicts.  When the plant follows the
+model the warm start is that step's solution; when it does not, the warm start (and a converged
+step's linearisation point) is off by how far the state has departed from the rehearsal.
 """
 from __future__ import annotations
 

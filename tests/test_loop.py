@@ -98,8 +98,9 @@ def test_default_budget_misses_nothing_on_the_table1_states(ocp):
 
 def test_missed_sample_applies_the_clipped_first_input_of_the_prepared_plan(ocp):
     """Three missed samples from a start-up: the inputs are the start-up plan's first three
-    (another controller's start-up from the same state), clipped to U."""
-    ctrl = RTIController(ocp)
+    (another controller's start-up from the same state), clipped to U.  No start-up rehearsal (its
+    first steps are prepared on its plans, its warm starts pass OSQP's test within any time limit)."""
+    ctrl = RTIController(ocp, rehearsal_steps=0)
     loop = BudgetedController(ctrl, 1e-6, capacity=3)
     x0 = robot_arm_cart.table1_states()[1]
     expected = _open_loop_inputs(ocp, x0, 3)
@@ -254,17 +255,18 @@ def test_a_late_solution_is_replaced_by_the_fallback(ocp, monkeypatch):
     """A feedback window that lasts 2 s on the loop's clock against a 1 s budget, while OSQP (on
     its own clock) has most of the budget and solves: the solution is late, so the loop sends the
     fallback -- the first input of the plan before the step (the previous plan's second one after a
-    step) clipped to U -- and keeps the late solution as the next linearisation trajectory."""
+    step) clipped to U -- and keeps the late solution as the next linearisation trajectory.  No start-up
+    rehearsal (its first steps are prepared on its plans instead of the previous plan)."""
     import rti_qih.realtime_loop as rl
 
     # reads: reset (start, end: 1 us); per step: feedback start, end (+2 s), preparation start, end (+1 us)
     monkeypatch.setattr(rl, "time", _ScriptedClock([0, 1_000] + [0, 2_000_000_000, 0, 1_000] * 2))
-    ctrl = RTIController(ocp)
+    ctrl = RTIController(ocp, rehearsal_steps=0)
     loop = BudgetedController(ctrl, 1.0, capacity=2)
     x0 = robot_arm_cart.table1_states()[0]
     loop.reset(x0)
     x = x0 + np.array([0.05, 0.0, 0.0, 0.0])  # away from the start-up plan: the solution differs from it
-    ref = RTIController(ocp)  # the same steps without a budget: its plans are the late solutions
+    ref = RTIController(ocp, rehearsal_steps=0)  # the same steps without a budget: its plans are the late solutions
     ref.reset(x0)
     for k in range(2):
         expected = np.clip(ref.us[1 if k else 0], ocp.u_min, ocp.u_max)

@@ -99,10 +99,12 @@ def _plant_step(ocp, x, u):
     return nxt
 
 
-def test_fallback_input_is_finite_and_inside_U(ocp, ctrl):
+def test_fallback_input_is_finite_and_inside_U(ocp):
     """OSQP stopped after 1-4 iterations: the fallback input is the shifted plan clipped to U.
     The comparison runs only where the previous step was solved and this one fell back to the
-    shifted plan; it must run in at least 40 of the 60 examples."""
+    shifted plan; it must run in at least 40 of the 60 examples.  No start-up rehearsal (its first
+    steps are prepared on its plans, its warm starts pass OSQP's test within a few iterations)."""
+    ctrl = RTIController(ocp, None, rehearsal_steps=0)
     compared = []
 
     @settings(max_examples=60, **SETTINGS)

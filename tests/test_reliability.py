@@ -434,7 +434,9 @@ def test_large_finite_states_give_finite_inputs_in_U(ocp, x):
 
 
 def test_input_stays_finite_when_the_plan_is_not_finite(ocp):
-    ctrl = RTIController(ocp)
+    """A plan made non-finite after a step: the next step falls back, inside U (no start-up rehearsal:
+    its first steps are prepared on its own plans)."""
+    ctrl = RTIController(ocp, rehearsal_steps=0)
     ctrl.reset(STATES[2])
     ctrl.step(STATES[2])
     ctrl.us[1:] = np.nan  # the plan after an overflow (seen with slack_l1=1e3, max_iter=40000 from (135 deg, 20, 0.635, 10))
@@ -511,10 +513,11 @@ def test_forced_solver_failures_fall_back_are_counted_and_recover(ocp, bad, time
 
 def test_fallback_longer_than_the_horizon_stays_in_U_and_recovers(ocp):
     """2N consecutive failures (the shifted plan runs out and continues with the terminal law along its
-    own prediction): inputs stay finite and in U; the first solved step afterwards resumes feedback."""
+    own prediction): inputs stay finite and in U; the first solved step afterwards resumes feedback.
+    No start-up rehearsal: its warm starts pass OSQP's test within the one iteration forced here."""
     N = ocp.N
     fail = range(2, 2 + 2 * N)
-    wrapped = FailingSteps(RTIController(ocp), fail, {"max_iter": 1})
+    wrapped = FailingSteps(RTIController(ocp, rehearsal_steps=0), fail, {"max_iter": 1})
     res = simulate(wrapped, ocp, STATES[3], 6.0, plant_substeps=40)
     counts = step_counts(wrapped.ctrl, res)
     assert inside_U(res.u, ocp)
