@@ -990,6 +990,7 @@ class RTIController:
         recovering = False
         retries = 0
         start = [float(w) for w in self._weights]
+        self._same_facets = 0  # linearisations of this SQP carrying its active facets (its convergence test)
         self._in_startup = True
         for it in range(1, max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
@@ -1061,6 +1062,7 @@ class RTIController:
             if self._status != SOLVED:
                 break
             if k == converged < self.converged_steps:  # the plan at x to convergence (the step's linearisation point)
+                self._shift_pending = False  # the step's own plan is at x: the SQP starts from it unshifted
                 if not self._sqp(x, max_iterations, tol, qp_settings, homotopy=False)[2]:
                     break
                 np.clip(self.us[0], o.u_min, o.u_max, out=self.u_apply)
