@@ -101,7 +101,7 @@ from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolv
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
                                 I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS,
-                                I_STEPS, N_FSTATE, N_ISTATE, rehearsed_step, rehearsed_warm_start)
+                                I_STEPS, N_FSTATE, N_ISTATE, rehearsed_step, rehearsed_warm_start, shift_warm_start)
 from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
                         write_terminal_rows)
 from rti_qih.validation import as_finite_array, positive_int
@@ -137,20 +137,6 @@ DEFAULT_CONVERGED_STEPS = 2
 STARTUP_RETRY_RHO = (1.0, 10.0)
 #: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
 STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": True, "polish_refine_iter": 10}
-
-
-@nb.njit(cache=True)
-def _shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
-    """Warm start after a shift (scaled space, qp.QPScaling): duals y_ws[r] = y[src[r]] * ratio[r];
-    path slacks z_ws[col_s0 + k] = z_ws[col_s0 + k + 1] (the last interval's and the terminal
-    slack keep their values).  The trajectory part of z_ws, a deviation from the shifted plan, is 0
-    (the initial-state entries are written by the feedback, a rehearsed step writes the rest)."""
-    for r in range(y_ws.shape[0]):
-        y_ws[r] = y[src[r]] * ratio[r]
-    for c in range(col_s0):
-        z_ws[c] = 0.0
-    for c in range(col_s0, z_ws.shape[0] - 2):
-        z_ws[c] = z_ws[c + 1]
 
 
 @nb.njit(cache=True)
@@ -675,8 +661,8 @@ class RTIController:
                                      self._reh_z[rehearsed], self.xs, self.us, self.scaling.D, self.layout.col_s0,
                                      self.y_ws, self.z_ws)
             else:
-                _shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
-                                  self.layout.col_s0)
+                shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
+                                 self.layout.col_s0)
             self._shift_pending = False
         else:
             self.y_ws[:] = self.y
@@ -974,9 +960,9 @@ class RTIController:
 
     def _sqp(self, x0, max_iterations: int, tol: float, qp_settings: dict | None, homotopy: bool):
         """SQP on the QP path at x0 from the plan held, in the start-up scaling (qp.QPScaling; the
-        duals y enter and leave in the real-time one) until the largest step entry is below tol.  homotopy: the L1 weights from those in use up by 10x
-        per iteration (reset: from 1), else the exact ones (the recovery ones beyond a path bound)
-        from the first iteration.  Returns (iterations, last step, converged, ADMM iterations,
+        duals y enter and leave in the real-time one) until the largest step entry is below tol.
+        homotopy: the L1 weights from those in use up by 10x per iteration (reset: from 1), else the
+        exact ones (the recovery ones beyond a path bound) from the first iteration.  Returns (iterations, last step, converged, ADMM iterations,
         retried solves)."""
         o, sc = self.ocp, self.scaling
         self.y *= sc.E / sc.E_startup  # the duals into the start-up scaling, yhat = c y / E
@@ -1045,7 +1031,7 @@ class RTIController:
                  self._fstate, self._istate, self._x_last, self._x_pred, self.H_poly, self.h_poly)
         saved, rho = [a.copy() for a in state], self.solver.rho
         o, kernels = self.ocp, self.model.kernels
-        x, held, converged = np.array(x0, dtype=float), 0, 0
+        x, held = np.array(x0, dtype=float), 0
 
         def step(x):  # this class's phases: a subclass's hooks see only the loop's own steps
             RTIController.prepare(self)
@@ -1061,7 +1047,7 @@ class RTIController:
             u = step(x)
             if self._status != SOLVED:
                 break
-            if k == converged < self.converged_steps:  # the plan at x to convergence (the step's linearisation point)
+            if k < self.converged_steps:  # the plan at x to convergence (the step's linearisation point)
                 self._shift_pending = False  # the step's own plan is at x: the SQP starts from it unshifted
                 if not self._sqp(x, max_iterations, tol, qp_settings, homotopy=False)[2]:
                     break
@@ -1069,7 +1055,6 @@ class RTIController:
                 u = self.u_apply.copy()
                 self._x_last[:] = x
                 self._shift_pending = True
-                converged += 1
             self._reh_xs[k], self._reh_us[k], self._reh_y[k], self._reh_z[k] = self.xs, self.us, self.y, self.z_ws
             self._reh_ids[k] = self._y_facet_ids
             held = k + 1
@@ -1077,7 +1062,7 @@ class RTIController:
             a[...] = v
         if self.solver.rho != rho:
             self.solver.update_settings(rho=rho)
-        self._rehearsed, self._converged = held, converged
+        self._rehearsed, self._converged = held, min(held, self.converged_steps)
 
     def _line_search(self, xs_old, us_old, grad, defect_norm) -> float:
         """Armijo backtracking on the L1 merit along the QP step (start-up only).

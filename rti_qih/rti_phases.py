@@ -182,6 +182,20 @@ def _copy_rows(dst, src):
 
 
 @nb.njit(cache=True)
+def shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
+    """Warm start after a shift (scaled space, qp.QPScaling): duals y_ws[r] = y[src[r]] * ratio[r];
+    path slacks z_ws[col_s0 + k] = z_ws[col_s0 + k + 1] (the last interval's and the terminal
+    slack keep their values).  The trajectory part of z_ws, a deviation from the shifted plan, is 0
+    (the initial-state entries are written by the feedback, a rehearsed step writes the rest)."""
+    for r in range(y_ws.shape[0]):
+        y_ws[r] = y[src[r]] * ratio[r]
+    for c in range(col_s0):
+        z_ws[c] = 0.0
+    for c in range(col_s0, z_ws.shape[0] - 2):
+        z_ws[c] = z_ws[c + 1]
+
+
+@nb.njit(cache=True)
 def rehearsed_step(istate) -> int:
     """The start-up rehearsal's entry for the preparation after a shift (istate[I_STEPS] feedbacks
     since the start-up), or -1 when there is none (rti_qih.rti, "Start-up rehearsal")."""
@@ -448,12 +462,7 @@ def prepare(ws):
             rehearsed_warm_start(ws.reh_xs[rehearsed], ws.reh_us[rehearsed], ws.reh_y[rehearsed],
                                  ws.reh_z[rehearsed], ws.xs, ws.us, ws.D, ws.col_s0, ws.y_ws, ws.z_ws)
         else:
-            for r in range(ws.y_ws.shape[0]):
-                ws.y_ws[r] = ws.y[ws.dual_shift[r]] * ws.dual_shift_ratio[r]
-            for c in range(ws.col_s0):
-                ws.z_ws[c] = 0.0
-            for c in range(ws.col_s0, ws.z_ws.shape[0] - 2):
-                ws.z_ws[c] = ws.z_ws[c + 1]
+            shift_warm_start(ws.y, ws.dual_shift, ws.dual_shift_ratio, ws.y_ws, ws.z_ws, ws.col_s0)
         ist[I_SHIFT_PENDING] = 0
     else:
         _copy(ws.y_ws, ws.y)
