@@ -515,10 +515,12 @@ class RTIController:
         self._pred_arrays = predictor.predictor_values(lay, *eps)
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
-        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
-            ws_type = nb.typeof(self._ws)
-            self._prepare_entry = rti_phases.prepare.compile((ws_type,))
-            self._feedback_entry = rti_phases.feedback.compile((ws_type,))
+        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us),
+            ws_type = nb.typeof(self._ws)  # the workspace by address (rti_phases, "entry points")
+            self._ws_args = (rti_phases.workspace_address(self._ws), ws_type)
+            sig = (nb.intp, nb.types.TypeRef(ws_type))
+            self._prepare_entry = rti_phases.prepare_at.compile(sig)
+            self._feedback_entry = rti_phases.feedback_at.compile(sig)
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -641,9 +643,9 @@ class RTIController:
         if self._ws is None:
             self._prepare(self.presolve)
         else:
-            t0 = time.perf_counter_ns()
-            self._prepare_entry(self._ws)
-            self._istate[I_PREPARE_NS] = time.perf_counter_ns() - t0
+            t0 = _now_ns()
+            self._prepare_entry(*self._ws_args)
+            self._istate[I_PREPARE_NS] = _now_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
         t0 = time.perf_counter_ns()
@@ -704,16 +706,15 @@ class RTIController:
         from it; the caller decides what to apply).
         """
         t0 = _now_ns()
-        ws = self._ws
-        if ws is not None:
+        if self._ws is not None:
             # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
             i = -1
             if type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape:
                 self._x_in[:] = x
-                i = self._feedback_entry(ws)  # -1: x not finite
+                i = self._feedback_entry(*self._ws_args)  # -1: x not finite
             if i < 0:  # the slow path names what is wrong
                 self._x_in[:] = as_finite_array(x, "x", self._x_shape)
-                i = self._feedback_entry(ws)
+                i = self._feedback_entry(*self._ws_args)
             self._feedback_ns[i] = _now_ns() - t0
             return self.u_apply.copy()
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape

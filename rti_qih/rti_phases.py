@@ -21,6 +21,7 @@ import math
 import numba as nb
 import numpy as np
 from numba import types
+from numba.core import cgutils
 from numba.experimental import structref
 
 from rti_qih import osqp_native as native
@@ -567,3 +568,49 @@ def feedback(ws):
     ws.rec_predicted[i] = pr.used[0]
     ws.rec_count[0] += 1
     return i
+
+
+# -- the phases' entry points from Python: the workspace by address ---------------------------
+# Unboxing a structref argument looks its ``_meminfo`` attribute up by name on every call (about
+# 1 us when the interpreter's caches are cold, as between two control steps, against 0.1 us for an
+# integer); the entry points take the workspace's MemInfo address and its type instead (a type
+# argument unboxes to nothing).  The caller keeps the workspace alive (RTIController holds it).
+@nb.extending.intrinsic
+def _address_of(typingctx, ws_type):
+    def codegen(context, builder, sig, args):
+        st = cgutils.create_struct_proxy(ws_type)(context, builder, value=args[0])
+        return builder.ptrtoint(st.meminfo, context.get_value_type(types.intp))
+
+    return types.intp(ws_type), codegen
+
+
+@nb.extending.intrinsic
+def _workspace_at(typingctx, address_type, ws_typeref):
+    ws_type = ws_typeref.instance_type
+
+    def codegen(context, builder, sig, args):
+        st = cgutils.create_struct_proxy(ws_type)(context, builder)
+        st.meminfo = builder.inttoptr(args[0], st.meminfo.type)
+        value = st._getvalue()
+        context.nrt.incref(builder, ws_type, value)  # a new reference, released by the caller
+        return value
+
+    return ws_type(address_type, ws_typeref), codegen
+
+
+@nb.njit(cache=True)
+def workspace_address(ws) -> int:
+    """The address of the workspace's MemInfo (valid while the workspace is alive)."""
+    return _address_of(ws)
+
+
+@nb.njit(cache=True)
+def prepare_at(address, ws_type):
+    """:func:`prepare` on the workspace of type ``ws_type`` at ``address`` (workspace_address)."""
+    prepare(_workspace_at(address, ws_type))
+
+
+@nb.njit(cache=True)
+def feedback_at(address, ws_type):
+    """:func:`feedback` on the workspace of type ``ws_type`` at ``address`` (workspace_address)."""
+    return feedback(_workspace_at(address, ws_type))

@@ -222,13 +222,15 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, split into prepare and
     feedback; the ellipsoid row and the fine polytope, the latter also with presolve and its predictor): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
     no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
-    step), and every step recorded."""
+    step), no reference to the workspace kept by the entry points (it is passed by address), and
+    every step recorded."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp, terminal, record_capacity=1000, presolve=presolve)
     assert ctrl.compiled
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
     ctrl.records.clear()
+    references = ctrl._ws._meminfo.refcount
     x = STATES[0].copy()
     allocations = 0
     tracemalloc.start()
@@ -244,6 +246,7 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     tracemalloc.stop()
     assert allocations == 0
     assert growth < 800  # bytes
+    assert ctrl._ws._meminfo.refcount == references
     rec = ctrl.records
     assert rec.count == 1000
     admm = rec.view("predicted") == 0  # the predictor's steps run no ADMM (presolve)
