@@ -515,12 +515,16 @@ class RTIController:
         self._pred_arrays = predictor.predictor_values(lay, *eps)
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
+        self._step_entry = None
         if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us),
             ws_type = nb.typeof(self._ws)  # the workspace by address (rti_phases, "entry points")
             self._ws_args = (rti_phases.workspace_address(self._ws), ws_type)
             sig = (nb.intp, nb.types.TypeRef(ws_type))
             self._prepare_entry = rti_phases.prepare_at.compile(sig)
             self._feedback_entry = rti_phases.feedback_at.compile(sig)
+            own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
+            if own_phases and rti_phases.STEP_CLOCK:  # step() as one call (a subclass's phases are called)
+                self._step_entry = rti_phases.step_at.compile(sig)
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -597,6 +601,7 @@ class RTIController:
             "rec_presolve_iterations": rec.presolve_iterations, "pred": self._pred, "rec_predicted": rec.predicted,
             "reh_xs": self._reh_xs, "reh_us": self._reh_us, "reh_y": self._reh_y, "reh_z": self._reh_z,
             "reh_ids": self._reh_ids,
+            "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64),
         }
         return rti_phases.make_workspace(values)
 
@@ -707,16 +712,7 @@ class RTIController:
         """
         t0 = _now_ns()
         if self._ws is not None:
-            # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
-            i = -1
-            if type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape:
-                self._x_in[:] = x
-                i = self._feedback_entry(*self._ws_args)  # -1: x not finite
-            if i < 0:  # the slow path names what is wrong
-                self._x_in[:] = as_finite_array(x, "x", self._x_shape)
-                i = self._feedback_entry(*self._ws_args)
-            self._feedback_ns[i] = _now_ns() - t0
-            return self.u_apply.copy()
+            return self._compiled_call(self._feedback_entry, x, t0)
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
                 and math.isfinite(x.sum())):
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
@@ -730,9 +726,27 @@ class RTIController:
         return self.u_apply.copy()
 
     def step(self, x) -> np.ndarray:
-        """prepare() then feedback(x)."""
-        self.prepare()
-        return self.feedback(x)
+        """prepare() then feedback(x); on the compiled path one compiled call (rti_phases.step_at), its
+        record's feedback time the call's less the preparation's."""
+        if self._step_entry is None:
+            self.prepare()
+            return self.feedback(x)
+        return self._compiled_call(self._step_entry, x, _now_ns(), step=True)
+
+    def _compiled_call(self, entry, x, t0: int, step: bool = False) -> np.ndarray:
+        """The compiled feedback (or step) entry at the measured state x; records its time since t0."""
+        # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
+        i = -1
+        fast = type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape
+        if fast:
+            self._x_in[:] = x
+            i = entry(*self._ws_args)  # -1: x not finite (a step's preparation is done)
+        if i < 0:  # the slow path names what is wrong
+            self._x_in[:] = as_finite_array(x, "x", self._x_shape)
+            i = (self._feedback_entry if fast else entry)(*self._ws_args)
+        elapsed = _now_ns() - t0
+        self._feedback_ns[i] = elapsed - self._istate[I_PREPARE_NS] if step else elapsed
+        return self.u_apply.copy()
 
     def _embed(self, x) -> float:
         o = self.ocp

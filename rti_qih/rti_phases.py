@@ -16,7 +16,10 @@ and ``istate`` (int64, the I_* indices), the scalar state of the controller.
 """
 from __future__ import annotations
 
+import ctypes
 import math
+import sys
+import time
 
 import numba as nb
 import numpy as np
@@ -115,7 +118,7 @@ WORKSPACE_FIELDS = (
     "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
     "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
-    "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids",
+    "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -614,3 +617,29 @@ def prepare_at(address, ws_type):
 def feedback_at(address, ws_type):
     """:func:`feedback` on the workspace of type ``ws_type`` at ``address`` (workspace_address)."""
     return feedback(_workspace_at(address, ws_type))
+
+
+# The step as one call (RTIController.step): the preparation's time for the record is taken by the
+# C library's clock_gettime on the clock ``ws.clock[0]`` (time.CLOCK_MONOTONIC, perf_counter_ns's on
+# Linux), its struct timespec written to ws.clock[1:3] (two 64-bit fields: LP64 POSIX, STEP_CLOCK).
+_clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
+#: The C library's clock and its timespec layout are usable (else RTIController.step makes two calls).
+STEP_CLOCK = (hasattr(time, "CLOCK_MONOTONIC") and sys.platform != "win32"
+              and ctypes.sizeof(ctypes.c_long) == 8)
+
+
+@nb.njit(cache=True, inline="always")
+def _clock_ns(clock) -> int:
+    _clock_gettime(np.intc(clock[0]), clock[1:].ctypes.data)
+    return clock[1] * 1_000_000_000 + clock[2]
+
+
+@nb.njit(cache=True)
+def step_at(address, ws_type):
+    """:func:`prepare` then :func:`feedback` on the workspace at ``address``, the preparation timed
+    into istate[I_PREPARE_NS] (what RTIController.prepare records)."""
+    ws = _workspace_at(address, ws_type)
+    t0 = _clock_ns(ws.clock)
+    prepare(ws)
+    ws.istate[I_PREPARE_NS] = _clock_ns(ws.clock) - t0
+    return feedback(ws)

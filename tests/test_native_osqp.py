@@ -4,6 +4,7 @@ wheel's extension; the ABI checks, the build's cache and the fallbacks; no per-s
 import os
 import subprocess
 import sys
+import time
 import tracemalloc
 import warnings
 
@@ -12,7 +13,7 @@ import osqp
 import pytest
 from numba.core.runtime import _nrt_python as nrt
 
-from rti_qih import osqp_build, osqp_native
+from rti_qih import osqp_build, osqp_native, rti_phases
 from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
 from rti_qih.ocp import make_ocp
 from rti_qih.osqp_solver import TIME_LIMIT_REACHED
@@ -186,6 +187,42 @@ def test_nan_and_bad_state_rejected_on_the_compiled_path():
             ctrl.step(bad)
     u = ctrl.step([float(v) for v in STATES[0]])  # a list goes through the slow path
     assert u.shape == (2,) and ctrl.records.count == 1
+
+
+@native
+@pytest.mark.skipif(not rti_phases.STEP_CLOCK, reason="no C library clock_gettime with 64-bit timespec fields here")
+def test_step_is_one_compiled_call_with_both_phases_timed():
+    """step() is one compiled call (rti_phases.step_at): each record's prepare_ns is this step's
+    preparation, timed inside the call, and its feedback_ns the rest of the call, so the two add up to
+    at most the call's time measured outside it; a subclass's own phases are still called by step()."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp)
+    assert ctrl._step_entry is not None
+    ctrl.reset(STATES[2])
+    x, outside = STATES[2].copy(), []
+    for _ in range(20):
+        t0 = time.perf_counter_ns()
+        u = ctrl.step(x)
+        outside.append(time.perf_counter_ns() - t0)
+        x = _plant(ocp, x, u)
+    prep, fb = ctrl.records.view("prepare_ns"), ctrl.records.view("feedback_ns")
+    assert np.all(prep > 0) and np.all(fb > 0)
+    assert len(set(prep.tolist())) > 10  # measured at every step, not left over from a previous call
+    assert np.all(prep + fb <= np.array(outside))
+
+    class Counting(RTIController):
+        calls = 0
+
+        def prepare(self):
+            Counting.calls += 1
+            super().prepare()
+
+    sub = Counting(ocp)
+    assert sub._step_entry is None
+    sub.reset(STATES[2])
+    for _ in range(3):
+        sub.step(STATES[2])
+    assert Counting.calls == 3 and sub.records.count == 3
 
 
 # -- the ABI check ------------------------------------------------------------------------------
