@@ -37,7 +37,7 @@ of about r cells around the linearisation point's direction.  Away from the boun
 RELAX_LEVEL alpha) only the nearest facet's row is enforced and the other K - 1 are relaxed
 (:func:`relax_far_facets`): an inactive inequality row still slows ADMM down along its normal, and
 K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
-with the ellipsoid's one row).  A solution that leaves P_fine by more than ADMM's tolerance is then
+with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  A solution that leaves P_fine by more than ADMM's tolerance is then
 re-solved with all K enforced (:func:`check_solution` counts only the enforced rows as carried).
 
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
@@ -293,8 +293,9 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
 
     y (n,): terminal output Phi(xbar_N); J (n, nx): its Jacobian; x (nx,): xbar_N.  geometry,
     igeometry: :attr:`FinePolytope.geometry` / ``igeometry``.  Writes ids (K,) the facet ids (largest
-    d' S y first, ties by smaller id), H (K, nx) the unit row normals in x and h (K,) the offsets of
-    the linearised facets H x <= h, and carries the scaled dual warm start of the terminal rows
+    d' S y first, ties by smaller id), H (R, nx) the unit row normals in x and h (R,) the offsets of
+    the linearised facets H x <= h of the first R <= K of them (R = K, or 1 when the caller relaxes the
+    others, :func:`relaxed`: their rows are not written), and carries the scaled dual warm start of the terminal rows
     y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals these are (ids
     y_ids) keeps its dual, a new one starts at 0, and the duals of the facets no longer carried are
     added to the nearest facet's (their sum, the multiplier of the boundary, stays).  Work arrays:
@@ -399,9 +400,9 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
 
 @nb.njit(cache=True)
 def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork):
-    """The rows of the facets ids (K,) at a linearisation point and the dual carry of
-    :func:`select_facets` (its arguments, same meaning); returns how many facets with a nonzero dual
-    in the QP of the facets y_ids are not among ids.  No allocation."""
+    """The rows of the first R facets of ids (K,) at a linearisation point (H (R, nx), h (R,)) and the
+    dual carry of :func:`select_facets` (its arguments, same meaning); returns how many facets with a
+    nonzero dual in the QP of the facets y_ids are not among ids.  No allocation."""
     n, G = igeometry[0], igeometry[1]
     offset = geometry[0]
     S = geometry[2:2 + n * n].reshape((n, n))
@@ -413,7 +414,7 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
     Gm = 1
     for _ in range(n - 1):
         Gm *= G
-    for f in range(K):  # rows: the linearised facet d' S (y + J (x - xbar)) <= c, unit normal
+    for f in range(H.shape[0]):  # rows: the linearised facet d' S (y + J (x - xbar)) <= c, unit normal
         fid = ids[f]
         face = fid // Gm
         rest = fid - face * Gm
@@ -477,13 +478,23 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
 
 
 @nb.njit(cache=True)
-def relax_far_facets(E, alpha, h, y_ws, row_term):
-    """Relax the carried rows after the first (h (K,) their offsets, set to RELAXED_OFFSET) when the
-    linearisation point's terminal level E is below RELAX_LEVEL alpha (module docstring); their dual
-    warm start y_ws[row_term + f] moves to the enforced row's (the boundary's multiplier stays, on the
-    row that can carry it).  The offsets are the record of it: :func:`enforced_facets` reads them."""
-    if E < RELAX_LEVEL * alpha:
+def relaxed(E, alpha) -> bool:
+    """The carried rows after the first are relaxed at a linearisation point of terminal level E:
+    E < RELAX_LEVEL alpha (module docstring)."""
+    return E < RELAX_LEVEL * alpha
+
+
+@nb.njit(cache=True)
+def relax_far_facets(E, alpha, H, h, y_ws, row_term):
+    """Relax the carried rows after the first (H (K, nx) their normals, set to 0, h (K,) their
+    offsets, set to RELAXED_OFFSET: a free row, exactly inert in the QP) when :func:`relaxed` (E the
+    linearisation point's terminal level); their dual warm start y_ws[row_term + f] moves to the
+    enforced row's (the boundary's multiplier stays, on the row that can carry it).  The offsets are
+    the record of it: :func:`enforced_facets` reads them."""
+    if relaxed(E, alpha):
         for f in range(1, h.shape[0]):
+            for j in range(H.shape[1]):
+                H[f, j] = 0.0
             h[f] = RELAXED_OFFSET
             y_ws[row_term] += y_ws[row_term + f]
             y_ws[row_term + f] = 0.0

@@ -94,7 +94,7 @@ import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, fine_polytope, relax_far_facets, select_facets)
+                                   facet_multiplier, fine_polytope, relax_far_facets, relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -622,7 +622,7 @@ class RTIController:
             if self._in_startup:
                 mu *= FLAT_DECAY ** self._same_facets
             else:  # away from the boundary only the nearest facet's row is enforced
-                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.h_poly, self.y_ws,
+                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,
                                  self.layout.row_term)
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
@@ -634,13 +634,15 @@ class RTIController:
         dual in the QP of the duals y_ws are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
+        # the rows a real-time step relaxes (relax_far_facets) are not rebuilt
+        rows = 1 if not self._in_startup and relaxed(self._last_level, self.ocp.terminal.alpha) else len(self.h_poly)
+        H, h = self.H_poly[:rows], self.h_poly[:rows]
         if rehearsed < 0:
             return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids,
-                                 self.facet_ids, self.H_poly, self.h_poly, self.y_ws, self.layout.row_term,
-                                 self._sel_work, self._sel_iwork)
+                                 self.facet_ids, H, h, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
         self.facet_ids[:] = self._reh_ids[rehearsed]
         return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._reh_ids[rehearsed],
-                            self.H_poly, self.h_poly, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
+                            H, h, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with

@@ -30,7 +30,7 @@ from numba.experimental import structref
 from rti_qih import osqp_native as native
 from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, relax_far_facets, select_facets)
+                                   facet_multiplier, relax_far_facets, relaxed, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -309,18 +309,19 @@ def _select_carried_facets(ws, rehearsed):
     real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
+    rows = 1 if relaxed(ws.fstate[F_LEVEL], ws.alpha) else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
     if rehearsed < 0:
-        lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly,
-                             ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+        lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids,
+                             ws.H_poly[:rows], ws.h_poly[:rows], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     else:
         _copy(ws.facet_ids, ws.reh_ids[rehearsed])
         lost = carry_facets(ws.facet_ids, ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
-                            ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+                            ws.H_poly[:rows], ws.h_poly[:rows], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     if lost == 0:
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
-    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.h_poly, ws.y_ws, ws.row_term)
+    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
 
 
 @nb.njit(cache=True)

@@ -212,12 +212,15 @@ def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is
     accepted as carried: the facets are selected again at it and the QP solved again."""
     ocp = robot_problem("A", "realtime")
     h, y_ws = np.arange(1.0, 9.0), np.r_[7.0, np.arange(1.0, 9.0)]  # the kernel: rows from 1, K = 8
-    h_at, y_at = h.copy(), y_ws.copy()
-    relax_far_facets(0.99, 1.0, h_at, y_at, 1)  # at 0.99 alpha: all enforced, nothing moved
+    H = np.arange(32.0).reshape(8, 4)
+    H_at, h_at, y_at = H.copy(), h.copy(), y_ws.copy()
+    relax_far_facets(0.99, 1.0, H_at, h_at, y_at, 1)  # at 0.99 alpha: all enforced, nothing moved
     assert enforced_facets(h_at) == 8 and np.array_equal(h_at, h) and np.array_equal(y_at, y_ws)
-    relax_far_facets(0.98, 1.0, h, y_ws, 1)
+    assert np.array_equal(H_at, H)
+    relax_far_facets(0.98, 1.0, H, h, y_ws, 1)
     assert enforced_facets(h) == 1
     np.testing.assert_array_equal(h, np.r_[1.0, np.full(7, 1e30)])  # relaxed: free rows, duals onto row 0
+    np.testing.assert_array_equal(H, np.r_[np.arange(4.0), np.zeros(28)].reshape(8, 4))  # with zero normals
     np.testing.assert_array_equal(y_ws, np.r_[7.0, 36.0, np.zeros(7)])
     ctrl = RTIController(ocp, compiled=False)
     lay, fp = ctrl.layout, ctrl.fine
@@ -241,6 +244,50 @@ def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is
     assert ctrl._reselections > before
     assert ctrl.facet_ids[0] == escaped and np.all(ctrl.h_poly < 1e30)  # selected at the node: all enforced
     np.testing.assert_array_equal(ctrl.xs[-1], xbar)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_relaxed_step_rebuilds_only_the_enforced_row(compiled):
+    """The selection writes the rows of the first R facets only (H (R, nx)): with R = 1 the ids, the
+    first row and the dual carry are those of the full selection and the other rows are left as they
+    were.  A real-time step that relaxes the rows after the first (terminal level below 0.99 alpha)
+    passes R = 1: its enforced row is the one the full selection computes at its linearisation point,
+    the relaxed rows are zero with both bounds at OSQP's infinity (free)."""
+    d = terminal_design("A")
+    fp = fine_polytope(d.P, d.alpha)
+    n, K = fp.n, fp.carried
+    x = np.array([0.3, -0.2, 0.1, 0.05])
+    full = carried_at(fp, x)
+    ids, H, h, y_ws = np.zeros(K, np.int64), np.full((K, n), np.nan), np.full(K, np.nan), np.arange(1.0, K + 1.0)
+    y_full = y_ws.copy()
+    select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry, -np.ones(K, np.int64), ids, H[:1], h[:1],
+                  y_ws, 0, np.zeros(n + 2 * K), np.zeros(2 * n, np.int64))
+    select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry, -np.ones(K, np.int64), np.zeros(K, np.int64),
+                  np.zeros((K, n)), np.zeros(K), y_full, 0, np.zeros(n + 2 * K), np.zeros(2 * n, np.int64))
+    np.testing.assert_array_equal(ids, full[0])
+    np.testing.assert_array_equal(H[0], full[1][0])
+    assert h[0] == full[2][0] and np.isnan(H[1:]).all() and np.isnan(h[1:]).all()
+    np.testing.assert_array_equal(y_ws, y_full)
+
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, compiled=compiled)
+    x = np.array([0.05, 0.0, 0.02, 0.0])
+    ctrl.reset(x)
+    for _ in range(ocp.N + 3):  # past the rehearsed steps
+        u = ctrl.step(x)
+        x_next = np.empty(4)
+        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.h, ocp.M, x_next)
+        x = x_next
+    ctrl.feedback(x)
+    ctrl.prepare()
+    assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) < 0.99 * ocp.terminal.alpha
+    assert np.all(ctrl.h_poly[1:] == 1e30) and np.all(ctrl.H_poly[1:] == 0.0)  # relaxed: free, zero normals
+    ids, H1, h1 = np.zeros(K, np.int64), np.zeros((K, n)), np.zeros(K)
+    select_facets(ctrl._yN, ctrl._JN, ctrl.xs[-1], fp.geometry, fp.igeometry, ctrl.facet_ids, ids, H1, h1, np.zeros(K),
+                  0, np.zeros(n + 2 * K), np.zeros(2 * n, np.int64))
+    np.testing.assert_array_equal(ids, ctrl.facet_ids)
+    np.testing.assert_array_equal(ctrl.H_poly[0], H1[0])
+    assert ctrl.h_poly[0] == h1[0]
 
 
 def test_bad_arguments_are_named():

@@ -299,13 +299,14 @@ static void write_slack_entries(void)
 static int solve(void);
 
 static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
-                        const long long *y_ids, double *H, double *h, double *y_w, int K);
+                        const long long *y_ids, double *H, double *h, double *y_w, int K, int rows);
 
 /* The K facets of P_fine carried at (y, J, x): rti_qih.fine_polytope.select_facets, operation for
- * operation.  ids, H (K x nx), h; the terminal rows' duals y_w carried over by facet from y_ids.
- * Returns how many facets with a nonzero dual in that QP are no longer carried. */
+ * operation.  ids, H (rows x nx), h: the rows of the first rows <= K facets (1 when the others are
+ * relaxed); the terminal rows' duals y_w carried over by facet from y_ids.  Returns how many facets
+ * with a nonzero dual in that QP are no longer carried. */
 static int select_facets(const double *yv, const double *J, const double *x, const long long *y_ids, long long *ids,
-                         double *H, double *h, double *y_w, int K)
+                         double *H, double *h, double *y_w, int K, int rows)
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS, reach = RTI_FINE_REACH, m = RTI_NX - 1;
     const double edge_ratio = rti_fine_geometry[1];
@@ -396,14 +397,14 @@ static int select_facets(const double *yv, const double *J, const double *x, con
             }
         }
     }
-    return carry_facets(ids, yv, J, x, y_ids, H, h, y_w, K);
+    return carry_facets(ids, yv, J, x, y_ids, H, h, y_w, K, rows);
 }
 
-/* The rows of the facets ids (K) at (y, J, x) and the dual carry of select_facets
+/* The rows of the first rows facets of ids (K) at (y, J, x) and the dual carry of select_facets
  * (rti_qih.fine_polytope.carry_facets); returns how many facets with a nonzero dual in the QP of the
  * facets y_ids are not among ids. */
 static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
-                        const long long *y_ids, double *H, double *h, double *y_w, int K)
+                        const long long *y_ids, double *H, double *h, double *y_w, int K, int rows)
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS;
     const double offset = rti_fine_geometry[0];
@@ -414,7 +415,7 @@ static int carry_facets(const long long *ids, const double *yv, const double *J,
     int i, f, g, lost = 0;
     double mass = 0.0;
     for (i = 0; i < n - 1; ++i) Gm *= G;
-    for (f = 0; f < K; ++f) {
+    for (f = 0; f < rows; ++f) {
         const long long fid = ids[f];
         const long long face = fid / Gm;
         long long rest = fid - face * Gm;
@@ -512,7 +513,7 @@ static int check_solution(double *x, double *ylin)
         }
         if (!(level > 1.0 + RTI_FINE_LEVEL_TOL)) break;
         top_yw[0] = 0.0;
-        select_facets(ylin, JN, x, top_id, top_id, top_H, top_h, top_yw, 1);
+        select_facets(ylin, JN, x, top_id, top_id, top_H, top_h, top_yw, 1, 1);
         if (!(level <= 1.0 + RTI_FINE_PROJECTION_LEVEL_TOL)) {
             for (f = 0; f < RTI_NF && h_fine[f] < RTI_FINE_RELAXED_OFFSET; ++f) /* the enforced rows */
                 if (facet_ids[f] == top_id[0]) return 0;
@@ -542,7 +543,7 @@ static int check_terminal(int status)
         memcpy(ysol, SOLVER->solution->y, sizeof ysol);
         if (!check_solution(x, ylin) || attempt == RTI_FINE_MAX_RESELECTIONS) break;
         memcpy(old_ids, facet_ids, sizeof old_ids);
-        select_facets(ylin, JN, x, old_ids, facet_ids, H_fine, h_fine, ysol + RTI_ROW_TERM, RTI_NF);
+        select_facets(ylin, JN, x, old_ids, facet_ids, H_fine, h_fine, ysol + RTI_ROW_TERM, RTI_NF, RTI_NF);
         write_fine_rows();
         osqp_update_data_vec(SOLVER, q_s, l_s, u_s);
         osqp_update_data_mat(SOLVER, Px_s, 0, RTI_NNZ_P, Ax_s, 0, RTI_NNZ_A);
@@ -1129,16 +1130,18 @@ int rti_prepare(void)
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
+    const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha; /* away from the boundary: the nearest facet only (relax_far_facets) */
     if (rehearsal < 0) {
         select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
-                      RTI_NF);
+                      RTI_NF, relax ? 1 : RTI_NF);
     } else { /* the facets of the rehearsal's solution */
         memcpy(facet_ids, reh_ids + rehearsal * RTI_NF, sizeof facet_ids);
         carry_facets(facet_ids, yN, JN, xs + RTI_N * RTI_NX, reh_ids + rehearsal * RTI_NF, H_fine, h_fine,
-                     y_ws + RTI_ROW_TERM, RTI_NF);
+                     y_ws + RTI_ROW_TERM, RTI_NF, relax ? 1 : RTI_NF);
     }
-    if (E < RTI_FINE_RELAX_LEVEL * rti_alpha) /* away from the boundary: the nearest facet only (relax_far_facets) */
+    if (relax)
         for (i = 1; i < RTI_NF; ++i) {
+            for (k = 0; k < RTI_NX; ++k) H_fine[i * RTI_NX + k] = 0.0;
             h_fine[i] = RTI_FINE_RELAXED_OFFSET;
             y_ws[RTI_ROW_TERM] += y_ws[RTI_ROW_TERM + i];
             y_ws[RTI_ROW_TERM + i] = 0.0;
