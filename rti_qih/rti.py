@@ -603,6 +603,7 @@ class RTIController:
             "reh_ids": self._reh_ids,
             "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64),
         }
+        self._ws_values = values  # the workspace borrows these arrays (rti_phases.make_workspace)
         return rti_phases.make_workspace(values)
 
     # -- phases --------------------------------------------------------------------------

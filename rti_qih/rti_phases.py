@@ -26,6 +26,7 @@ import numpy as np
 from numba import types
 from numba.core import cgutils
 from numba.experimental import structref
+from numba.np.arrayobj import make_array
 
 from rti_qih import osqp_native as native
 from rti_qih import predictor
@@ -125,39 +126,64 @@ structref.define_boxing(WorkspaceType, Workspace)
 
 
 def make_workspace(values: dict) -> Workspace:
-    """The workspace holding ``values`` (a dict with every name of :data:`WORKSPACE_FIELDS`; arrays
-    are held by reference, scalars by value).  The constructor is compiled once and cached for
-    each combination of field types."""
-    return new_struct(WorkspaceType, WORKSPACE_FIELDS, values)
+    """The workspace over ``values`` (a dict with every name of :data:`WORKSPACE_FIELDS`; arrays are
+    borrowed (see :func:`new_struct`): the caller keeps ``values`` alive as long as the workspace,
+    scalars by value).  The constructor is compiled once and cached for each combination of field
+    types."""
+    return new_struct(WorkspaceType, WORKSPACE_FIELDS, values, borrow=True)
 
 
-def new_struct(struct_class, fields, values: dict):
+def new_struct(struct_class, fields, values: dict, borrow: bool = False):
     """A new instance of the structref type class ``struct_class`` with the named ``fields``
-    holding ``values[name]`` (typed by Numba's typeof; arrays held by reference)."""
+    holding ``values[name]`` (typed by Numba's typeof; arrays held by reference).
+
+    borrow: the arrays are stored as views that hold no reference (a null MemInfo), so reading such
+    a field in compiled code costs no reference counting (an atomic increment and decrement per
+    read); the caller must then keep every array of ``values`` alive as long as the instance."""
     ordered = tuple(values[name] for name in fields)
-    return _new_struct(struct_class([(name, nb.typeof(v)) for name, v in zip(fields, ordered)]), ordered)
+    struct_type = struct_class([(name, nb.typeof(v)) for name, v in zip(fields, ordered)])
+    return (_new_borrowing_struct if borrow else _new_struct)(struct_type, ordered)
 
 
-@nb.extending.intrinsic
-def _store_fields(typingctx, inst_type, values_type):
-    """Store the tuple ``values`` into the fields of a new (zeroed) structref, in field order
-    (what one ``inst.name = value`` per field would do, for any number of fields)."""
-    def codegen(context, builder, sig, args):
-        inst, values = args
-        data = structref._Utils(context, builder, inst_type).get_data_struct(inst)
-        for i, (name, field_type) in enumerate(inst_type.field_dict.items()):
-            value = context.cast(builder, builder.extract_value(values, i), values_type[i], field_type)
-            context.nrt.incref(builder, field_type, value)
-            setattr(data, name, value)
-        return context.get_dummy_value()
+def _field_store(borrow: bool):
+    @nb.extending.intrinsic
+    def store_fields(typingctx, inst_type, values_type):
+        """Store the tuple ``values`` into the fields of a new (zeroed) structref, in field order
+        (what one ``inst.name = value`` per field would do, for any number of fields); with borrow
+        the arrays as views without a reference (null MemInfo)."""
+        def codegen(context, builder, sig, args):
+            inst, values = args
+            data = structref._Utils(context, builder, inst_type).get_data_struct(inst)
+            for i, (name, field_type) in enumerate(inst_type.field_dict.items()):
+                value = context.cast(builder, builder.extract_value(values, i), values_type[i], field_type)
+                if borrow and isinstance(field_type, types.Array):
+                    view = make_array(field_type)(context, builder, value=value)
+                    view.meminfo = cgutils.get_null_value(view.meminfo.type)
+                    value = view._getvalue()
+                else:
+                    context.nrt.incref(builder, field_type, value)
+                setattr(data, name, value)
+            return context.get_dummy_value()
 
-    return types.none(inst_type, values_type), codegen
+        return types.none(inst_type, values_type), codegen
+
+    return store_fields
+
+
+_store_fields, _store_borrowed_fields = _field_store(False), _field_store(True)
 
 
 @nb.njit(cache=True)
 def _new_struct(struct_type, values):
     inst = structref.new(struct_type)
     _store_fields(inst, values)
+    return inst
+
+
+@nb.njit(cache=True)
+def _new_borrowing_struct(struct_type, values):
+    inst = structref.new(struct_type)
+    _store_borrowed_fields(inst, values)
     return inst
 
 
