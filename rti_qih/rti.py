@@ -197,7 +197,9 @@ def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1
 class StepRecords:
     """Preallocated per-step statistics (a ring buffer of ``capacity`` steps; no per-step allocation).
 
-    Arrays (length capacity): prepare_ns, feedback_ns [ns]; status (OSQP status value, or
+    Arrays (length capacity): prepare_ns, feedback_ns [ns] (the preparation's time and the
+    feedback call's; for a step() the preparation timed inside the call and the rest of the call);
+    status (OSQP status value, or
     -1 fallback to the shifted plan, -2 fallback to the terminal law), osqp_status (OSQP's value),
     iterations, osqp_solve_ns (OSQP's own solve time), slack (largest slack of the solution),
     plan_xN (capacity, nx) the last node of the plan after the step
