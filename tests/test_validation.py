@@ -263,27 +263,31 @@ def _closed_loops(controller: str, config: str, index: int) -> dict:
 
 
 #: (controller, config): (closed-loop cost gap bound (relative), input bound after entering Omega
-#: (fraction of range)).  Measured maxima over the four states: A-realtime 1.09e-2 / 5.4e-3,
-#: A-paper 4.4e-3 / 1.3e-3, B-paper 3.9e-4 / 8.0e-5; bounds about 2-4x the maxima.
-CL_BOUNDS = {("A", "realtime"): (2.5e-2, 1.5e-2), ("A", "paper"): (1e-2, 4e-3), ("B", "paper"): (1e-3, 3e-4)}
+#: (fraction of range)).  Measured maxima over the four states (the linearised ellipsoid row, with the
+#: start-up rehearsal): A-realtime 1.1e-4 / 1.04e-3, A-paper 3.1e-3 / 1.1e-3, B-paper 3.5e-4 / 1.8e-4;
+#: bounds about 2-4x the maxima (B-paper's input bound 1.7x).
+CL_BOUNDS = {("A", "realtime"): (4e-4, 4e-3), ("A", "paper"): (1e-2, 4e-3), ("B", "paper"): (1e-3, 3e-4)}
 #: Largest excess of the terminal level of the RTI plans' nonlinear rollouts over alpha, relative
-#: (measured maxima over the four states: A-realtime 0.177, A-paper 0.0175, B-paper 0.0041; bounds 2x).
-ROLLOUT_EXCESS = {("A", "realtime"): 0.35, ("A", "paper"): 0.035, ("B", "paper"): 0.01}
+#: (measured maxima over the four states: A-realtime 4.2e-9 (the rehearsal's converged first steps
+#: keep its plans on the boundary), A-paper 0.0179, B-paper 0.0040; bounds 2x, A-realtime 1e-6).
+ROLLOUT_EXCESS = {("A", "realtime"): 1e-6, ("A", "paper"): 0.035, ("B", "paper"): 0.01}
 
 
 @pytest.mark.parametrize("index", range(4))
 @pytest.mark.parametrize("controller,config", list(CL_BOUNDS))
 def test_closed_loop_rti_matches_nlp(controller, config, index):
-    """10 s closed loop, RTI (one QP per sample after a converged start-up) vs the exact NMPC
-    (NLP to tol 1e-6 at every sample).
+    """10 s closed loop, RTI with the linearised ellipsoid row (one QP per sample after a converged
+    start-up and its rehearsal) vs the exact NMPC (NLP to tol 1e-6 at every sample); the fine
+    polytope's closed loops are tests/test_fine_polytope.py's.
 
     Why they differ: the RTI takes one Gauss-Newton step per sample, so its plan satisfies the
     dynamics and the terminal row only in linearised form until the next steps close the
     defects.  While the terminal constraint is active (before the state enters Omega) the RTI's
-    predicted terminal level on the nonlinear rollout exceeds alpha (measured up to +1.7 % of alpha
-    for A-paper, +20 % for A-realtime, +0.4 % for B-paper): the RTI effectively uses a slightly
-    larger terminal set, and its closed-loop cost is then often *lower* than the NMPC's (A: -0.1 ..
-    -1.1 %; the NMPC is optimal for its finite-horizon problem, not for the closed-loop cost).
+    predicted terminal level on the nonlinear rollout can exceed alpha (measured up to +1.8 % of
+    alpha for A-paper, +0.4 % for B-paper; A-realtime's plans stay on the boundary): the RTI then
+    effectively uses a slightly larger terminal set, and its closed-loop cost can be *lower* than
+    the NMPC's (A-paper states 3 and 4: -0.3 %; the NMPC is optimal for its finite-horizon problem,
+    not for the closed-loop cost).
     Bounds (CL_BOUNDS): the cost gap |J_rti - J_nlp| / J_nlp and, from the later of the two entry
     times into Omega on, the input gap, each at 2-4x the measured maximum over the four states.
     After entry the terminal constraint is inactive for both, the two feedbacks are the same
