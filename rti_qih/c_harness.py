@@ -175,7 +175,7 @@ class CController:
         size = ctypes.sizeof(RTIInfo)
         info = ctypes.addressof(self._info)
         rec = self.records
-        self._recorder = new_struct(_RecorderType, _RECORDER_FIELDS, {
+        self._recorder_arrays = {  # borrowed by the recorder (rti_phases.new_struct): kept here
             "info_i32": np.ctypeslib.as_array((ctypes.c_int32 * (size // 4)).from_address(info)),
             "info_f64": np.ctypeslib.as_array((ctypes.c_double * (size // 8)).from_address(info)),
             "int_at": np.array([getattr(RTIInfo, f).offset // 4 for f in _INFO_INT]),
@@ -184,7 +184,8 @@ class CController:
             "feedback_ns": rec.feedback_ns, "status": rec.status, "osqp_status": rec.osqp_status,
             "iterations": rec.iterations, "slack": rec.slack, "projection": rec.projection, "plan_xN": rec.plan_xN,
             "slack_l1": rec.slack_l1, "presolve_iterations": rec.presolve_iterations,
-            "predicted": rec.predicted})
+            "predicted": rec.predicted}
+        self._recorder = new_struct(_RecorderType, _RECORDER_FIELDS, self._recorder_arrays)
         self._check(lib.rti_init(), "rti_init")
 
     @staticmethod

@@ -37,8 +37,9 @@ of about r cells around the linearisation point's direction.  Away from the boun
 RELAX_LEVEL alpha) only the nearest facet's row is enforced and the other K - 1 are relaxed
 (:func:`relax_far_facets`): an inactive inequality row still slows ADMM down along its normal, and
 K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
-with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  A solution that leaves P_fine by more than ADMM's tolerance is then
-re-solved with all K enforced (:func:`check_solution` counts only the enforced rows as carried).
+with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  A solution that
+leaves P_fine by more than ADMM's tolerance is then re-solved with all K enforced
+(:func:`check_solution` counts only the enforced rows as carried).
 
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
 for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
@@ -294,9 +295,9 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     y (n,): terminal output Phi(xbar_N); J (n, nx): its Jacobian; x (nx,): xbar_N.  geometry,
     igeometry: :attr:`FinePolytope.geometry` / ``igeometry``.  Writes ids (K,) the facet ids (largest
     d' S y first, ties by smaller id), H (R, nx) the unit row normals in x and h (R,) the offsets of
-    the linearised facets H x <= h of the first R <= K of them (R = K, or 1 when the caller relaxes the
-    others, :func:`relaxed`: their rows are not written), and carries the scaled dual warm start of the terminal rows
-    y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals these are (ids
+    the linearised facets H x <= h of the first R <= K of them (R = K, or 1 when the caller relaxes
+    the others, :func:`relaxed`: their rows are not written), and carries the scaled dual warm start
+    of the terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals these are (ids
     y_ids) keeps its dual, a new one starts at 0, and the duals of the facets no longer carried are
     added to the nearest facet's (their sum, the multiplier of the boundary, stays).  Work arrays:
     work (n + 2 K,), iwork (2 n,) int64.  No allocation.  Returns how many facets with a nonzero

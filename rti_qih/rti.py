@@ -514,6 +514,7 @@ class RTIController:
             self.solver = osqp_native.make_solver(P, self.q_s, A, self.l_s, self.u_s, settings, osqp_backend)
             eps = (self.solver.eps_abs, self.solver.eps_rel)  # views of its live settings
         # the presolve's tangential predictor (rti_qih.predictor): its arrays, and the struct over them
+        # (which borrows the arrays: rti_phases.new_struct)
         self._pred_arrays = predictor.predictor_values(lay, *eps)
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
@@ -605,7 +606,7 @@ class RTIController:
             "reh_ids": self._reh_ids,
             "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64),
         }
-        self._ws_values = values  # the workspace borrows these arrays (rti_phases.make_workspace)
+        self._ws_values = values  # the workspace borrows these arrays (rti_phases.new_struct)
         return rti_phases.make_workspace(values)
 
     # -- phases --------------------------------------------------------------------------
@@ -982,8 +983,8 @@ class RTIController:
         """SQP on the QP path at x0 from the plan held, in the start-up scaling (qp.QPScaling; the
         duals y enter and leave in the real-time one) until the largest step entry is below tol.
         homotopy: the L1 weights from those in use up by 10x per iteration (reset: from 1), else the
-        exact ones (the recovery ones beyond a path bound) from the first iteration.  Returns (iterations, last step, converged, ADMM iterations,
-        retried solves)."""
+        exact ones (the recovery ones beyond a path bound) from the first iteration.  Returns
+        (iterations, last step, converged, ADMM iterations, retried solves)."""
         o, sc = self.ocp, self.scaling
         self.y *= sc.E / sc.E_startup  # the duals into the start-up scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import ctypes
 import math
-import sys
 import time
 
 import numba as nb
@@ -127,63 +126,48 @@ structref.define_boxing(WorkspaceType, Workspace)
 
 def make_workspace(values: dict) -> Workspace:
     """The workspace over ``values`` (a dict with every name of :data:`WORKSPACE_FIELDS`; arrays are
-    borrowed (see :func:`new_struct`): the caller keeps ``values`` alive as long as the workspace,
+    borrowed, see :func:`new_struct`: the caller keeps ``values`` alive as long as the workspace;
     scalars by value).  The constructor is compiled once and cached for each combination of field
     types."""
-    return new_struct(WorkspaceType, WORKSPACE_FIELDS, values, borrow=True)
+    return new_struct(WorkspaceType, WORKSPACE_FIELDS, values)
 
 
-def new_struct(struct_class, fields, values: dict, borrow: bool = False):
+def new_struct(struct_class, fields, values: dict):
     """A new instance of the structref type class ``struct_class`` with the named ``fields``
-    holding ``values[name]`` (typed by Numba's typeof; arrays held by reference).
-
-    borrow: the arrays are stored as views that hold no reference (a null MemInfo), so reading such
-    a field in compiled code costs no reference counting (an atomic increment and decrement per
-    read); the caller must then keep every array of ``values`` alive as long as the instance."""
+    holding ``values[name]`` (typed by Numba's typeof).  Arrays are stored as borrowed views (a
+    null MemInfo: reading such a field in compiled code costs no atomic reference counting, a few
+    hundred reads per control step through the workspace); the caller keeps every array of
+    ``values`` alive as long as the instance."""
     ordered = tuple(values[name] for name in fields)
-    struct_type = struct_class([(name, nb.typeof(v)) for name, v in zip(fields, ordered)])
-    return (_new_borrowing_struct if borrow else _new_struct)(struct_type, ordered)
+    return _new_struct(struct_class([(name, nb.typeof(v)) for name, v in zip(fields, ordered)]), ordered)
 
 
-def _field_store(borrow: bool):
-    @nb.extending.intrinsic
-    def store_fields(typingctx, inst_type, values_type):
-        """Store the tuple ``values`` into the fields of a new (zeroed) structref, in field order
-        (what one ``inst.name = value`` per field would do, for any number of fields); with borrow
-        the arrays as views without a reference (null MemInfo)."""
-        def codegen(context, builder, sig, args):
-            inst, values = args
-            data = structref._Utils(context, builder, inst_type).get_data_struct(inst)
-            for i, (name, field_type) in enumerate(inst_type.field_dict.items()):
-                value = context.cast(builder, builder.extract_value(values, i), values_type[i], field_type)
-                if borrow and isinstance(field_type, types.Array):
-                    view = make_array(field_type)(context, builder, value=value)
-                    view.meminfo = cgutils.get_null_value(view.meminfo.type)
-                    value = view._getvalue()
-                else:
-                    context.nrt.incref(builder, field_type, value)
-                setattr(data, name, value)
-            return context.get_dummy_value()
+@nb.extending.intrinsic
+def _store_fields(typingctx, inst_type, values_type):
+    """Store the tuple ``values`` into the fields of a new (zeroed) structref, in field order
+    (what one ``inst.name = value`` per field would do, for any number of fields), the arrays as
+    views without a reference (null MemInfo)."""
+    def codegen(context, builder, sig, args):
+        inst, values = args
+        data = structref._Utils(context, builder, inst_type).get_data_struct(inst)
+        for i, (name, field_type) in enumerate(inst_type.field_dict.items()):
+            value = context.cast(builder, builder.extract_value(values, i), values_type[i], field_type)
+            if isinstance(field_type, types.Array):
+                view = make_array(field_type)(context, builder, value=value)
+                view.meminfo = cgutils.get_null_value(view.meminfo.type)
+                value = view._getvalue()
+            else:
+                context.nrt.incref(builder, field_type, value)
+            setattr(data, name, value)
+        return context.get_dummy_value()
 
-        return types.none(inst_type, values_type), codegen
-
-    return store_fields
-
-
-_store_fields, _store_borrowed_fields = _field_store(False), _field_store(True)
+    return types.none(inst_type, values_type), codegen
 
 
 @nb.njit(cache=True)
 def _new_struct(struct_type, values):
     inst = structref.new(struct_type)
     _store_fields(inst, values)
-    return inst
-
-
-@nb.njit(cache=True)
-def _new_borrowing_struct(struct_type, values):
-    inst = structref.new(struct_type)
-    _store_borrowed_fields(inst, values)
     return inst
 
 
@@ -651,8 +635,7 @@ def feedback_at(address, ws_type):
 # Linux), its struct timespec written to ws.clock[1:3] (two 64-bit fields: LP64 POSIX, STEP_CLOCK).
 _clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
 #: The C library's clock and its timespec layout are usable (else RTIController.step makes two calls).
-STEP_CLOCK = (hasattr(time, "CLOCK_MONOTONIC") and sys.platform != "win32"
-              and ctypes.sizeof(ctypes.c_long) == 8)
+STEP_CLOCK = hasattr(time, "CLOCK_MONOTONIC") and ctypes.sizeof(ctypes.c_long) == 8
 
 
 @nb.njit(cache=True, inline="always")

@@ -262,8 +262,9 @@ def test_a_relaxed_step_rebuilds_only_the_enforced_row(compiled):
     y_full = y_ws.copy()
     select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry, -np.ones(K, np.int64), ids, H[:1], h[:1],
                   y_ws, 0, np.zeros(n + 2 * K), np.zeros(2 * n, np.int64))
-    select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry, -np.ones(K, np.int64), np.zeros(K, np.int64),
-                  np.zeros((K, n)), np.zeros(K), y_full, 0, np.zeros(n + 2 * K), np.zeros(2 * n, np.int64))
+    select_facets(x.copy(), np.eye(n), x.copy(), fp.geometry, fp.igeometry, -np.ones(K, np.int64),
+                  np.zeros(K, np.int64), np.zeros((K, n)), np.zeros(K), y_full, 0, np.zeros(n + 2 * K),
+                  np.zeros(2 * n, np.int64))
     np.testing.assert_array_equal(ids, full[0])
     np.testing.assert_array_equal(H[0], full[1][0])
     assert h[0] == full[2][0] and np.isnan(H[1:]).all() and np.isnan(h[1:]).all()

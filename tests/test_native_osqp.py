@@ -256,9 +256,10 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
 @native
 @pytest.mark.parametrize("terminal, presolve", [("ellipsoid", False), ("polytope", False), ("polytope", True)])
 def test_no_per_step_allocation_and_complete_records(terminal, presolve):
-    """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, split into prepare and
-    feedback; the ellipsoid row and the fine polytope, the latter also with presolve and its predictor): no allocation in the compiled phases (Numba's NRT statistics, model kernels included),
-    no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
+    """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, alternately split into
+    prepare and feedback and as one step(); the ellipsoid row and the fine polytope, the latter also
+    with presolve and its predictor): no allocation in the compiled phases (Numba's NRT statistics,
+    model kernels included), no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
     step), no reference to the workspace kept by the entry points (it is passed by address), and
     every step recorded."""
     ocp = robot_problem("A", "realtime")
@@ -276,8 +277,11 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
             x = STATES[k // 250].copy()
         if k == 200:
             kept, _ = tracemalloc.get_traced_memory()
-        allocations += _nrt_allocations(ctrl.prepare)
-        allocations += _nrt_allocations(lambda: ctrl.feedback(x))
+        if k % 2:  # step(): one compiled call of both phases (rti_phases.step_at)
+            allocations += _nrt_allocations(lambda: ctrl.step(x))
+        else:
+            allocations += _nrt_allocations(ctrl.prepare)
+            allocations += _nrt_allocations(lambda: ctrl.feedback(x))
         x = _plant(ocp, x, ctrl.u_apply)
     growth = tracemalloc.get_traced_memory()[0] - kept
     tracemalloc.stop()
