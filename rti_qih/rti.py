@@ -125,6 +125,8 @@ FINE_STARTUP_SETTLED = 3
 #: The feedback's fast-path checks: the clock and the one dtype taken without conversion.
 _now_ns = time.perf_counter_ns
 _FLOAT64 = np.dtype(np.float64)
+#: The compiled entry points time themselves from the caller's perf_counter_ns (else t0 is None).
+_ENTRY_CLOCK = rti_phases.ENTRY_CLOCK
 
 #: Per-step status codes beyond OSQP's: the step used the fallback input.
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
@@ -519,15 +521,17 @@ class RTIController:
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
         self._step_entry = None
-        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us),
-            ws_type = nb.typeof(self._ws)  # the workspace by address (rti_phases, "entry points")
-            self._ws_args = (rti_phases.workspace_address(self._ws), ws_type)
-            sig = (nb.intp, nb.types.TypeRef(ws_type))
-            self._prepare_entry = rti_phases.prepare_at.compile(sig)
-            self._feedback_entry = rti_phases.feedback_at.compile(sig)
+        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
+            # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
+            ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
+            self._ws_address = rti_phases.workspace_address(self._ws)
+            self._entry_clock = _ENTRY_CLOCK  # the entry points time themselves
+            t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
+            self._prepare_entry = rti_phases.prepare_at.compile((ref, t0_type))
+            self._feedback_entry = rti_phases.feedback_at.compile((ref, rti_phases.BorrowedVector(), t0_type))
             own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
-            if own_phases and rti_phases.STEP_CLOCK:  # step() as one call (a subclass's phases are called)
-                self._step_entry = rti_phases.step_at.compile(sig)
+            if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
+                self._step_entry = rti_phases.step_at.compile((ref, rti_phases.BorrowedVector(), t0_type))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -597,7 +601,8 @@ class RTIController:
             "sel_iwork": self._sel_iwork, "sel_x": self._sel_x, "sel_y": self._sel_y, "sel_ids": self._sel_ids,
             "top_id": self._top_id, "top_H": self._top_H, "top_h": self._top_h, "check_work": self._check_work,
             "chk_z": self._check_z, "chk_y": self._check_y,
-            "rec_count": rec.count_array, "rec_prepare_ns": rec.prepare_ns, "rec_status": rec.status,
+            "rec_count": rec.count_array, "rec_prepare_ns": rec.prepare_ns, "rec_feedback_ns": rec.feedback_ns,
+            "rec_status": rec.status,
             "rec_osqp_status": rec.osqp_status, "rec_iterations": rec.iterations,
             "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
             "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
@@ -653,9 +658,11 @@ class RTIController:
         presolve, solve the QP at the predicted state (see the module docstring)."""
         if self._ws is None:
             self._prepare(self.presolve)
+        elif self._entry_clock:  # timed inside the call
+            self._prepare_entry(self._ws_address, _now_ns())
         else:
             t0 = _now_ns()
-            self._prepare_entry(*self._ws_args)
+            self._prepare_entry(self._ws_address, None)
             self._istate[I_PREPARE_NS] = _now_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
@@ -737,21 +744,18 @@ class RTIController:
         if self._step_entry is None:
             self.prepare()
             return self.feedback(x)
-        return self._compiled_call(self._step_entry, x, _now_ns(), step=True)
+        return self._compiled_call(self._step_entry, x, _now_ns())
 
-    def _compiled_call(self, entry, x, t0: int, step: bool = False) -> np.ndarray:
-        """The compiled feedback (or step) entry at the measured state x; records its time since t0."""
-        # x goes through the workspace (an array argument would be unboxed into an NRT allocation)
-        i = -1
-        fast = type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape
-        if fast:
-            self._x_in[:] = x
-            i = entry(*self._ws_args)  # -1: x not finite (a step's preparation is done)
-        if i < 0:  # the slow path names what is wrong
-            self._x_in[:] = as_finite_array(x, "x", self._x_shape)
-            i = (self._feedback_entry if fast else entry)(*self._ws_args)
-        elapsed = _now_ns() - t0
-        self._feedback_ns[i] = elapsed - self._istate[I_PREPARE_NS] if step else elapsed
+    def _compiled_call(self, entry, x, t0: int) -> np.ndarray:
+        """The compiled feedback (or step) entry at the measured state x, called at t0 [ns]; it
+        records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it."""
+        if not (type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape):
+            x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
+        i = entry(self._ws_address, x, t0 if self._entry_clock else None)  # x borrowed: checked 1-D float64 above
+        if i < 0:  # not finite (a step's preparation is done)
+            as_finite_array(x, "x", self._x_shape)
+        if not self._entry_clock:
+            self._feedback_ns[i] = _now_ns() - t0
         return self.u_apply.copy()
 
     def _embed(self, x) -> float:

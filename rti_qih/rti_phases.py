@@ -22,8 +22,11 @@ import time
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.core import cgutils
+from numba.core.datamodel import models
+from numba.core.pythonapi import NativeValue
 from numba.experimental import structref
 from numba.np.arrayobj import make_array
 
@@ -116,7 +119,7 @@ WORKSPACE_FIELDS = (
     "z_ws", "y", "y_ws", "fstate", "istate",
     "fine", "geometry", "igeometry", "facet_ids", "y_facet_ids", "yN", "JN", "sel_work", "sel_iwork", "sel_x",
     "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
-    "rec_count", "rec_prepare_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
+    "rec_count", "rec_prepare_ns", "rec_feedback_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
     "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock",
 )
@@ -584,11 +587,61 @@ def feedback(ws):
     return i
 
 
-# -- the phases' entry points from Python: the workspace by address ---------------------------
-# Unboxing a structref argument looks its ``_meminfo`` attribute up by name on every call (about
-# 1 us when the interpreter's caches are cold, as between two control steps, against 0.1 us for an
-# integer); the entry points take the workspace's MemInfo address and its type instead (a type
-# argument unboxes to nothing).  The caller keeps the workspace alive (RTIController holds it).
+# -- the phases' entry points from Python ------------------------------------------------------
+# Unboxing a structref argument looks its ``_meminfo`` attribute up by name on every call, a type
+# argument (TypeRef) costs about 0.6 us, and an array argument is unboxed into an NRT allocation;
+# assigning the state into the workspace from Python (x_in[:] = x) costs 1-2 us when the interpreter's
+# caches are cold, as between two control steps.  The entry points therefore take a WorkspaceAt (the
+# workspace's MemInfo address as a Python int, its type in the signature) and the state as a
+# BorrowedVector (a view of the caller's float64 array without a reference), and time themselves
+# against the caller's clock reading t0 (ENTRY_CLOCK).  The caller keeps the workspace alive
+# (RTIController holds it) and checks x's type, dtype and shape before the call.
+class WorkspaceAt(types.Type):
+    """The workspace of type ``ws_type`` given by the address of its MemInfo (workspace_address),
+    unboxed from a Python int as an integer."""
+
+    def __init__(self, ws_type):
+        self.ws_type = ws_type
+        super().__init__(name=f"WorkspaceAt({ws_type})")
+
+
+@nb.extending.register_model(WorkspaceAt)
+class _WorkspaceAtModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, dmm.lookup(types.intp).get_value_type())
+
+
+@nb.extending.unbox(WorkspaceAt)
+def _unbox_workspace_at(typ, obj, c):
+    return c.unbox(types.intp, obj)
+
+
+class BorrowedVector(types.Array):
+    """A float64 vector argument viewed without a reference (null MemInfo, no NRT allocation): the
+    caller checks that it is a 1-D float64 ndarray and keeps it alive during the call."""
+
+    def __init__(self):
+        super().__init__(types.float64, 1, "A", name="BorrowedVector")
+
+
+nb.extending.register_model(BorrowedVector)(models.ArrayModel)
+
+
+@nb.extending.unbox(BorrowedVector)
+def _unbox_borrowed_vector(typ, obj, c):
+    """Numba's helper numba_adapt_ndarray (its array adaptor without NRT) fills the array structure
+    from the ndarray: data, size, itemsize, shape, strides and a null MemInfo."""
+    ary = c.context.make_array(typ)(c.context, c.builder)
+    adapt = cgutils.get_or_insert_function(
+        c.builder.module, ir.FunctionType(ir.IntType(32), [c.pyapi.pyobj, c.pyapi.voidptr]), "numba_adapt_ndarray")
+    error = c.builder.call(adapt, (obj, c.builder.bitcast(ary._getpointer(), c.pyapi.voidptr)))
+    failed = c.builder.or_(cgutils.is_not_null(c.builder, error),
+                           c.builder.icmp_unsigned("!=", ary.itemsize, ary.itemsize.type(8)))
+    with c.builder.if_then(failed, likely=False):
+        c.pyapi.err_set_string("PyExc_TypeError", "expected a float64 ndarray")
+    return NativeValue(c.builder.load(ary._getpointer()), is_error=failed)
+
+
 @nb.extending.intrinsic
 def _address_of(typingctx, ws_type):
     def codegen(context, builder, sig, args):
@@ -599,8 +652,8 @@ def _address_of(typingctx, ws_type):
 
 
 @nb.extending.intrinsic
-def _workspace_at(typingctx, address_type, ws_typeref):
-    ws_type = ws_typeref.instance_type
+def _workspace_at(typingctx, ref_type):
+    ws_type = ref_type.ws_type
 
     def codegen(context, builder, sig, args):
         st = cgutils.create_struct_proxy(ws_type)(context, builder)
@@ -609,7 +662,7 @@ def _workspace_at(typingctx, address_type, ws_typeref):
         context.nrt.incref(builder, ws_type, value)  # a new reference, released by the caller
         return value
 
-    return ws_type(address_type, ws_typeref), codegen
+    return ws_type(ref_type), codegen
 
 
 @nb.njit(cache=True)
@@ -618,24 +671,14 @@ def workspace_address(ws) -> int:
     return _address_of(ws)
 
 
-@nb.njit(cache=True)
-def prepare_at(address, ws_type):
-    """:func:`prepare` on the workspace of type ``ws_type`` at ``address`` (workspace_address)."""
-    prepare(_workspace_at(address, ws_type))
-
-
-@nb.njit(cache=True)
-def feedback_at(address, ws_type):
-    """:func:`feedback` on the workspace of type ``ws_type`` at ``address`` (workspace_address)."""
-    return feedback(_workspace_at(address, ws_type))
-
-
-# The step as one call (RTIController.step): the preparation's time for the record is taken by the
-# C library's clock_gettime on the clock ``ws.clock[0]`` (time.CLOCK_MONOTONIC, perf_counter_ns's on
-# Linux), its struct timespec written to ws.clock[1:3] (two 64-bit fields: LP64 POSIX, STEP_CLOCK).
+# The C library's clock_gettime on the clock ``ws.clock[0]`` (time.CLOCK_MONOTONIC), its struct
+# timespec written to ws.clock[1:3] (two 64-bit fields: LP64 POSIX).  Where it is perf_counter_ns's
+# clock (ENTRY_CLOCK), the entry points time the call from the caller's reading t0; elsewhere the
+# caller times them (t0 < 0).
 _clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
-#: The C library's clock and its timespec layout are usable (else RTIController.step makes two calls).
-STEP_CLOCK = hasattr(time, "CLOCK_MONOTONIC") and ctypes.sizeof(ctypes.c_long) == 8
+#: The C library's clock is usable and is time.perf_counter_ns's (CPython on Linux).
+ENTRY_CLOCK = (hasattr(time, "CLOCK_MONOTONIC") and ctypes.sizeof(ctypes.c_long) == 8
+               and time.get_clock_info("perf_counter").implementation == "clock_gettime(CLOCK_MONOTONIC)")
 
 
 @nb.njit(cache=True, inline="always")
@@ -645,11 +688,54 @@ def _clock_ns(clock) -> int:
 
 
 @nb.njit(cache=True)
-def step_at(address, ws_type):
-    """:func:`prepare` then :func:`feedback` on the workspace at ``address``, the preparation timed
-    into istate[I_PREPARE_NS] (what RTIController.prepare records)."""
-    ws = _workspace_at(address, ws_type)
-    t0 = _clock_ns(ws.clock)
+def prepare_at(ref, t0):
+    """:func:`prepare` on the workspace ``ref`` (WorkspaceAt); with t0 an integer (perf_counter_ns,
+    ENTRY_CLOCK) its time since t0 into istate[I_PREPARE_NS], with None (typed so, the branch is
+    compiled out) the caller times it."""
+    ws = _workspace_at(ref)
     prepare(ws)
-    ws.istate[I_PREPARE_NS] = _clock_ns(ws.clock) - t0
-    return feedback(ws)
+    if t0 is not None:
+        ws.istate[I_PREPARE_NS] = _clock_ns(ws.clock) - t0
+
+
+@nb.njit(cache=True, inline="always")
+def _take_state(ws, x) -> bool:
+    """x (BorrowedVector) into ws.x_in; False when its size is not nx."""
+    if x.shape[0] != ws.x_in.shape[0]:
+        return False
+    _copy(ws.x_in, x)
+    return True
+
+
+@nb.njit(cache=True)
+def feedback_at(ref, x, t0):
+    """:func:`feedback` at the state x (BorrowedVector, (nx,)) on the workspace ``ref``; t0 as for
+    :func:`prepare_at`, the record's feedback_ns.  Returns the record slot, -1 when x is not finite
+    and -2 when its size is not nx (nothing done)."""
+    ws = _workspace_at(ref)
+    if not _take_state(ws, x):
+        return -2
+    i = feedback(ws)
+    if t0 is not None:
+        if i >= 0:
+            ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
+    return i
+
+
+@nb.njit(cache=True)
+def step_at(ref, x, t0):
+    """:func:`prepare` then :func:`feedback` at x on the workspace ``ref`` (ENTRY_CLOCK only: t0 is
+    the caller's perf_counter_ns), the preparation timed into istate[I_PREPARE_NS] (what
+    RTIController.prepare records) and the record's feedback_ns the rest of the time since t0.
+    Returns as :func:`feedback_at`; the preparation is done also when x is rejected."""
+    ws = _workspace_at(ref)
+    t_prepare = _clock_ns(ws.clock)
+    prepare(ws)
+    t_fed = _clock_ns(ws.clock)
+    ws.istate[I_PREPARE_NS] = t_fed - t_prepare
+    if not _take_state(ws, x):
+        return -2
+    i = feedback(ws)
+    if i >= 0:
+        ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
+    return i

@@ -13,7 +13,7 @@ import osqp
 import pytest
 from numba.core.runtime import _nrt_python as nrt
 
-from rti_qih import osqp_build, osqp_native, rti_phases
+from rti_qih import osqp_build, osqp_native, rti, rti_phases
 from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
 from rti_qih.ocp import make_ocp
 from rti_qih.osqp_solver import TIME_LIMIT_REACHED
@@ -190,7 +190,39 @@ def test_nan_and_bad_state_rejected_on_the_compiled_path():
 
 
 @native
-@pytest.mark.skipif(not rti_phases.STEP_CLOCK, reason="no C library clock_gettime with 64-bit timespec fields here")
+def test_state_argument_borrowed_whatever_its_layout():
+    """The compiled entry points read x in place (rti_phases.BorrowedVector): a strided view, a
+    read-only array and a reversed view give the inputs a contiguous copy gives, split and as one
+    step, and x itself is left unchanged; a float32 array is converted (slow path), not misread."""
+    ocp = robot_problem("A", "realtime")
+    plain, other = RTIController(ocp), RTIController(ocp)
+    for c in (plain, other):
+        c.reset(STATES[1])
+    x = STATES[1].copy()
+    for k in range(12):
+        wide = np.zeros((4, 3))
+        wide[:, 1] = x
+        view = [wide[:, 1], x.copy(), x[::-1].copy()[::-1]][k % 3]
+        if k % 3 == 1:
+            view.setflags(write=False)
+        kept = view.copy()
+        if k % 2:
+            u, v = plain.step(x.copy()), other.step(view)
+        else:
+            plain.prepare()
+            other.prepare()
+            u, v = plain.feedback(x.copy()), other.feedback(view)
+        assert np.array_equal(u, v) and np.array_equal(view, kept)
+        x = _plant(ocp, x, u)
+    assert np.array_equal(plain.xs, other.xs) and other.records.count == 12
+    x32 = x.astype(np.float32)
+    plain.prepare()
+    other.prepare()
+    assert np.array_equal(other.feedback(x32), plain.feedback(x32.astype(np.float64)))
+
+
+@native
+@pytest.mark.skipif(not rti_phases.ENTRY_CLOCK, reason="perf_counter is not the C library's CLOCK_MONOTONIC here")
 def test_step_is_one_compiled_call_with_both_phases_timed():
     """step() is one compiled call (rti_phases.step_at): each record's prepare_ns is this step's
     preparation, timed inside the call, and its feedback_ns the rest of the call, so the two add up to
@@ -209,6 +241,20 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
     assert np.all(prep > 0) and np.all(fb > 0)
     assert len(set(prep.tolist())) > 10  # measured at every step, not left over from a previous call
     assert np.all(prep + fb <= np.array(outside))
+    # split: each entry times itself from the caller's perf_counter_ns reading (rti_phases.ENTRY_CLOCK)
+    ctrl.records.clear()
+    outside = []
+    for _ in range(20):
+        t0 = time.perf_counter_ns()
+        ctrl.prepare()
+        t1 = time.perf_counter_ns()
+        u = ctrl.feedback(x)
+        outside.append((t1 - t0, time.perf_counter_ns() - t1))
+        x = _plant(ocp, x, u)
+    outside = np.array(outside)
+    prep, fb = ctrl.records.view("prepare_ns"), ctrl.records.view("feedback_ns")
+    assert np.all((prep > 0) & (prep <= outside[:, 0])) and np.all((fb > 0) & (fb <= outside[:, 1]))
+    assert len(set(fb.tolist())) > 10
 
     class Counting(RTIController):
         calls = 0
@@ -223,6 +269,27 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
     for _ in range(3):
         sub.step(STATES[2])
     assert Counting.calls == 3 and sub.records.count == 3
+
+
+@native
+def test_entry_points_without_the_c_clock(monkeypatch):
+    """Where perf_counter is not the C library's clock (rti_phases.ENTRY_CLOCK false: the entry points
+    are compiled with t0 None, their clock reads compiled out), step() makes two calls and the
+    controller times the phases itself: the same inputs, every phase timed."""
+    ocp = robot_problem("A", "realtime")
+    timed = RTIController(ocp)
+    monkeypatch.setattr(rti, "_ENTRY_CLOCK", False)
+    untimed = RTIController(ocp)
+    assert untimed._step_entry is None
+    for c in (timed, untimed):
+        c.reset(STATES[3])
+    x = STATES[3].copy()
+    for k in range(10):
+        u = timed.step(x)
+        assert np.array_equal(u, untimed.step(x))
+        x = _plant(ocp, x, u)
+    for name in ("prepare_ns", "feedback_ns"):
+        assert np.all(untimed.records.view(name) > 0), name
 
 
 # -- the ABI check ------------------------------------------------------------------------------
