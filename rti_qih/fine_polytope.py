@@ -34,10 +34,12 @@ violated by the linearisation point has d' w > c >= the score of every facet it 
 violated facets come first: every violated facet is carried (up to K, the most violated ones).
 Between fixed points the K rows keep the terminal state inside the local piece of P_fine, a cap
 of about r cells around the linearisation point's direction.  Away from the boundary (E(xbar_N) <
-RELAX_LEVEL alpha) only the nearest facet's row is enforced and the other K - 1 are relaxed
+RELAX_LEVEL alpha) only the first facet's row is enforced and the other K - 1 are relaxed
 (:func:`relax_far_facets`): an inactive inequality row still slows ADMM down along its normal, and
 K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
-with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  A solution that
+with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  Such a step enforces
+the facet of the own cell (:func:`own_facet`: no scan, the other K - 1 ids are -1), which is all the
+fixed-point argument needs.  A solution that
 leaves P_fine by more than ADMM's tolerance is then re-solved with all K enforced
 (:func:`check_solution` counts only the enforced rows as carried).
 
@@ -77,7 +79,7 @@ PROJECTION_STEPS = 4
 #: Within a step, the facets are re-selected at the solution at most this often (rti_qih.rti).
 MAX_RESELECTIONS = 3
 #: While the linearisation point's terminal level E(xbar_N) is below this fraction of alpha, the QP
-#: enforces only the nearest carried facet; the others' rows are relaxed (:func:`relax_far_facets`).
+#: enforces only the own cell's facet (:func:`own_facet`); the others' rows are relaxed (:func:`relax_far_facets`).
 RELAX_LEVEL = 0.99
 #: The offset of a relaxed row: OSQP treats a row with both bounds at its infinity as free.
 RELAXED_OFFSET = 1e30
@@ -476,6 +478,76 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
                 mass += ytmp[g]
     y_ws[row_term] += mass
     return lost
+
+
+@nb.njit(cache=True)
+def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, work, iwork):
+    """A relaxing step's selection (:func:`relaxed`): only the facet of the cell holding the direction
+    of w = S y (the covering argument's cell, :meth:`FinePolytope.own_cell`), which is all the fixed
+    point argument needs, instead of the scan of select_facets.  Arguments as select_facets's: writes
+    ids[0] that facet's id and ids[1:] = -1 (no facet), its row H[0], h[0] (H (1.., nx)), and the
+    terminal rows' dual warm start y_ws[row_term:row_term + K] summed onto the first row (where
+    select_facets' carry and relax_far_facets leave it).  Returns how many facets with a nonzero dual
+    in the QP of the facets y_ids are not ids[0].  No allocation."""
+    n, G = igeometry[0], igeometry[1]
+    S = geometry[2:2 + n * n].reshape((n, n))
+    edges = geometry[2 + n * n:3 + n * n + G]
+    K = ids.shape[0]
+    w = work[:n]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += S[i, j] * y[j]
+        w[i] = acc
+    a = 0
+    wa = abs(w[0])
+    for i in range(1, n):
+        if abs(w[i]) > wa:
+            a, wa = i, abs(w[i])
+    if not wa > 0.0:  # the origin (or NaN): any direction serves; take +e_0
+        for i in range(n):
+            w[i] = 0.0
+        w[0] = 1.0
+        a, wa = 0, 1.0
+    Gm = 1
+    for _ in range(n - 1):
+        Gm *= G
+    fid = (2 * a + (0 if w[a] >= 0.0 else 1)) * Gm
+    stride = 1
+    for o in range(n):
+        if o == a:
+            continue
+        p = w[o] / wa
+        lo, hi = 0, G  # edges[lo] <= p < edges[hi], clipped to the face
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if edges[mid] <= p:
+                lo = mid
+            else:
+                hi = mid
+        fid += lo * stride
+        stride *= G
+    ids[0] = fid
+    for f in range(1, K):
+        ids[f] = -1
+    total, lost = 0.0, 0
+    for g in range(K):
+        v = y_ws[row_term + g]
+        total += v
+        y_ws[row_term + g] = 0.0
+        if v != 0.0 and y_ids[g] != fid:
+            lost += 1
+    y_ws[row_term] = total
+    carry_facets(ids[:1], y, J, x, geometry, igeometry, ids[:1], H[:1], h[:1], y_ws[row_term:row_term + 1], 0, work,
+                 iwork)
+    return lost
+
+
+@nb.njit(cache=True)
+def carries_rehearsal(ids, rows) -> bool:
+    """A rehearsed step carries the rehearsal's facets ids (K,) with ``rows`` rows built: all K were
+    selected, or only the first row is built (an own_facet selection holds one facet, ids[1] = -1)."""
+    return rows == 1 or ids[1] >= 0
 
 
 @nb.njit(cache=True)

@@ -93,8 +93,9 @@ import numba as nb
 import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, fine_polytope, relax_far_facets, relaxed, select_facets)
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehearsal, carry_facets, check_solution,
+                                   enforced_facets, facet_multiplier, fine_polytope, own_facet, relax_far_facets,
+                                   relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -630,7 +631,7 @@ class RTIController:
                 self._same_facets = 0
             if self._in_startup:
                 mu *= FLAT_DECAY ** self._same_facets
-            else:  # away from the boundary only the nearest facet's row is enforced
+            else:  # away from the boundary only the own cell's facet (the first row) is enforced
                 relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,
                                  self.layout.row_term)
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
@@ -638,20 +639,23 @@ class RTIController:
 
     def _select_facets(self, rehearsed: int = -1) -> int:
         """The fine polytope's facets carried at the linearisation point, for a rehearsed step (entry
-        rehearsed >= 0) the rehearsal's (rows H_poly, h_poly and the terminal rows' dual warm start,
-        rti_qih.fine_polytope.select_facets, carry_facets); returns how many facets with a nonzero
+        rehearsed >= 0) the rehearsal's, away from the boundary the own cell's alone (rows H_poly,
+        h_poly and the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets,
+        own_facet, carry_facets, carries_rehearsal); returns how many facets with a nonzero
         dual in the QP of the duals y_ws are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
         # the rows a real-time step relaxes (relax_far_facets) are not rebuilt
         rows = 1 if not self._in_startup and relaxed(self._last_level, self.ocp.terminal.alpha) else len(self.h_poly)
         H, h = self.H_poly[:rows], self.h_poly[:rows]
-        if rehearsed < 0:
-            return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids,
-                                 self.facet_ids, H, h, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
-        self.facet_ids[:] = self._reh_ids[rehearsed]
-        return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._reh_ids[rehearsed],
-                            H, h, self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
+        if rehearsed >= 0 and carries_rehearsal(self._reh_ids[rehearsed], rows):
+            self.facet_ids[:] = self._reh_ids[rehearsed]
+            return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry,
+                                self._reh_ids[rehearsed], H, h, self.y_ws, self.layout.row_term, self._sel_work,
+                                self._sel_iwork)
+        select = own_facet if rows == 1 else select_facets  # away from the boundary the own cell's facet
+        return select(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids, H, h,
+                      self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with

@@ -32,8 +32,8 @@ from numba.np.arrayobj import make_array
 
 from rti_qih import osqp_native as native
 from rti_qih import predictor
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, relax_far_facets, relaxed, select_facets)
+from rti_qih.fine_polytope import (MAX_RESELECTIONS, carries_rehearsal, carry_facets, check_solution, enforced_facets,
+                                   facet_multiplier, own_facet, relax_far_facets, relaxed, select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -119,7 +119,8 @@ WORKSPACE_FIELDS = (
     "z_ws", "y", "y_ws", "fstate", "istate",
     "fine", "geometry", "igeometry", "facet_ids", "y_facet_ids", "yN", "JN", "sel_work", "sel_iwork", "sel_x",
     "sel_y", "sel_ids", "top_id", "top_H", "top_h", "check_work", "chk_z", "chk_y",
-    "rec_count", "rec_prepare_ns", "rec_feedback_ns", "rec_status", "rec_osqp_status", "rec_iterations", "rec_osqp_solve_ns",
+    "rec_count", "rec_prepare_ns", "rec_feedback_ns", "rec_status", "rec_osqp_status", "rec_iterations",
+    "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
     "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock",
 )
@@ -316,20 +317,24 @@ def linearise(ws, rehearsed):
 
 @nb.njit(cache=True)
 def _select_carried_facets(ws, rehearsed):
-    """The fine polytope's facets carried at the linearisation point, for a rehearsed step (entry
-    rehearsed >= 0) the rehearsal's, those after the nearest relaxed away from the boundary (as
+    """The fine polytope's facets carried at the linearisation point: for a rehearsed step (entry
+    rehearsed >= 0) the rehearsal's (carries_rehearsal), away from the boundary the own cell's alone
+    (own_facet), else the K nearest; the rows after the first relaxed away from the boundary (as
     RTIController._select_facets, its count of linearisations carrying the active facets and the
     real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
     rows = 1 if relaxed(ws.fstate[F_LEVEL], ws.alpha) else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
-    if rehearsed < 0:
-        lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids,
-                             ws.H_poly[:rows], ws.h_poly[:rows], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
-    else:
+    if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed], rows):
         _copy(ws.facet_ids, ws.reh_ids[rehearsed])
         lost = carry_facets(ws.facet_ids, ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
                             ws.H_poly[:rows], ws.h_poly[:rows], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    elif rows == 1:
+        lost = own_facet(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly[:1],
+                         ws.h_poly[:1], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    else:
+        lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids,
+                             ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
     if lost == 0:
         ws.istate[I_SAME_FACETS] += 1
     else:

@@ -400,6 +400,61 @@ static int select_facets(const double *yv, const double *J, const double *x, con
     return carry_facets(ids, yv, J, x, y_ids, H, h, y_w, K, rows);
 }
 
+/* A relaxing step's selection: the facet of the cell holding the direction of S y alone
+ * (rti_qih.fine_polytope.own_facet, operation for operation): ids[0] its id, ids[1..K-1] = -1, its row
+ * H[0], h[0], the terminal rows' duals y_w summed onto the first.  Returns how many facets with a
+ * nonzero dual in the QP of the facets y_ids are not ids[0]. */
+static int own_facet(const double *yv, const double *J, const double *x, const long long *y_ids, long long *ids,
+                     double *H, double *h, double *y_w, int K)
+{
+    const int n = RTI_NX, G = RTI_FINE_CELLS;
+    const double *S = rti_fine_geometry + 2;
+    const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
+    double w[RTI_NX], wa, total = 0.0;
+    long long Gm = 1, fid, stride = 1;
+    int i, j, a = 0, o, g, lost = 0;
+    for (i = 0; i < n; ++i) {
+        double acc = 0.0;
+        for (j = 0; j < n; ++j) acc += S[i * n + j] * yv[j];
+        w[i] = acc;
+    }
+    wa = fabs(w[0]);
+    for (i = 1; i < n; ++i)
+        if (fabs(w[i]) > wa) { a = i; wa = fabs(w[i]); }
+    if (!(wa > 0.0)) {
+        for (i = 0; i < n; ++i) w[i] = 0.0;
+        w[0] = 1.0;
+        a = 0;
+        wa = 1.0;
+    }
+    for (i = 0; i < n - 1; ++i) Gm *= G;
+    fid = (2 * a + (w[a] >= 0.0 ? 0 : 1)) * Gm;
+    for (o = 0; o < n; ++o) {
+        double p;
+        int lo = 0, hi = G;
+        if (o == a) continue;
+        p = w[o] / wa;
+        while (hi - lo > 1) {
+            const int mid = (lo + hi) / 2;
+            if (edges[mid] <= p) lo = mid;
+            else hi = mid;
+        }
+        fid += lo * stride;
+        stride *= G;
+    }
+    ids[0] = fid;
+    for (i = 1; i < K; ++i) ids[i] = -1;
+    for (g = 0; g < K; ++g) {
+        const double v = y_w[g];
+        total += v;
+        y_w[g] = 0.0;
+        if (v != 0.0 && y_ids[g] != fid) ++lost;
+    }
+    y_w[0] = total;
+    carry_facets(ids, yv, J, x, ids, H, h, y_w, 1, 1);
+    return lost;
+}
+
 /* The rows of the first rows facets of ids (K) at (y, J, x) and the dual carry of select_facets
  * (rti_qih.fine_polytope.carry_facets); returns how many facets with a nonzero dual in the QP of the
  * facets y_ids are not among ids. */
@@ -1130,14 +1185,16 @@ int rti_prepare(void)
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
-    const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha; /* away from the boundary: the nearest facet only (relax_far_facets) */
-    if (rehearsal < 0) {
-        select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
-                      RTI_NF, relax ? 1 : RTI_NF);
-    } else { /* the facets of the rehearsal's solution */
+    const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha; /* away from the boundary: the own cell's facet only (relax_far_facets) */
+    if (rehearsal >= 0 && (relax || reh_ids[rehearsal * RTI_NF + 1] >= 0)) { /* the rehearsal's facets (carries_rehearsal) */
         memcpy(facet_ids, reh_ids + rehearsal * RTI_NF, sizeof facet_ids);
         carry_facets(facet_ids, yN, JN, xs + RTI_N * RTI_NX, reh_ids + rehearsal * RTI_NF, H_fine, h_fine,
                      y_ws + RTI_ROW_TERM, RTI_NF, relax ? 1 : RTI_NF);
+    } else if (relax) { /* the own cell's facet alone */
+        own_facet(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
+    } else {
+        select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
+                      RTI_NF, RTI_NF);
     }
     if (relax)
         for (i = 1; i < RTI_NF; ++i) {
