@@ -1,11 +1,11 @@
 """OSQP's embedded solver built on this machine: one cached library, one small workspace per QP.
 
 The ``osqp`` wheel ships OSQP's embedded sources (``osqp/codegen/codegen_src``) for its code
-generation (``OSQP.codegen``).  :func:`library` compiles them once into a shared library
-(embedded mode 2, matrix updates; profiling on: solve_time and time_limit; printing and
-interrupts off; :data:`FLAGS`) together with OSQP's timer (``native/osqp_timer.c``: the shipped
-sources declare it, they do not define it) and a layout table of the ABI check
-(rti_qih.osqp_native).  :func:`load_workspace` compiles, per QP, only the workspace that
+generation (``OSQP.codegen``).  :func:`library` compiles them once, with :data:`SOURCE_EDITS`
+applied, into a shared library (embedded mode 2, matrix updates; profiling on: solve_time and
+time_limit; printing and interrupts off; :data:`FLAGS`) together with OSQP's timer
+(``native/osqp_timer.c``: the shipped sources declare it, they do not define it) and a layout
+table of the ABI check (rti_qih.osqp_native).  :func:`load_workspace` compiles, per QP, only the workspace that
 ``OSQP.codegen`` writes for it (its data, factorisation and settings), linked against that
 library, so that every workspace's function pointers resolve to the one library.
 
@@ -39,6 +39,27 @@ from codegen.kernel_cache import CACHE_ENV, default_cache_dir
 #: names the CPU) with unrolled loops, OSQP's solve time on A-realtime is about 0.87x the wheel's
 #: (-O3 alone: 1.2x, -march=native alone: 0.92x; one run, interleaved closed loops).
 FLAGS = ("-O3", "-fPIC", "-ffp-contract=off", "-march=native", "-funroll-loops")
+#: Edits of OSQP's sources in this build, (file, text, replacement), each applied where ``text``
+#: occurs exactly once (else BuildError).  Inputs, statuses, iterations and the info's residuals stay
+#: the wheel's bit for bit (tests/test_native_osqp.py).
+#: - osqp_solve computes the residuals (update_info) after every first ADMM iteration, for the
+#:   accuracy of the indirect linear-system solvers; the embedded sources have only the direct one
+#:   (QDLDL, which ignores them), the iterates do not read them (update_info writes its scratch into
+#:   x_prev and z_prev, which the next iteration swaps in and overwrites before reading), and a
+#:   solve's info is computed again at its termination check or its end.  Dropped: one of the three
+#:   residual evaluations of a 6-iteration solve.
+#: - After the loop osqp_solve computes the objective and duality gap of the solution again; when the
+#:   loop ended by a successful termination check (can_check_termination and status solved: a
+#:   time-limit break keeps the previous iteration's flag but not that status), update_info computed
+#:   them for the same iterate just before.
+#: Together: OSQP's solve time 0.88x on the A-realtime Table 1 loops (alternating processes, 6 rounds;
+#: the first edit alone 0.90x).
+SOURCE_EDITS = (
+    ("osqp_api.c", "if(can_check_termination || can_print || can_adapt_rho || iter == 1) {",
+     "if(can_check_termination || can_print || can_adapt_rho) {"),
+    ("osqp_api.c", "if (has_solution(solver->info)){",
+     "if (has_solution(solver->info) && !(can_check_termination && solver->info->status_val == OSQP_SOLVED)){"),
+)
 #: Prefix of every generated workspace's symbols (rtiq_solver, ...).
 PREFIX = "rtiq_"
 #: OSQP's embedded sources as the wheel ships them.
@@ -142,6 +163,18 @@ def _includes(configure_dir: Path) -> list[str]:
             f"-I{NATIVE_C}"]
 
 
+def _edited_sources() -> dict[str, str]:
+    """{file name: text} of OSQP's sources with :data:`SOURCE_EDITS` applied.  Raises BuildError when
+    an edit's text does not occur exactly once (sources of another OSQP version)."""
+    texts: dict[str, str] = {}
+    for file, text, replacement in SOURCE_EDITS:
+        source = texts.get(file, (SOURCES / "src" / file).read_text())
+        if source.count(text) != 1:
+            raise BuildError(f"OSQP's {file} does not hold the text of an edit exactly once ({text!r})")
+        texts[file] = source.replace(text, replacement)
+    return texts
+
+
 class Library:
     """The compiled OSQP library (``path``, loaded as ``lib``) and its folder (``folder``, with its
     ``osqp_configure.h``), where its workspaces are cached.  Built by :func:`library`."""
@@ -159,7 +192,7 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
         raise BuildError(f"no C compiler ({os.environ.get('CC', 'gcc')} not found; install gcc or set CC)")
     sources = sorted((SOURCES / "src").glob("*.c")) + [NATIVE_C / "osqp_timer.c"]
     headers = sorted((SOURCES / "inc").rglob("*.h")) + [NATIVE_C / "osqp_timer.h"]
-    key = _digest(*(p.name + p.read_text() for p in sources + headers),
+    key = _digest(*(p.name + p.read_text() for p in sources + headers), *map(repr, SOURCE_EDITS),
                   *(n + t for n, t in sorted(extra_sources.items())), configure_h, " ".join(FLAGS), _compiler_id(cc),
                   _host_id())
     folder = cache_dir() / f"osqp-{key}"
@@ -172,12 +205,12 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
 
     def build(tmp: Path) -> None:
         with tempfile.TemporaryDirectory(dir=folder) as work:
-            extra = []
-            for file, text in extra_sources.items():
+            compiled = [str(p) for p in sources if p.name not in {f for f, _, _ in SOURCE_EDITS}]
+            for file, text in {**_edited_sources(), **extra_sources}.items():
                 (Path(work) / file).write_text(text)
-                extra.append(str(Path(work) / file))
-            _compile([cc, *FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *map(str, sources),
-                      *extra, "-o", str(tmp), "-lm"], "OSQP's embedded sources")
+                compiled.append(str(Path(work) / file))
+            _compile([cc, *FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *compiled, "-o", str(tmp),
+                      "-lm"], "OSQP's embedded sources")
 
     _build_into(path, build)
     try:

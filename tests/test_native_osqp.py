@@ -384,6 +384,44 @@ def test_native_build_identical_to_the_wheel(presolve):
 
 
 @built
+def test_native_source_edits_keep_the_wheels_solutions_and_info():
+    """The native build's edits of OSQP's sources (osqp_build.SOURCE_EDITS: no residuals after the
+    first iteration, no second objective after a successful check) against the wheel's unedited
+    build: A-realtime steps from each Table 1 state, solved to convergence, stopped by max_iter on a
+    check iteration (3) and off it (4), and checked at every iteration; after each solve the same
+    status, iterations, residuals, objective and duality gap, bit for bit, and the same inputs.  (A
+    time-limit stop right after a check iteration, the case the second edit's status test keeps, has
+    no deterministic reproduction.)  An edit whose text the sources do not hold is a build error."""
+    ocp = robot_problem("A", "realtime")
+    native_ctrl, wheel_ctrl = RTIController(ocp), RTIController(ocp, osqp_backend="wheel")
+    assert (native_ctrl.osqp_backend, wheel_ctrl.osqp_backend) == ("native", "wheel")
+    Info = osqp_native._STRUCTS["OSQPInfo"]
+
+    def info(ctrl):
+        i = Info.from_address(ctrl.solver.status_val.ctypes.data - Info.status_val.offset)
+        return i.status_val, i.iter, i.prim_res, i.dual_res, i.obj_val, i.duality_gap
+
+    seen = set()
+    for x0 in STATES:
+        x = x0.copy()
+        for c in (native_ctrl, wheel_ctrl):
+            c.reset(x)
+        for k, setting in enumerate([{}, {"max_iter": 3}, {"max_iter": 4}, {"check_termination": 1}, {}] * 2):
+            for c in (native_ctrl, wheel_ctrl):
+                c.solver.update_settings(**{"max_iter": 4000, "check_termination": 3, **setting})
+            u = native_ctrl.step(x)
+            assert np.array_equal(u, wheel_ctrl.step(x)), (k, setting)
+            assert info(native_ctrl) == info(wheel_ctrl), (k, setting)
+            seen.add(info(native_ctrl)[0])
+            x = _plant(ocp, x, u)
+    assert seen == {1, 2, 7}  # solved, solved inaccurate and max_iter_reached (OSQP's status values)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(osqp_build, "SOURCE_EDITS", (("osqp_api.c", "no such text", ""),))
+        with pytest.raises(osqp_build.BuildError, match="osqp_api.c does not hold"):
+            osqp_build._edited_sources()
+
+
+@built
 def test_native_time_limit_honoured():
     """OSQP's timer in the native build (native/osqp_timer.c): with a 1 ns limit every solve stops in
     its first iteration (the limit counts the preparation's matrix update too; 0 iterations reported:
