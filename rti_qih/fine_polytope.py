@@ -290,6 +290,42 @@ def covering_cosine(G: int, m: int) -> float:
     return worst
 
 
+@nb.njit(cache=True, inline="always")
+def _whitened(y, S, w):
+    """w = S y (n,) in place; returns (a, |w_a|), the axis of its largest entry (the face of its
+    direction), with w = +e_0 at the origin (or NaN), where any direction serves."""
+    n = w.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += S[i, j] * y[j]
+        w[i] = acc
+    a = 0
+    wa = abs(w[0])
+    for i in range(1, n):
+        if abs(w[i]) > wa:
+            a, wa = i, abs(w[i])
+    if not wa > 0.0:
+        for i in range(n):
+            w[i] = 0.0
+        w[0] = 1.0
+        a, wa = 0, 1.0
+    return a, wa
+
+
+@nb.njit(cache=True, inline="always")
+def _cell_of(p, edges):
+    """The cell j of a face axis with edges[j] <= p < edges[j + 1] (edges (G + 1,)), clipped to the face."""
+    lo, hi = 0, edges.shape[0] - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if edges[mid] <= p:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 @nb.njit(cache=True)
 def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, work, iwork):
     """The K facets of P_fine carried by the QP at a linearisation point, written in place.
@@ -318,21 +354,7 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     Gm = 1
     for _ in range(m):
         Gm *= G
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += S[i, j] * y[j]
-        w[i] = acc
-    a = 0
-    wa = abs(w[0])
-    for i in range(1, n):
-        if abs(w[i]) > wa:
-            a, wa = i, abs(w[i])
-    if not wa > 0.0:  # the origin (or NaN): any direction serves; take +e_0
-        for i in range(n):
-            w[i] = 0.0
-        w[0] = 1.0
-        a, wa = 0, 1.0
+    a, wa = _whitened(y, S, w)
     count = 0
     for b in range(n):
         wb = abs(w[b])
@@ -344,15 +366,7 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
         for o in range(n):
             if o == b:
                 continue
-            p = w[o] / wb
-            lo, hi = 0, G  # edges[lo] <= p < edges[hi], clipped to the face
-            while hi - lo > 1:
-                mid = (lo + hi) // 2
-                if edges[mid] <= p:
-                    lo = mid
-                else:
-                    hi = mid
-            base[k] = lo
+            base[k] = _cell_of(w[o] / wb, edges)
             cell[k] = -reach
             k += 1
         done = False
@@ -494,21 +508,7 @@ def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, wo
     edges = geometry[2 + n * n:3 + n * n + G]
     K = ids.shape[0]
     w = work[:n]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += S[i, j] * y[j]
-        w[i] = acc
-    a = 0
-    wa = abs(w[0])
-    for i in range(1, n):
-        if abs(w[i]) > wa:
-            a, wa = i, abs(w[i])
-    if not wa > 0.0:  # the origin (or NaN): any direction serves; take +e_0
-        for i in range(n):
-            w[i] = 0.0
-        w[0] = 1.0
-        a, wa = 0, 1.0
+    a, wa = _whitened(y, S, w)
     Gm = 1
     for _ in range(n - 1):
         Gm *= G
@@ -517,15 +517,7 @@ def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, wo
     for o in range(n):
         if o == a:
             continue
-        p = w[o] / wa
-        lo, hi = 0, G  # edges[lo] <= p < edges[hi], clipped to the face
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if edges[mid] <= p:
-                lo = mid
-            else:
-                hi = mid
-        fid += lo * stride
+        fid += _cell_of(w[o] / wa, edges) * stride
         stride *= G
     ids[0] = fid
     for f in range(1, K):

@@ -301,6 +301,44 @@ static int solve(void);
 static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
                         const long long *y_ids, double *H, double *h, double *y_w, int K, int rows);
 
+/* w = S y (the fine polytope's whitened output) in place; returns the axis a of its largest entry
+ * (*wa = |w_a|), with w = +e_0 at the origin (or NaN): rti_qih.fine_polytope._whitened. */
+static int whitened(const double *yv, double *w, double *wa)
+{
+    const int n = RTI_NX;
+    const double *S = rti_fine_geometry + 2;
+    int i, j, a = 0;
+    for (i = 0; i < n; ++i) {
+        double acc = 0.0;
+        for (j = 0; j < n; ++j) acc += S[i * n + j] * yv[j];
+        w[i] = acc;
+    }
+    *wa = fabs(w[0]);
+    for (i = 1; i < n; ++i)
+        if (fabs(w[i]) > *wa) { a = i; *wa = fabs(w[i]); }
+    if (!(*wa > 0.0)) {
+        for (i = 0; i < n; ++i) w[i] = 0.0;
+        w[0] = 1.0;
+        a = 0;
+        *wa = 1.0;
+    }
+    return a;
+}
+
+/* The cell j of a face axis with edges[j] <= p < edges[j + 1], clipped to the face:
+ * rti_qih.fine_polytope._cell_of. */
+static int cell_of(double p)
+{
+    const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
+    int lo = 0, hi = RTI_FINE_CELLS;
+    while (hi - lo > 1) {
+        const int mid = (lo + hi) / 2;
+        if (edges[mid] <= p) lo = mid;
+        else hi = mid;
+    }
+    return lo;
+}
+
 /* The K facets of P_fine carried at (y, J, x): rti_qih.fine_polytope.select_facets, operation for
  * operation.  ids, H (rows x nx), h: the rows of the first rows <= K facets (1 when the others are
  * relaxed); the terminal rows' duals y_w carried over by facet from y_ids.  Returns how many facets
@@ -310,28 +348,13 @@ static int select_facets(const double *yv, const double *J, const double *x, con
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS, reach = RTI_FINE_REACH, m = RTI_NX - 1;
     const double edge_ratio = rti_fine_geometry[1];
-    const double *S = rti_fine_geometry + 2;
-    const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
-    const double *centres = edges + G + 1;
+    const double *centres = rti_fine_geometry + 2 + RTI_NX * RTI_NX + G + 1;
     double w[RTI_NX], score[RTI_NF] = {0.0}; /* score: zeroed only to quiet -Wmaybe-uninitialized (count < K guards every read) */
     long long base[RTI_NX], cell[RTI_NX], Gm = 1;
-    int i, j, a = 0, b, count = 0;
+    int i, b, count = 0;
     double wa;
+    const int a = whitened(yv, w, &wa);
     for (i = 0; i < m; ++i) Gm *= G;
-    for (i = 0; i < n; ++i) {
-        double acc = 0.0;
-        for (j = 0; j < n; ++j) acc += S[i * n + j] * yv[j];
-        w[i] = acc;
-    }
-    wa = fabs(w[0]);
-    for (i = 1; i < n; ++i)
-        if (fabs(w[i]) > wa) { a = i; wa = fabs(w[i]); }
-    if (!(wa > 0.0)) {
-        for (i = 0; i < n; ++i) w[i] = 0.0;
-        w[0] = 1.0;
-        a = 0;
-        wa = 1.0;
-    }
     for (b = 0; b < n; ++b) {
         const double wb = fabs(w[b]);
         double sgn;
@@ -342,16 +365,8 @@ static int select_facets(const double *yv, const double *J, const double *x, con
         face = 2 * b + (w[b] >= 0.0 ? 0 : 1);
         k = 0;
         for (o = 0; o < n; ++o) {
-            double p;
-            int lo = 0, hi = G;
             if (o == b) continue;
-            p = w[o] / wb;
-            while (hi - lo > 1) {
-                const int mid = (lo + hi) / 2;
-                if (edges[mid] <= p) lo = mid;
-                else hi = mid;
-            }
-            base[k] = lo;
+            base[k] = cell_of(w[o] / wb);
             cell[k] = -reach;
             ++k;
         }
@@ -408,38 +423,15 @@ static int own_facet(const double *yv, const double *J, const double *x, const l
                      double *H, double *h, double *y_w, int K)
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS;
-    const double *S = rti_fine_geometry + 2;
-    const double *edges = rti_fine_geometry + 2 + RTI_NX * RTI_NX;
     double w[RTI_NX], wa, total = 0.0;
     long long Gm = 1, fid, stride = 1;
-    int i, j, a = 0, o, g, lost = 0;
-    for (i = 0; i < n; ++i) {
-        double acc = 0.0;
-        for (j = 0; j < n; ++j) acc += S[i * n + j] * yv[j];
-        w[i] = acc;
-    }
-    wa = fabs(w[0]);
-    for (i = 1; i < n; ++i)
-        if (fabs(w[i]) > wa) { a = i; wa = fabs(w[i]); }
-    if (!(wa > 0.0)) {
-        for (i = 0; i < n; ++i) w[i] = 0.0;
-        w[0] = 1.0;
-        a = 0;
-        wa = 1.0;
-    }
+    int i, o, g, lost = 0;
+    const int a = whitened(yv, w, &wa);
     for (i = 0; i < n - 1; ++i) Gm *= G;
     fid = (2 * a + (w[a] >= 0.0 ? 0 : 1)) * Gm;
     for (o = 0; o < n; ++o) {
-        double p;
-        int lo = 0, hi = G;
         if (o == a) continue;
-        p = w[o] / wa;
-        while (hi - lo > 1) {
-            const int mid = (lo + hi) / 2;
-            if (edges[mid] <= p) lo = mid;
-            else hi = mid;
-        }
-        fid += lo * stride;
+        fid += cell_of(w[o] / wa) * stride;
         stride *= G;
     }
     ids[0] = fid;
