@@ -25,7 +25,8 @@ from rti_qih.validation import finite_float, positive_float, positive_int
 PROG = "rti-qih"
 #: Length of the warm-up closed loop [sampling periods] run before every timed closed loop.
 WARMUP_SAMPLES = 5
-LATENCY_NOTE = (f"latency: time.perf_counter_ns around prepare() and feedback() of every step, measured after a "
+LATENCY_NOTE = (f"latency: prepare() and feedback() of every step, from their start to the end of their work on "
+                f"time.perf_counter_ns's clock (the compiled phases read it themselves), measured after a "
                 f"{WARMUP_SAMPLES}-sample warm-up closed loop of a throw-away controller in the same process; it "
                 f"excludes Numba compilation and first-call costs (the start-up SQP at t = 0 is reported separately)")
 
