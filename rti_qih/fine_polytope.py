@@ -585,6 +585,25 @@ def facet_multiplier(y, E_row, row_term, nf, c):
 
 
 @nb.njit(cache=True)
+def inside_by_model(E, dE, HE, alpha, zhat, D, c0) -> bool:
+    """The terminal node of a scaled QP solution zhat (its step dx_N = zhat[c0:c0 + nx] D[c0:c0 + nx])
+    lies inside the ellipsoid by the linearised level E + dE' dx + dx' HE dx / 2 <= alpha, with E, dE
+    (nx,), HE (nx, nx) the terminal cost at the linearisation point (its Gauss-Newton model: the
+    linearised output's level |S (ybar + J dx)|^2 alpha that :func:`check_solution` computes, in another
+    order; their rounding differs by far less than LEVEL_TOL).  Then check_solution would neither
+    project nor reselect: it need not run (a cold check reads the polytope's geometry)."""
+    nx = dE.shape[0]
+    level = E
+    for i in range(nx):
+        di = zhat[c0 + i] * D[c0 + i]
+        acc = 0.0
+        for j in range(nx):
+            acc += HE[i, j] * (zhat[c0 + j] * D[c0 + j])
+        level += di * (dE[i] + 0.5 * acc)
+    return level <= alpha
+
+
+@nb.njit(cache=True)
 def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin, top_H, top_h, top_id, work, iwork):
     """A QP solution's terminal node against P_fine (rti_qih.rti, "Terminal set"); in place.
 

@@ -94,8 +94,8 @@ import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehearsal, carry_facets, check_solution,
-                                   enforced_facets, facet_multiplier, fine_polytope, own_facet, relax_far_facets,
-                                   relaxed, select_facets)
+                                   enforced_facets, facet_multiplier, fine_polytope, inside_by_model, own_facet,
+                                   relax_far_facets, relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
@@ -838,9 +838,12 @@ class RTIController:
 
     def _left_cap(self, zhat) -> bool:
         """The terminal node of the scaled solution zhat (n,) against P_fine (check_solution over the
-        enforced carried facets): True when it left the carried cap, else the node within ADMM's
-        tolerance outside P_fine is projected in zhat."""
+        enforced carried facets, unless the level's model puts it inside the ellipsoid: inside_by_model):
+        True when it left the carried cap, else the node within ADMM's tolerance outside P_fine is
+        projected in zhat."""
         lay, fp, N = self.layout, self.fine, self.ocp.N
+        if inside_by_model(self._last_level, self.dE, self.HE, self.ocp.terminal.alpha, zhat, self.scaling.D, N * lay.nw):
+            return False
         return check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
                               fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
                               self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork)

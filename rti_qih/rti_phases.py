@@ -33,7 +33,8 @@ from numba.np.arrayobj import make_array
 from rti_qih import osqp_native as native
 from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, carries_rehearsal, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, own_facet, relax_far_facets, relaxed, select_facets)
+                                   facet_multiplier, inside_by_model, own_facet, relax_far_facets, relaxed,
+                                   select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
 
@@ -345,11 +346,15 @@ def _select_carried_facets(ws, rehearsed):
 @nb.njit(cache=True)
 def _left_cap(ws, z, y) -> bool:
     """The solution (z (n,), y (m,), scaled) copied into (chk_z, chk_y) and its terminal node checked
-    against P_fine (check_solution over the enforced carried facets): True when it left the carried
-    cap, else the node within ADMM's tolerance outside P_fine is projected in chk_z."""
+    against P_fine (check_solution over the enforced carried facets, unless the level's model puts it
+    inside the ellipsoid: inside_by_model): True when it left the carried cap, else the node within
+    ADMM's tolerance outside P_fine is projected in chk_z."""
     _copy(ws.chk_z, z)
     _copy(ws.chk_y, y)
     N = ws.us.shape[0]
+    c0 = N * (ws.xs.shape[1] + ws.us.shape[1])
+    if inside_by_model(ws.fstate[F_LEVEL], ws.dE, ws.HE, ws.alpha, ws.chk_z, ws.D, c0):
+        return False
     return check_solution(ws.chk_z, ws.D, N * (ws.xs.shape[1] + ws.us.shape[1]), ws.xs[N], ws.yN, ws.JN,
                           ws.geometry, ws.igeometry, ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y,
                           ws.top_H, ws.top_h, ws.top_id, ws.check_work, ws.sel_iwork)

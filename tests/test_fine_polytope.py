@@ -14,8 +14,8 @@ from scipy.spatial import HalfspaceIntersection
 from rti_qih import terminal as T
 from rti_qih.closed_loop import simulate
 from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope, carries_rehearsal, check_solution,
-                                   covering_cosine, enforced_facets, fine_polytope, own_facet, relax_far_facets,
-                                   select_facets)
+                                   covering_cosine, enforced_facets, fine_polytope, inside_by_model, own_facet,
+                                   relax_far_facets, select_facets)
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
 from rti_qih.ocp import make_ocp
@@ -458,3 +458,40 @@ def test_another_model_pendulum_controller_B():
     gap = res.cost / ref.cost - 1.0
     print(f"\n[closed loop] pendulum B: RTI {res.cost:.6f} NLP {ref.cost:.6f} gap {100 * gap:+.3f} %")
     assert abs(gap) <= COST_TARGET
+
+
+def test_inside_by_model_is_the_linearised_level_and_spares_only_a_check_that_would_not_act():
+    """inside_by_model (the check's shortcut): at a real-time linearisation point (A-realtime, terminal
+    level below alpha), for terminal steps from deep inside to well outside the ellipsoid, it holds
+    exactly when the linearised level |S (ybar + J dx)|^2 (numpy) is at most 1 (away from 1 by more
+    than round-off), and whenever it holds check_solution returns 0 and leaves the solution as it was."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, compiled=False)
+    x = np.array([0.05, 0.0, 0.02, 0.0])
+    ctrl.reset(x)
+    ctrl.prepare()
+    fp, lay, N = ctrl.fine, ctrl.layout, ocp.N
+    c0, D = N * lay.nw, ctrl.scaling.D
+    ybar, J, xbar = ctrl._yN.copy(), ctrl._JN.copy(), ctrl.xs[N].copy()
+    rng = np.random.default_rng(3)
+    held = 0
+    a = fp.S @ ybar
+    for trial in range(400):
+        dx = rng.normal(size=4) * 10.0 ** rng.uniform(-3, 0.5)
+        if trial % 2:  # a step to a level just inside or outside: |a + t b|^2 = target along dx
+            b, target = fp.S @ J @ dx, rng.uniform(0.95, 1.05)
+            dx *= (-a @ b + np.sqrt((a @ b) ** 2 - (b @ b) * (a @ a - target))) / (b @ b)
+        zhat = rng.normal(size=lay.n)
+        zhat[c0:c0 + 4] = dx / D[c0:c0 + 4]
+        level = float(np.sum((fp.S @ (ybar + J @ dx)) ** 2))
+        inside = inside_by_model(ctrl._last_level, ctrl.dE, ctrl.HE, ocp.terminal.alpha, zhat, D, c0)
+        if abs(level - 1.0) > 1e-9:
+            assert inside == (level <= 1.0), (trial, level)
+        if inside:
+            held += 1
+            before = zhat.copy()
+            assert check_solution(zhat, D, c0, xbar, ybar, J, fp.geometry, fp.igeometry, ctrl.facet_ids[:1],
+                                  np.zeros(4), np.zeros(4), np.zeros((1, 4)), np.zeros(1), np.zeros(1, np.int64),
+                                  np.zeros(fp.n + 3), np.zeros(2 * fp.n, np.int64)) == 0
+            np.testing.assert_array_equal(zhat, before)
+    assert 50 < held < 350  # both sides of the boundary were tried

@@ -32,6 +32,7 @@ static double z_ws[RTI_NV];             /* primal warm start (deviations: 0 but 
 static double Px_s[RTI_NNZ_P], Ax_s[RTI_NNZ_A]; /* scaled QP values, OSQP's CSC order */
 static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
 static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
+static double level_bar;                /* E at the linearisation point's terminal node */
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
 
@@ -535,8 +536,24 @@ static void write_fine_rows(void)
     }
 }
 
-/* A solution's terminal node against P_fine (fine_polytope.check_solution); zsol in place.  x, ylin
- * receive the node and its linearised output.  1: it left the carried cap. */
+/* The node of zsol inside the ellipsoid by the linearised level's model
+ * (fine_polytope.inside_by_model): check_solution need not run. */
+static int inside_by_model(void)
+{
+    const int c0 = RTI_N * RTI_NW;
+    double level = level_bar;
+    int i, j;
+    for (i = 0; i < RTI_NX; ++i) {
+        const double di = zsol[c0 + i] * rti_D[c0 + i];
+        double acc = 0.0;
+        for (j = 0; j < RTI_NX; ++j) acc += HE[i * RTI_NX + j] * (zsol[c0 + j] * rti_D[c0 + j]);
+        level += di * (dE[i] + 0.5 * acc);
+    }
+    return level <= rti_alpha;
+}
+
+/* A solution's terminal node against P_fine (fine_polytope.check_solution, unless inside_by_model);
+ * zsol in place.  x, ylin receive the node and its linearised output.  1: it left the carried cap. */
 static int check_solution(double *x, double *ylin)
 {
     const double *S = rti_fine_geometry + 2;
@@ -545,6 +562,7 @@ static int check_solution(double *x, double *ylin)
     double top_H[RTI_NX], top_h[1], top_yw[1];
     long long top_id[1] = {0}; /* written by select_facets; zeroed only to quiet -Wmaybe-uninitialized */
     int i, j, f, step, moved = 0;
+    if (inside_by_model()) return 0;
     for (i = 0; i < RTI_NX; ++i) x[i] = xbar[i] + zsol[c0 + i] * rti_D[c0 + i];
     for (step = 0; step < RTI_FINE_PROJECTION_STEPS; ++step) {
         double level = 0.0, r;
@@ -1176,6 +1194,7 @@ int rti_prepare(void)
         }
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
+    level_bar = E;
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
     const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha; /* away from the boundary: the own cell's facet only (relax_far_facets) */
     if (rehearsal >= 0 && (relax || reh_ids[rehearsal * RTI_NF + 1] >= 0)) { /* the rehearsal's facets (carries_rehearsal) */
