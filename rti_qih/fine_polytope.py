@@ -39,9 +39,8 @@ RELAX_LEVEL alpha) only the first facet's row is enforced and the other K - 1 ar
 K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
 with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  Such a step enforces
 the facet of the own cell (:func:`own_facet`: no scan, the other K - 1 ids are -1), which is all the
-fixed-point argument needs.  A solution that
-leaves P_fine by more than ADMM's tolerance is then re-solved with all K enforced
-(:func:`check_solution` counts only the enforced rows as carried).
+fixed-point argument needs.  A solution that leaves P_fine by more than ADMM's tolerance is then
+re-solved with all K enforced (:func:`check_solution` counts only the enforced rows as carried).
 
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
 for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
@@ -79,7 +78,8 @@ PROJECTION_STEPS = 4
 #: Within a step, the facets are re-selected at the solution at most this often (rti_qih.rti).
 MAX_RESELECTIONS = 3
 #: While the linearisation point's terminal level E(xbar_N) is below this fraction of alpha, the QP
-#: enforces only the own cell's facet (:func:`own_facet`); the others' rows are relaxed (:func:`relax_far_facets`).
+#: enforces only the own cell's facet (:func:`own_facet`); the others' rows are relaxed
+#: (:func:`relax_far_facets`).
 RELAX_LEVEL = 0.99
 #: The offset of a relaxed row: OSQP treats a row with both bounds at its infinity as free.
 RELAXED_OFFSET = 1e30
@@ -335,9 +335,10 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     d' S y first, ties by smaller id), H (R, nx) the unit row normals in x and h (R,) the offsets of
     the linearised facets H x <= h of the first R <= K of them (R = K, or 1 when the caller relaxes
     the others, :func:`relaxed`: their rows are not written), and carries the scaled dual warm start
-    of the terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose duals these are (ids
-    y_ids) keeps its dual, a new one starts at 0, and the duals of the facets no longer carried are
-    added to the nearest facet's (their sum, the multiplier of the boundary, stays).  Work arrays:
+    of the terminal rows y_ws[row_term:row_term + K] over by facet: a facet carried by the QP whose
+    duals these are (ids y_ids) keeps its dual, a new one starts at 0, and the duals of the facets no
+    longer carried are added to the nearest facet's (their sum, the multiplier of the boundary,
+    stays).  Work arrays:
     work (n + 2 K,), iwork (2 n,) int64.  No allocation.  Returns how many facets with a nonzero
     dual in that QP are no longer carried (0: the active set is carried over).
     """
@@ -415,23 +416,20 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     return carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork)
 
 
-@nb.njit(cache=True)
-def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork):
-    """The rows of the first R facets of ids (K,) at a linearisation point (H (R, nx), h (R,)) and the
-    dual carry of :func:`select_facets` (its arguments, same meaning); returns how many facets with a
-    nonzero dual in the QP of the facets y_ids are not among ids.  No allocation."""
+@nb.njit(cache=True, inline="always")
+def _facet_rows(ids, y, J, x, geometry, igeometry, H, h, w, base):
+    """The rows of the first R facets of ids at a linearisation point (y, J, x as for
+    :func:`select_facets`): the linearised facet d' S (y + J (x' - x)) <= c with a unit normal in x',
+    H[f] (H (R, nx)) and h[f] (h (R,)).  Scratch w (n,), base (n,) int64."""
     n, G = igeometry[0], igeometry[1]
     offset = geometry[0]
     S = geometry[2:2 + n * n].reshape((n, n))
     centres = geometry[3 + n * n + G:3 + n * n + 2 * G]
     nx = x.shape[0]
-    K = ids.shape[0]
-    w, ytmp = work[:n], work[n + K:n + 2 * K]
-    base = iwork[:n]
     Gm = 1
     for _ in range(n - 1):
         Gm *= G
-    for f in range(H.shape[0]):  # rows: the linearised facet d' S (y + J (x - xbar)) <= c, unit normal
+    for f in range(H.shape[0]):
         fid = ids[f]
         face = fid // Gm
         rest = fid - face * Gm
@@ -469,6 +467,17 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
         for c in range(nx):
             H[f, c] /= nrm
         h[f] = rhs / nrm
+
+
+@nb.njit(cache=True)
+def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork):
+    """The rows of the first R facets of ids (K,) at a linearisation point (H (R, nx), h (R,)) and the
+    dual carry of :func:`select_facets` (its arguments, same meaning); returns how many facets with a
+    nonzero dual in the QP of the facets y_ids are not among ids.  No allocation."""
+    n = igeometry[0]
+    K = ids.shape[0]
+    _facet_rows(ids, y, J, x, geometry, igeometry, H, h, work[:n], iwork[:n])
+    ytmp = work[n + K:n + 2 * K]
     for f in range(K):
         ytmp[f] = y_ws[row_term + f]
     for f in range(K):
@@ -530,8 +539,7 @@ def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, wo
         if v != 0.0 and y_ids[g] != fid:
             lost += 1
     y_ws[row_term] = total
-    carry_facets(ids[:1], y, J, x, geometry, igeometry, ids[:1], H[:1], h[:1], y_ws[row_term:row_term + 1], 0, work,
-                 iwork)
+    _facet_rows(ids, y, J, x, geometry, igeometry, H[:1], h[:1], w, iwork[:n])
     return lost
 
 

@@ -5,9 +5,9 @@ generation (``OSQP.codegen``).  :func:`library` compiles them once, with :data:`
 applied, into a shared library (embedded mode 2, matrix updates; profiling on: solve_time and
 time_limit; printing and interrupts off; :data:`FLAGS`) together with OSQP's timer
 (``native/osqp_timer.c``: the shipped sources declare it, they do not define it) and a layout
-table of the ABI check (rti_qih.osqp_native).  :func:`load_workspace` compiles, per QP, only the workspace that
-``OSQP.codegen`` writes for it (its data, factorisation and settings), linked against that
-library, so that every workspace's function pointers resolve to the one library.
+table of the ABI check (rti_qih.osqp_native).  :func:`load_workspace` compiles, per QP, only the
+workspace that ``OSQP.codegen`` writes for it (its data, factorisation and settings), linked
+against that library, so that every workspace's function pointers resolve to the one library.
 
 Cache: ``$RTI_QIH_CACHE_DIR`` when set, else ``$XDG_CACHE_HOME/rti_qih``, else
 ``~/.cache/rti_qih``; the library in ``osqp-<key>/`` (key: a hash of the sources, the flags, the
@@ -205,8 +205,9 @@ def library(configure_h: str, extra_sources: dict[str, str]) -> Library:
 
     def build(tmp: Path) -> None:
         with tempfile.TemporaryDirectory(dir=folder) as work:
-            compiled = [str(p) for p in sources if p.name not in {f for f, _, _ in SOURCE_EDITS}]
-            for file, text in {**_edited_sources(), **extra_sources}.items():
+            edited = _edited_sources()
+            compiled = [str(p) for p in sources if p.name not in edited]
+            for file, text in {**edited, **extra_sources}.items():
                 (Path(work) / file).write_text(text)
                 compiled.append(str(Path(work) / file))
             _compile([cc, *FLAGS, "-shared", f"-Wl,-soname,{name}", *_includes(folder), *compiled, "-o", str(tmp),

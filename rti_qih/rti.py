@@ -528,11 +528,12 @@ class RTIController:
             self._ws_address = rti_phases.workspace_address(self._ws)
             self._entry_clock = _ENTRY_CLOCK  # the entry points time themselves
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
+            x_type = rti_phases.BorrowedVector()
             self._prepare_entry = rti_phases.prepare_at.compile((ref, t0_type))
-            self._feedback_entry = rti_phases.feedback_at.compile((ref, rti_phases.BorrowedVector(), t0_type))
+            self._feedback_entry = rti_phases.feedback_at.compile((ref, x_type, t0_type))
             own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
             if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
-                self._step_entry = rti_phases.step_at.compile((ref, rti_phases.BorrowedVector(), t0_type))
+                self._step_entry = rti_phases.step_at.compile((ref, x_type, t0_type))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -755,7 +756,7 @@ class RTIController:
         records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it."""
         if not (type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape):
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
-        i = entry(self._ws_address, x, t0 if self._entry_clock else None)  # x borrowed: checked 1-D float64 above
+        i = entry(self._ws_address, x, t0 if self._entry_clock else None)  # x borrowed: checked above
         if i < 0:  # not finite (a step's preparation is done)
             as_finite_array(x, "x", self._x_shape)
         if not self._entry_clock:
@@ -842,9 +843,10 @@ class RTIController:
         True when it left the carried cap, else the node within ADMM's tolerance outside P_fine is
         projected in zhat."""
         lay, fp, N = self.layout, self.fine, self.ocp.N
-        if inside_by_model(self._last_level, self.dE, self.HE, self.ocp.terminal.alpha, zhat, self.scaling.D, N * lay.nw):
+        c0 = N * lay.nw
+        if inside_by_model(self._last_level, self.dE, self.HE, self.ocp.terminal.alpha, zhat, self.scaling.D, c0):
             return False
-        return check_solution(zhat, self.scaling.D, N * lay.nw, self.xs[N], self._yN, self._JN, fp.geometry,
+        return check_solution(zhat, self.scaling.D, c0, self.xs[N], self._yN, self._JN, fp.geometry,
                               fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
                               self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork)
 

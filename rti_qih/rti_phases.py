@@ -355,7 +355,7 @@ def _left_cap(ws, z, y) -> bool:
     c0 = N * (ws.xs.shape[1] + ws.us.shape[1])
     if inside_by_model(ws.fstate[F_LEVEL], ws.dE, ws.HE, ws.alpha, ws.chk_z, ws.D, c0):
         return False
-    return check_solution(ws.chk_z, ws.D, N * (ws.xs.shape[1] + ws.us.shape[1]), ws.xs[N], ws.yN, ws.JN,
+    return check_solution(ws.chk_z, ws.D, c0, ws.xs[N], ws.yN, ws.JN,
                           ws.geometry, ws.igeometry, ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y,
                           ws.top_H, ws.top_h, ws.top_id, ws.check_work, ws.sel_iwork)
 
@@ -684,7 +684,7 @@ def workspace_address(ws) -> int:
 # The C library's clock_gettime on the clock ``ws.clock[0]`` (time.CLOCK_MONOTONIC), its struct
 # timespec written to ws.clock[1:3] (two 64-bit fields: LP64 POSIX).  Where it is perf_counter_ns's
 # clock (ENTRY_CLOCK), the entry points time the call from the caller's reading t0; elsewhere the
-# caller times them (t0 < 0).
+# caller times them (t0 None).
 _clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
 #: The C library's clock is usable and is time.perf_counter_ns's (CPython on Linux).
 ENTRY_CLOCK = (hasattr(time, "CLOCK_MONOTONIC") and ctypes.sizeof(ctypes.c_long) == 8
@@ -726,7 +726,7 @@ def feedback_at(ref, x, t0):
     if not _take_state(ws, x):
         return -2
     i = feedback(ws)
-    if t0 is not None:
+    if t0 is not None:  # alone in its test: Numba prunes the branch when t0 is typed None
         if i >= 0:
             ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
     return i

@@ -326,9 +326,9 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     """1000 steps (A-realtime, the four Table 1 states in turn, 250 steps each, alternately split into
     prepare and feedback and as one step(); the ellipsoid row and the fine polytope, the latter also
     with presolve and its predictor): no allocation in the compiled phases (Numba's NRT statistics,
-    model kernels included), no Python memory kept per step (tracemalloc: growth over the last 800 steps below one byte per
-    step), no reference to the workspace kept by the entry points (it is passed by address), and
-    every step recorded."""
+    model kernels included), no Python memory kept per step (tracemalloc: growth over the last 800
+    steps below one byte per step), no reference to the workspace kept by the entry points (it is
+    passed by address), and every step recorded."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp, terminal, record_capacity=1000, presolve=presolve)
     assert ctrl.compiled

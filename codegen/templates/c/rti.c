@@ -32,7 +32,6 @@ static double z_ws[RTI_NV];             /* primal warm start (deviations: 0 but 
 static double Px_s[RTI_NNZ_P], Ax_s[RTI_NNZ_A]; /* scaled QP values, OSQP's CSC order */
 static double q_s[RTI_NV], l_s[RTI_NC], u_s[RTI_NC];
 static double dE[RTI_NX], HE[RTI_NX * RTI_NX];
-static double level_bar;                /* E at the linearisation point's terminal node */
 static double u_apply[RTI_NU];
 static double mu, term_norm = 1.0;
 
@@ -301,6 +300,8 @@ static int solve(void);
 
 static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
                         const long long *y_ids, double *H, double *h, double *y_w, int K, int rows);
+static void facet_rows(const long long *ids, const double *yv, const double *J, const double *x, double *H,
+                       double *h, int rows);
 
 /* w = S y (the fine polytope's whitened output) in place; returns the axis a of its largest entry
  * (*wa = |w_a|), with w = +e_0 at the origin (or NaN): rti_qih.fine_polytope._whitened. */
@@ -350,7 +351,8 @@ static int select_facets(const double *yv, const double *J, const double *x, con
     const int n = RTI_NX, G = RTI_FINE_CELLS, reach = RTI_FINE_REACH, m = RTI_NX - 1;
     const double edge_ratio = rti_fine_geometry[1];
     const double *centres = rti_fine_geometry + 2 + RTI_NX * RTI_NX + G + 1;
-    double w[RTI_NX], score[RTI_NF] = {0.0}; /* score: zeroed only to quiet -Wmaybe-uninitialized (count < K guards every read) */
+    double w[RTI_NX], score[RTI_NF] = {0.0}; /* score: zeroed only to quiet -Wmaybe-uninitialized
+                                                (count < K guards every read) */
     long long base[RTI_NX], cell[RTI_NX], Gm = 1;
     int i, b, count = 0;
     double wa;
@@ -444,24 +446,22 @@ static int own_facet(const double *yv, const double *J, const double *x, const l
         if (v != 0.0 && y_ids[g] != fid) ++lost;
     }
     y_w[0] = total;
-    carry_facets(ids, yv, J, x, ids, H, h, y_w, 1, 1);
+    facet_rows(ids, yv, J, x, H, h, 1);
     return lost;
 }
 
-/* The rows of the first rows facets of ids (K) at (y, J, x) and the dual carry of select_facets
- * (rti_qih.fine_polytope.carry_facets); returns how many facets with a nonzero dual in the QP of the
- * facets y_ids are not among ids. */
-static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
-                        const long long *y_ids, double *H, double *h, double *y_w, int K, int rows)
+/* The rows of the first rows facets of ids at (y, J, x): rti_qih.fine_polytope._facet_rows. */
+static void facet_rows(const long long *ids, const double *yv, const double *J, const double *x, double *H,
+                       double *h, int rows)
 {
     const int n = RTI_NX, G = RTI_FINE_CELLS;
     const double offset = rti_fine_geometry[0];
     const double *S = rti_fine_geometry + 2;
     const double *centres = rti_fine_geometry + 2 + RTI_NX * RTI_NX + G + 1;
-    double w[RTI_NX], ytmp[RTI_NF];
-    long long base[RTI_NX] = {0}, Gm = 1; /* base: zeroed only to quiet -Wmaybe-uninitialized (o != bb guards every read) */
-    int i, f, g, lost = 0;
-    double mass = 0.0;
+    double w[RTI_NX];
+    long long base[RTI_NX] = {0}, Gm = 1; /* base: zeroed only to quiet -Wmaybe-uninitialized
+                                             (o != bb guards every read) */
+    int i, f;
     for (i = 0; i < n - 1; ++i) Gm *= G;
     for (f = 0; f < rows; ++f) {
         const long long fid = ids[f];
@@ -501,6 +501,18 @@ static int carry_facets(const long long *ids, const double *yv, const double *J,
         for (c = 0; c < RTI_NX; ++c) H[f * RTI_NX + c] /= nrm;
         h[f] = rhs / nrm;
     }
+}
+
+/* The rows of the first rows facets of ids (K) at (y, J, x) and the dual carry of select_facets
+ * (rti_qih.fine_polytope.carry_facets); returns how many facets with a nonzero dual in the QP of the
+ * facets y_ids are not among ids. */
+static int carry_facets(const long long *ids, const double *yv, const double *J, const double *x,
+                        const long long *y_ids, double *H, double *h, double *y_w, int K, int rows)
+{
+    double ytmp[RTI_NF];
+    int f, g, lost = 0;
+    double mass = 0.0;
+    facet_rows(ids, yv, J, x, H, h, rows);
     for (f = 0; f < K; ++f) ytmp[f] = y_w[f];
     for (f = 0; f < K; ++f) {
         double v = 0.0;
@@ -541,7 +553,7 @@ static void write_fine_rows(void)
 static int inside_by_model(void)
 {
     const int c0 = RTI_N * RTI_NW;
-    double level = level_bar;
+    double level = info.level; /* E at the linearisation point (this step's prepare) */
     int i, j;
     for (i = 0; i < RTI_NX; ++i) {
         const double di = zsol[c0 + i] * rti_D[c0 + i];
@@ -1194,10 +1206,11 @@ int rti_prepare(void)
         }
     }
     E = terminal_cost(xs + RTI_N * RTI_NX);
-    level_bar = E;
+    info.level = E;
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
-    const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha; /* away from the boundary: the own cell's facet only (relax_far_facets) */
-    if (rehearsal >= 0 && (relax || reh_ids[rehearsal * RTI_NF + 1] >= 0)) { /* the rehearsal's facets (carries_rehearsal) */
+    /* away from the boundary: the own cell's facet only (own_facet, relax_far_facets) */
+    const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha;
+    if (rehearsal >= 0 && (relax || reh_ids[rehearsal * RTI_NF + 1] >= 0)) { /* the rehearsal's (carries_rehearsal) */
         memcpy(facet_ids, reh_ids + rehearsal * RTI_NF, sizeof facet_ids);
         carry_facets(facet_ids, yN, JN, xs + RTI_N * RTI_NX, reh_ids + rehearsal * RTI_NF, H_fine, h_fine,
                      y_ws + RTI_ROW_TERM, RTI_NF, relax ? 1 : RTI_NF);
@@ -1217,7 +1230,6 @@ int rti_prepare(void)
 #endif
     for (i = 0; i < RTI_NX; ++i) nrm += dE[i] * dE[i];
     term_norm = dmax(sqrt(nrm), 1e-12);
-    info.level = E;
     write_terminal(E);
     if (shifted && rehearsal < 0) appended_stage_duals();
     for (i = 0; i < RTI_NX; ++i) l_s[i] = u_s[i] = 0.0; /* initial-state rows: set by the feedback */
