@@ -343,32 +343,43 @@ def _select_carried_facets(ws, rehearsed):
     relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
 
 
+#: _left_cap's outcomes: the level's model puts the node inside the ellipsoid (nothing copied, the
+#: solution is the one given), the node checked and inside P_fine (the solution in chk_z, chk_y),
+#: the node left the carried cap.
+MODEL_INSIDE, CHECKED_INSIDE, LEFT_CAP = 0, 1, 2
+
+
 @nb.njit(cache=True)
-def _left_cap(ws, z, y) -> bool:
-    """The solution (z (n,), y (m,), scaled) copied into (chk_z, chk_y) and its terminal node checked
-    against P_fine (check_solution over the enforced carried facets, unless the level's model puts it
-    inside the ellipsoid: inside_by_model): True when it left the carried cap, else the node within
-    ADMM's tolerance outside P_fine is projected in chk_z."""
-    _copy(ws.chk_z, z)
-    _copy(ws.chk_y, y)
+def _left_cap(ws, z, y) -> int:
+    """The terminal node of the solution (z (n,), y (m,), scaled) against P_fine: MODEL_INSIDE when
+    the level's model puts it inside the ellipsoid (inside_by_model; z, y are the solution), else
+    the solution copied into (chk_z, chk_y) and checked over the enforced carried facets
+    (check_solution): LEFT_CAP when it left the carried cap, else CHECKED_INSIDE with the node within
+    ADMM's tolerance outside P_fine projected in chk_z."""
     N = ws.us.shape[0]
     c0 = N * (ws.xs.shape[1] + ws.us.shape[1])
-    if inside_by_model(ws.fstate[F_LEVEL], ws.dE, ws.HE, ws.alpha, ws.chk_z, ws.D, c0):
-        return False
-    return check_solution(ws.chk_z, ws.D, c0, ws.xs[N], ws.yN, ws.JN,
-                          ws.geometry, ws.igeometry, ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y,
-                          ws.top_H, ws.top_h, ws.top_id, ws.check_work, ws.sel_iwork)
+    if inside_by_model(ws.fstate[F_LEVEL], ws.dE, ws.HE, ws.alpha, z, ws.D, c0):
+        return MODEL_INSIDE
+    _copy(ws.chk_z, z)
+    _copy(ws.chk_y, y)
+    if check_solution(ws.chk_z, ws.D, c0, ws.xs[N], ws.yN, ws.JN,
+                      ws.geometry, ws.igeometry, ws.facet_ids[:enforced_facets(ws.h_poly)], ws.sel_x, ws.sel_y,
+                      ws.top_H, ws.top_h, ws.top_id, ws.check_work, ws.sel_iwork):
+        return LEFT_CAP
+    return CHECKED_INSIDE
 
 
 @nb.njit(cache=True)
 def _check_terminal(ws):
     """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
-    carried cap (as RTIController._check_terminal).  The solution to use is left in (chk_z, chk_y),
-    OSQP's status of the last solve in ws.osqp_status; returns (iterations, solve time [s]) summed."""
+    carried cap (as RTIController._check_terminal).  OSQP's status of the last solve is left in
+    ws.osqp_status; returns (iterations, solve time [s]) summed and the last _left_cap outcome: the
+    solution to use is (sol_x, sol_y) after MODEL_INSIDE, else (chk_z, chk_y)."""
     xN = ws.xs[ws.us.shape[0]]
     iterations, solve_time = ws.osqp_iter[0], ws.osqp_time[0]
     for attempt in range(MAX_RESELECTIONS + 1):
-        if not _left_cap(ws, ws.sol_x, ws.sol_y) or attempt == MAX_RESELECTIONS:
+        outcome = _left_cap(ws, ws.sol_x, ws.sol_y)
+        if outcome != LEFT_CAP or attempt == MAX_RESELECTIONS:
             break
         _copy(ws.sel_ids, ws.facet_ids)
         select_facets(ws.sel_y, ws.JN, ws.sel_x, ws.geometry, ws.igeometry, ws.sel_ids, ws.facet_ids, ws.H_poly,
@@ -383,7 +394,7 @@ def _check_terminal(ws):
         ws.istate[I_RESELECTIONS] += 1
         if ws.osqp_status[0] != SOLVED:
             break
-    return iterations, solve_time
+    return iterations, solve_time, outcome
 
 
 @nb.njit(cache=True)
@@ -540,13 +551,19 @@ def feedback(ws):
         enter_recovery(ws)
     fs[F_SOLVED_L1] = fs[F_W_PATH]
     pr.used[0] = 0
+    outcome = MODEL_INSIDE
     if ist[I_PRESOLVED] and not recovering and predictor.predict(pr, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s):
         pr.used[0] = 1
-        if ws.fine and _left_cap(ws, pr.z, pr.y):  # the predicted node against P_fine, as a solver's
-            pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
+        if ws.fine:  # the predicted node against P_fine, as a solver's
+            outcome = _left_cap(ws, pr.z, pr.y)
+            if outcome == LEFT_CAP:
+                pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
     if pr.used[0]:
         status, iterations, solve_time = SOLVED, 0, 0.0
-        solved = _apply_solution(ws, ws.chk_z, ws.chk_y) if ws.fine else _apply_solution(ws, pr.z, pr.y)
+        if outcome == CHECKED_INSIDE:
+            solved = _apply_solution(ws, ws.chk_z, ws.chk_y)
+        else:
+            solved = _apply_solution(ws, pr.z, pr.y)
     else:
         native.update_bounds(ws.solver, ws.l_s, ws.u_s)
         if ist[I_PRESOLVED]:
@@ -561,9 +578,12 @@ def feedback(ws):
             _solve_warm(ws)
         status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
         if ws.fine and status == SOLVED:
-            iterations, solve_time = _check_terminal(ws)
+            iterations, solve_time, outcome = _check_terminal(ws)
             status = ws.osqp_status[0]
-            solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
+            if outcome == MODEL_INSIDE:
+                solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
+            else:
+                solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
         else:
             solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
     if solved:
