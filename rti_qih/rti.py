@@ -464,7 +464,8 @@ class RTIController:
         self.y = np.zeros(lay.m)
         self.y_ws = np.zeros(lay.m)
         self.u_apply = np.zeros(nu)
-        self._x_shape = (nx,)
+        self._u_next = np.empty(nu)  # the compiled feedback's output, allocated before the state arrives
+        self._x_shape, self._u_shape = (nx,), (nu,)
         self._x_in = np.zeros(nx)  # the measured state handed to the compiled feedback
         self.u_law = np.zeros(nu)  # scratch of the compiled fallback (the terminal law at the state)
         self.records = StepRecords(record_capacity, nx)
@@ -528,12 +529,12 @@ class RTIController:
             self._ws_address = rti_phases.workspace_address(self._ws)
             self._entry_clock = _ENTRY_CLOCK  # the entry points time themselves
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
-            x_type = rti_phases.BorrowedVector()
+            vector = rti_phases.BorrowedVector()
             self._prepare_entry = rti_phases.prepare_at.compile((ref, t0_type))
-            self._feedback_entry = rti_phases.feedback_at.compile((ref, x_type, t0_type))
+            self._feedback_entry = rti_phases.feedback_at.compile((ref, vector, vector, t0_type))
             own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
             if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
-                self._step_entry = rti_phases.step_at.compile((ref, x_type, t0_type))
+                self._step_entry = rti_phases.step_at.compile((ref, vector, vector, t0_type))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -663,12 +664,15 @@ class RTIController:
         presolve, solve the QP at the predicted state (see the module docstring)."""
         if self._ws is None:
             self._prepare(self.presolve)
-        elif self._entry_clock:  # timed inside the call
+            return
+        if self._entry_clock:  # timed inside the call
             self._prepare_entry(self._ws_address, _now_ns())
         else:
             t0 = _now_ns()
             self._prepare_entry(self._ws_address, None)
             self._istate[I_PREPARE_NS] = _now_ns() - t0
+        if self._u_next is None:  # the next feedback's output
+            self._u_next = np.empty(self._u_shape)
 
     def _prepare(self, presolve: bool) -> None:
         t0 = time.perf_counter_ns()
@@ -753,15 +757,21 @@ class RTIController:
 
     def _compiled_call(self, entry, x, t0: int) -> np.ndarray:
         """The compiled feedback (or step) entry at the measured state x, called at t0 [ns]; it
-        records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it."""
+        records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it.  Returns
+        the output array prepare() allocated (a new one when none is left: a step, or two feedbacks
+        without a preparation between), which the entry wrote the input into."""
         if not (type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape):
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
-        i = entry(self._ws_address, x, t0 if self._entry_clock else None)  # x borrowed: checked above
-        if i < 0:  # not finite (a step's preparation is done)
+        u = self._u_next
+        if u is None:
+            u = np.empty(self._u_shape)
+        i = entry(self._ws_address, x, u, t0 if self._entry_clock else None)  # x, u borrowed: checked
+        if i < 0:  # not finite (a step's preparation is done); u is unused
             as_finite_array(x, "x", self._x_shape)
+        self._u_next = None
         if not self._entry_clock:
             self._feedback_ns[i] = _now_ns() - t0
-        return self.u_apply.copy()
+        return u
 
     def _embed(self, x) -> float:
         o = self.ocp

@@ -623,9 +623,11 @@ def feedback(ws):
 # assigning the state into the workspace from Python (x_in[:] = x) costs 1-2 us when the interpreter's
 # caches are cold, as between two control steps.  The entry points therefore take a WorkspaceAt (the
 # workspace's MemInfo address as a Python int, its type in the signature) and the state as a
-# BorrowedVector (a view of the caller's float64 array without a reference), and time themselves
-# against the caller's clock reading t0 (ENTRY_CLOCK).  The caller keeps the workspace alive
-# (RTIController holds it) and checks x's type, dtype and shape before the call.
+# BorrowedVector (a view of the caller's float64 array without a reference), write the input into
+# an output vector the caller allocated before the state arrived (copying u_apply from Python costs
+# about 0.3 us more), and time themselves against the caller's clock reading t0 (ENTRY_CLOCK).  The
+# caller keeps the workspace alive (RTIController holds it) and checks x's type, dtype and shape
+# before the call.
 class WorkspaceAt(types.Type):
     """The workspace of type ``ws_type`` given by the address of its MemInfo (workspace_address),
     unboxed from a Python int as an integer."""
@@ -729,23 +731,26 @@ def prepare_at(ref, t0):
 
 
 @nb.njit(cache=True, inline="always")
-def _take_state(ws, x) -> bool:
-    """x (BorrowedVector) into ws.x_in; False when its size is not nx."""
-    if x.shape[0] != ws.x_in.shape[0]:
+def _take_state(ws, x, u) -> bool:
+    """x (BorrowedVector) into ws.x_in; False when its size is not nx or u's (the output) is not nu."""
+    if x.shape[0] != ws.x_in.shape[0] or u.shape[0] != ws.u_apply.shape[0]:
         return False
     _copy(ws.x_in, x)
     return True
 
 
 @nb.njit(cache=True)
-def feedback_at(ref, x, t0):
-    """:func:`feedback` at the state x (BorrowedVector, (nx,)) on the workspace ``ref``; t0 as for
-    :func:`prepare_at`, the record's feedback_ns.  Returns the record slot, -1 when x is not finite
-    and -2 when its size is not nx (nothing done)."""
+def feedback_at(ref, x, u, t0):
+    """:func:`feedback` at the state x (BorrowedVector, (nx,)) on the workspace ``ref``, the input
+    written to u (BorrowedVector, (nu,)) as well as ws.u_apply; t0 as for :func:`prepare_at`, the
+    record's feedback_ns.  Returns the record slot, -1 when x is not finite and -2 when its size is
+    not nx or u's not nu (nothing done)."""
     ws = _workspace_at(ref)
-    if not _take_state(ws, x):
+    if not _take_state(ws, x, u):
         return -2
     i = feedback(ws)
+    if i >= 0:
+        _copy(u, ws.u_apply)
     if t0 is not None:  # alone in its test: Numba prunes the branch when t0 is typed None
         if i >= 0:
             ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
@@ -753,19 +758,21 @@ def feedback_at(ref, x, t0):
 
 
 @nb.njit(cache=True)
-def step_at(ref, x, t0):
-    """:func:`prepare` then :func:`feedback` at x on the workspace ``ref`` (ENTRY_CLOCK only: t0 is
-    the caller's perf_counter_ns), the preparation timed into istate[I_PREPARE_NS] (what
-    RTIController.prepare records) and the record's feedback_ns the rest of the time since t0.
-    Returns as :func:`feedback_at`; the preparation is done also when x is rejected."""
+def step_at(ref, x, u, t0):
+    """:func:`prepare` then :func:`feedback` at x on the workspace ``ref``, the input written to u
+    (ENTRY_CLOCK only: t0 is the caller's perf_counter_ns), the preparation timed into
+    istate[I_PREPARE_NS] (what RTIController.prepare records) and the record's feedback_ns the rest
+    of the time since t0.  Returns as :func:`feedback_at`; the preparation is done also when x is
+    rejected."""
     ws = _workspace_at(ref)
     t_prepare = _clock_ns(ws.clock)
     prepare(ws)
     t_fed = _clock_ns(ws.clock)
     ws.istate[I_PREPARE_NS] = t_fed - t_prepare
-    if not _take_state(ws, x):
+    if not _take_state(ws, x, u):
         return -2
     i = feedback(ws)
     if i >= 0:
+        _copy(u, ws.u_apply)
         ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
     return i

@@ -371,6 +371,44 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     np.testing.assert_array_equal(rec.view("plan_xN")[-1], ctrl.xs[-1])
 
 
+@native
+def test_feedback_output_allocated_before_the_state_arrives():
+    """The compiled feedback writes its input into an array allocated by the preparation: no NumPy
+    data is allocated inside feedback() (tracemalloc's NumPy domain), yet every returned input is its
+    own array holding the input of its step (compared with a copy of u_apply taken at the step),
+    also for two feedbacks without a preparation between and for step()."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp)
+    assert ctrl.compiled
+    x = STATES[1].copy()
+    ctrl.reset(x)
+    numpy_data = tracemalloc.DomainFilter(True, np.lib.tracemalloc_domain)
+    returned, applied = [], []
+    tracemalloc.start()
+    for k in range(60):
+        ctrl.prepare()
+        before = tracemalloc.take_snapshot().filter_traces([numpy_data])
+        u = ctrl.feedback(x)
+        after = tracemalloc.take_snapshot().filter_traces([numpy_data])
+        grown = [d for d in after.compare_to(before, "traceback") if d.count_diff > 0]
+        assert not grown, f"step {k}: NumPy data allocated in feedback(): {grown[0]}"
+        returned.append(u)
+        applied.append(ctrl.u_apply.copy())
+        x = _plant(ocp, x, u)
+    tracemalloc.stop()
+    again = ctrl.feedback(x)  # no preparation since the last feedback
+    returned.append(again)
+    applied.append(ctrl.u_apply.copy())
+    for k in range(5):
+        returned.append(ctrl.step(x))
+        applied.append(ctrl.u_apply.copy())
+        x = _plant(ocp, x, returned[-1])
+    assert len({id(u) for u in returned}) == len(returned)
+    assert not any(np.shares_memory(u, ctrl.u_apply) for u in returned)
+    np.testing.assert_array_equal(np.array(returned), np.array(applied))
+    assert np.ptp(np.array(applied)[:, 0]) > 0  # the inputs differ between steps
+
+
 # -- the native build against the wheel's extension --------------------------------------------
 @built
 @pytest.mark.parametrize("presolve", [False, True])
