@@ -1,12 +1,13 @@
 """Terminal-set benchmark: the fine polytope (the default) against the linearised ellipsoid row, in one run.
 
 For each configuration (A-realtime, A-paper, B-paper) both controllers run the four Table 1 closed
-loops (10 s) once to warm up, then ``--repeats`` rounds in which the two alternate (ellipsoid,
-polytope, ellipsoid, ...), so the machine's noise falls on both alike.  Every step's prepare and
+loops (10 s) once to warm up, then ``--repeats`` rounds in which they alternate (ellipsoid,
+polytope, ..., then the reverse order in the next round), so the machine's noise falls on both alike.  Every step's prepare and
 feedback are timed with time.perf_counter_ns (RTIController.records).  Reported per terminal set:
 total latency p50 / p99 / max [us], OSQP iterations, the largest predicted terminal level E(x_N) /
 alpha of any plan, the closed-loop costs, the within-step re-selections of the polytope's facets;
-and the ratios to the ellipsoid of the p50 and p99 latency.  The ellipsoid and the polytope run the
+and the ratios to the ellipsoid of the p50 and p99 latency, over all rounds and (by_round) the
+median of each round's ratio.  The ellipsoid and the polytope run the
 compiled phases (the default); ``polytope_8_python`` is the default polytope on the Python
 implementation of the phases (``compiled=False``), with its ratio to the compiled polytope.  With
 ``--carried 4,8,16`` the compiled polytope runs once per facet count (the trade-off table of
@@ -47,6 +48,19 @@ def _loops(ctrl, ocp, states) -> dict:
             "reselections": ctrl._reselections - r0}
 
 
+def _ratios_by_round(runs, ellipsoid_runs) -> dict:
+    """The p50 and p99 latency ratios to the ellipsoid of each round (the two measured minutes apart
+    at most), and their medians: a machine whose speed drifts between rounds moves the pooled ratio,
+    not these."""
+    out = {}
+    for q, pct in (("p50", 50), ("p99", 99)):
+        rounds = [float(np.percentile(r["total"], pct) / np.percentile(e["total"], pct))
+                  for r, e in zip(runs, ellipsoid_runs)]
+        out[q] = float(np.median(rounds))
+        out[f"{q}_rounds"] = rounds
+    return out
+
+
 def run(config: str, repeats: int, carried: list[int]) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg)
@@ -58,9 +72,10 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
     for c in ctrls.values():  # warm-up: compilation, caches
         _loops(c, ocp, states)
     acc = {name: [] for name in ctrls}
-    for _ in range(repeats):
-        for name, c in ctrls.items():
-            acc[name].append(_loops(c, ocp, states))
+    names = list(ctrls)
+    for r in range(repeats):  # the order reversed every other round: no set always follows another
+        for name in (names if r % 2 == 0 else names[::-1]):
+            acc[name].append(_loops(ctrls[name], ocp, states))
     out = {"config": config, "N": ocp.N, "alpha": ocp.terminal.alpha, "terminal_sets": {}}
     for name, runs in acc.items():
         total = np.concatenate([r["total"] for r in runs])
@@ -81,6 +96,7 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
         d["compiled"] = ctrls[name].compiled
         if name != "ellipsoid":
             d["ratio_to_ellipsoid"] = {q: d["latency_us"][q] / ell[q] for q in ("p50", "p99")}
+            d["ratio_to_ellipsoid_by_round"] = _ratios_by_round(acc[name], acc["ellipsoid"])
     if "polytope_8" in sets:
         compiled = sets["polytope_8"]["latency_us"]
         sets["polytope_8_python"]["ratio_to_compiled_polytope"] = {
