@@ -21,13 +21,15 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.experimental import structref
 
 from codegen.c_export import export_c
 from rti_qih.osqp_build import c_compiler
 from rti_qih.rti import RTIController, StepRecords
-from rti_qih.rti_phases import new_struct
+from rti_qih.rti_phases import (ENTRY_CLOCK, BorrowedVector, WorkspaceAt, _clock_ns, _copy, _finite_sum,
+                                _workspace_at, new_struct, workspace_address)
 from rti_qih.validation import as_finite_array
 
 
@@ -40,6 +42,9 @@ class RTIInfo(ctypes.Structure):
                 ("slack_l1", ctypes.c_double), ("presolve_iterations", ctypes.c_int),
                 ("predicted", ctypes.c_int)]
 
+
+_now_ns = time.perf_counter_ns
+_FLOAT64 = np.dtype(np.float64)
 
 #: The Makefile's OPT for a library built and run on this machine.
 HOST_OPT = "-O3 -march=native"
@@ -83,9 +88,9 @@ class _Recorder(structref.StructRefProxy):
 
 structref.define_boxing(_RecorderType, _Recorder)
 
-_RECORDER_FIELDS = ("info_i32", "info_f64", "int_at", "float_at", "nodes", "count", "prepare_ns", "feedback_ns", "status", "osqp_status",
-                    "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations",
-                    "predicted")
+_RECORDER_FIELDS = ("info_i32", "info_f64", "int_at", "float_at", "nodes", "x", "clock", "pending_prepare_ns",
+                    "count", "prepare_ns", "feedback_ns", "status", "osqp_status", "iterations", "slack", "projection",
+                    "plan_xN", "slack_l1", "presolve_iterations", "predicted")
 _INFO_INT = ("status", "osqp_status", "iterations", "presolve_iterations", "predicted")
 _INFO_FLOAT = ("slack", "projection", "slack_l1")
 
@@ -113,6 +118,68 @@ def _record(r, prepare_ns, feedback_ns):
     r.count[0] += 1
 
 
+# -- the phases as one compiled call each -----------------------------------------------------
+# Called through ctypes, with the state's finiteness checked, copied into the library's buffer and
+# the input copied out by NumPy, the C feedback cost about 6 us more than the bare rti_feedback
+# (split feedback, A-realtime).  The entries below call the library's functions through their
+# addresses (arguments, not constants: Numba's cache stays valid), take the recorder by address
+# (rti_phases.WorkspaceAt) and the state and output as borrowed vectors, and time themselves from
+# the caller's perf_counter_ns reading where that is the C library's clock (rti_phases.ENTRY_CLOCK).
+#: _feedback_at's code for a non-finite state (rti_feedback not called).
+NOT_FINITE = -(1 << 30)
+
+
+@nb.extending.intrinsic
+def _call_prepare(typingctx, address):
+    """int rti_prepare(void) at ``address`` (intp)."""
+    def codegen(context, builder, sig, args):
+        fnty = ir.FunctionType(ir.IntType(32), [])
+        return builder.call(builder.inttoptr(args[0], fnty.as_pointer()), [])
+
+    return types.int32(address), codegen
+
+
+@nb.extending.intrinsic
+def _call_feedback(typingctx, address, x, u):
+    """int rti_feedback(const double *x, double *u) at ``address`` (intp), on the data of the
+    contiguous float64 vectors x and u."""
+    def codegen(context, builder, sig, args):
+        dp = ir.DoubleType().as_pointer()
+        fnty = ir.FunctionType(ir.IntType(32), [dp, dp])
+        xa = context.make_array(sig.args[1])(context, builder, args[1])
+        ua = context.make_array(sig.args[2])(context, builder, args[2])
+        return builder.call(builder.inttoptr(args[0], fnty.as_pointer()), [xa.data, ua.data])
+
+    return types.int32(address, x, u), codegen
+
+
+@nb.njit(cache=True)
+def _prepare_at(address, ref, t0):
+    """rti_prepare at ``address`` (the recorder ``ref``, WorkspaceAt); with t0 an integer
+    (perf_counter_ns, ENTRY_CLOCK) its time since t0 kept for the next record; returns its code."""
+    r = _workspace_at(ref)
+    code = _call_prepare(address)
+    if t0 is not None:
+        r.pending_prepare_ns[0] = _clock_ns(r.clock) - t0
+    return code
+
+
+@nb.njit(cache=True)
+def _feedback_at(address, ref, x, u, t0):
+    """rti_feedback at ``address`` on the state x (BorrowedVector (nx,), copied into the recorder's
+    contiguous r.x), the input written to u (a contiguous (nu,) array), the step recorded with t0 as
+    for :func:`_prepare_at` (None: the caller records).  Returns rti_feedback's status, or NOT_FINITE
+    (nothing done) when x is not finite."""
+    r = _workspace_at(ref)
+    if not _finite_sum(x):
+        return NOT_FINITE
+    _copy(r.x, x)
+    code = _call_feedback(address, r.x, u)
+    if t0 is not None:
+        _record(r, r.pending_prepare_ns[0], _clock_ns(r.clock) - t0)
+    return code
+
+
 class CController:
     """The C controller exported from ``controller`` (an RTIController), in the Python loop.
 
@@ -121,7 +188,8 @@ class CController:
     Makefile's own default, ``-O3``, is portable; floating point stays unfused either way, so the
     results are the same bit for bit).  The Python controller is kept as
     :attr:`reference` for the start-up SQP.  :attr:`records` has the fields of the Python
-    controller's (prepare_ns and feedback_ns measured around the ctypes calls).
+    controller's (prepare_ns and feedback_ns: the times of the prepare() and feedback() calls, from
+    their start to the C function's return).
     """
 
     def __init__(self, controller: RTIController, folder=None, record_capacity: int = 20000):
@@ -162,14 +230,11 @@ class CController:
         lib.rti_init.argtypes = []
         lay = controller.layout
         self.nx, self.nu, self.N, self.m = lay.nx, lay.nu, lay.N, lay.m
-        self._x = np.zeros(self.nx)
-        self._u = np.zeros(self.nu)
-        self._x_ptr, self._u_ptr = _ptr(self._x), _ptr(self._u)
-        self._prepare, self._feedback = lib.rti_prepare, lib.rti_feedback  # bound once (attribute lookups)
+        self._x_shape = (self.nx,)
+        self._u_next = np.empty(self.nu)  # the next feedback's output, allocated before the state arrives
         self._info = lib.rti_status().contents
         self.records = StepRecords(record_capacity, self.nx)
         self.startup = None
-        self._prepare_ns = 0
         # views of the C controller's memory (static storage: fixed for the library's lifetime)
         self._nodes = np.ctypeslib.as_array((ctypes.c_double * ((self.N + 1) * self.nx)).from_address(lib.rti_nodes()))
         size = ctypes.sizeof(RTIInfo)
@@ -180,12 +245,25 @@ class CController:
             "info_f64": np.ctypeslib.as_array((ctypes.c_double * (size // 8)).from_address(info)),
             "int_at": np.array([getattr(RTIInfo, f).offset // 4 for f in _INFO_INT]),
             "float_at": np.array([getattr(RTIInfo, f).offset // 8 for f in _INFO_FLOAT]),
-            "nodes": self._nodes, "count": rec.count_array, "prepare_ns": rec.prepare_ns,
+            "nodes": self._nodes, "x": np.zeros(self.nx),
+            "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64),
+            "pending_prepare_ns": np.zeros(1, dtype=np.int64), "count": rec.count_array, "prepare_ns": rec.prepare_ns,
             "feedback_ns": rec.feedback_ns, "status": rec.status, "osqp_status": rec.osqp_status,
             "iterations": rec.iterations, "slack": rec.slack, "projection": rec.projection, "plan_xN": rec.plan_xN,
             "slack_l1": rec.slack_l1, "presolve_iterations": rec.presolve_iterations,
             "predicted": rec.predicted}
         self._recorder = new_struct(_RecorderType, _RECORDER_FIELDS, self._recorder_arrays)
+        self._pending_prepare_ns = self._recorder_arrays["pending_prepare_ns"]
+        # the compiled calls of rti_prepare and rti_feedback ("the phases as one compiled call each")
+        ref = WorkspaceAt(nb.typeof(self._recorder))
+        self._recorder_address = workspace_address(self._recorder)
+        self._entry_clock = ENTRY_CLOCK
+        t0_type = types.int64 if ENTRY_CLOCK else types.none
+        vector = BorrowedVector()
+        self._prepare_address = ctypes.cast(lib.rti_prepare, ctypes.c_void_p).value
+        self._feedback_address = ctypes.cast(lib.rti_feedback, ctypes.c_void_p).value
+        self._prepare_entry = _prepare_at.compile((types.intp, ref, t0_type))
+        self._feedback_entry = _feedback_at.compile((types.intp, ref, vector, vector, t0_type))
         self._check(lib.rti_init(), "rti_init")
 
     @staticmethod
@@ -239,23 +317,34 @@ class CController:
 
     # -- phases ---------------------------------------------------------------------------
     def prepare(self) -> None:
-        t0 = time.perf_counter_ns()
-        code = self._prepare()
-        self._prepare_ns = time.perf_counter_ns() - t0
-        self._check(code, "rti_prepare")
+        t0 = _now_ns()
+        if self._entry_clock:  # timed inside the call
+            code = self._prepare_entry(self._prepare_address, self._recorder_address, t0)
+        else:
+            code = self._prepare_entry(self._prepare_address, self._recorder_address, None)
+            self._pending_prepare_ns[0] = _now_ns() - t0
+        if code != 0:
+            self._check(code, "rti_prepare")
+        if self._u_next is None:  # the next feedback's output
+            self._u_next = np.empty(self.nu)
 
     def feedback(self, x) -> np.ndarray:
         """Feedback at the measured state x (nx,); returns u (nu,).  Raises ValueError for a
         wrong shape or a non-finite state (as the Python controller)."""
-        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x.shape
-                and math.isfinite(x.sum())):
-            x = as_finite_array(x, "x", (self.nx,))  # the slow path names what is wrong
-        self._x[:] = x
-        t0 = time.perf_counter_ns()
-        self._feedback(self._x_ptr, self._u_ptr)
-        elapsed = time.perf_counter_ns() - t0
-        _record(self._recorder, self._prepare_ns, elapsed)
-        return self._u.copy()
+        t0 = _now_ns()
+        if not (type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape):
+            x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
+        u = self._u_next
+        if u is None:  # a step, or a second feedback without a preparation
+            u = np.empty(self.nu)
+        code = self._feedback_entry(self._feedback_address, self._recorder_address, x, u,
+                                    t0 if self._entry_clock else None)  # x, u borrowed: checked
+        if code == NOT_FINITE:
+            as_finite_array(x, "x", self._x_shape)  # raises
+        self._u_next = None
+        if not self._entry_clock:
+            _record(self._recorder, self._pending_prepare_ns[0], _now_ns() - t0)
+        return u
 
     def step(self, x) -> np.ndarray:
         self.prepare()

@@ -1,13 +1,17 @@
 """The exported C controller (codegen/c_export.py) against the Python RTI, step by step."""
+import ctypes
 import json
 import math
 import os
 import re
 import subprocess
+import time
+import tracemalloc
 
 import numpy as np
 import pytest
 
+from rti_qih import c_harness
 from rti_qih.c_harness import CController, build, compiler, lockstep
 from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
@@ -241,7 +245,8 @@ def test_bad_state_is_rejected_and_the_input_stays_in_U(pair):
         c.feedback(np.array([np.nan, 0.0, 0.0, 0.0]))
     x = np.array([math.inf, 0.0, 0.0, 0.0])
     u = np.zeros(2)
-    code = c.lib.rti_feedback(x.ctypes.data_as(c._x_ptr.__class__), u.ctypes.data_as(c._x_ptr.__class__))
+    double_p = ctypes.POINTER(ctypes.c_double)
+    code = c.lib.rti_feedback(x.ctypes.data_as(double_p), u.ctypes.data_as(double_p))
     assert code == -3
     assert np.all(np.isfinite(u)) and np.all(u >= ocp.u_min) and np.all(u <= ocp.u_max)
     assert np.all(np.isfinite(c.feedback(STATES[0])))
@@ -278,6 +283,72 @@ def test_static_workspace_and_bench_main(pair):
     out = subprocess.run([str(c.folder / "rti_bench"), "10", "20"], capture_output=True, text=True, check=True)
     result = json.loads(out.stdout)
     assert result["steps"] == 10 and all(s == 1 for s in result["status"])
+
+
+def test_harness_calls_are_compiled_timed_and_allocate_nothing(pair):
+    """CController's prepare and feedback are one compiled call each (c_harness._prepare_at,
+    _feedback_at): no NumPy data allocated inside feedback() (tracemalloc's NumPy domain; the output
+    is allocated by the preparation), every returned input its own array, each step recorded with
+    both phases' times, at most the time measured around the calls, and a strided state gives the
+    same input as its contiguous copy."""
+    ocp, python, c = pair
+    pc = time.perf_counter_ns
+    numpy_data = tracemalloc.DomainFilter(True, np.lib.tracemalloc_domain)
+    c.reset(STATES[2])
+    x = STATES[2].copy()
+    outer, returned = [], []
+    tracemalloc.start()
+    for k in range(30):
+        t0 = pc()
+        c.prepare()
+        t1 = pc()
+        before = tracemalloc.take_snapshot().filter_traces([numpy_data])
+        t2 = pc()
+        u = c.feedback(x)
+        t3 = pc()
+        after = tracemalloc.take_snapshot().filter_traces([numpy_data])
+        assert not [d for d in after.compare_to(before, "traceback") if d.count_diff > 0], f"step {k}"
+        outer.append((t1 - t0, t3 - t2))
+        returned.append(u)
+        x_next = np.empty_like(x)
+        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, x_next)
+        x = x_next
+    tracemalloc.stop()
+    rec = c.records
+    assert rec.count == 30
+    prepare_ns, feedback_ns = rec.view("prepare_ns"), rec.view("feedback_ns")
+    assert np.all(prepare_ns > 0) and np.all(feedback_ns > 0)
+    assert np.all(prepare_ns <= np.array(outer)[:, 0]) and np.all(feedback_ns <= np.array(outer)[:, 1])
+    assert len({id(u) for u in returned}) == len(returned)
+    np.testing.assert_array_equal(rec.view("plan_xN")[-1], c.plan[0][-1])
+    inputs = []
+    for state in (np.ascontiguousarray(STATES[3]), np.repeat(STATES[3], 2)[::2]):  # contiguous, strided
+        c.reset(STATES[3])
+        inputs.append(c.step(state))
+    np.testing.assert_array_equal(inputs[0], inputs[1])
+
+
+def test_harness_without_the_c_clock(monkeypatch):
+    """Where perf_counter is not the C library's clock (rti_phases.ENTRY_CLOCK false), the harness's
+    entries are compiled with t0 None and CController times the phases itself: the same inputs as
+    the timed harness, every phase timed."""
+    ocp = robot_problem("A", "realtime")
+    timed = CController(RTIController(ocp))
+    monkeypatch.setattr(c_harness, "ENTRY_CLOCK", False)
+    untimed = CController(RTIController(ocp))
+    assert not untimed._entry_clock
+    for c in (timed, untimed):
+        c.reset(STATES[1])
+    x = STATES[1].copy()
+    for k in range(10):
+        u = timed.step(x)
+        np.testing.assert_array_equal(u, untimed.step(x))
+        x_next = np.empty_like(x)
+        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, x_next)
+        x = x_next
+    assert untimed.records.count == 10
+    for name in ("prepare_ns", "feedback_ns"):
+        assert np.all(untimed.records.view(name) > 0), name
 
 
 def test_export_command_line(tmp_path):
