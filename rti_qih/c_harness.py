@@ -27,7 +27,7 @@ from numba.experimental import structref
 
 from codegen.c_export import export_c
 from rti_qih.osqp_build import c_compiler
-from rti_qih.rti import RTIController, StepRecords
+from rti_qih.rti import _FLOAT64, RTIController, StepRecords, _now_ns
 from rti_qih.rti_phases import (ENTRY_CLOCK, BorrowedVector, WorkspaceAt, _clock_ns, _copy, _finite_sum,
                                 _workspace_at, new_struct, workspace_address)
 from rti_qih.validation import as_finite_array
@@ -42,9 +42,6 @@ class RTIInfo(ctypes.Structure):
                 ("slack_l1", ctypes.c_double), ("presolve_iterations", ctypes.c_int),
                 ("predicted", ctypes.c_int)]
 
-
-_now_ns = time.perf_counter_ns
-_FLOAT64 = np.dtype(np.float64)
 
 #: The Makefile's OPT for a library built and run on this machine.
 HOST_OPT = "-O3 -march=native"
@@ -120,11 +117,12 @@ def _record(r, prepare_ns, feedback_ns):
 
 # -- the phases as one compiled call each -----------------------------------------------------
 # Called through ctypes, with the state's finiteness checked, copied into the library's buffer and
-# the input copied out by NumPy, the C feedback cost about 6 us more than the bare rti_feedback
-# (split feedback, A-realtime).  The entries below call the library's functions through their
-# addresses (arguments, not constants: Numba's cache stays valid), take the recorder by address
-# (rti_phases.WorkspaceAt) and the state and output as borrowed vectors, and time themselves from
-# the caller's perf_counter_ns reading where that is the C library's clock (rti_phases.ENTRY_CLOCK).
+# the input copied out by NumPy, the C feedback cost about 7.8 us more than the rti_feedback call
+# inside it (split feedback p50 19.6 against 11.8 us, A-realtime).  The entries below call the
+# library's functions through their addresses (arguments, not constants: Numba's cache stays
+# valid), take the recorder by address (rti_phases.WorkspaceAt) and the state and output as
+# borrowed vectors, and time themselves from the caller's perf_counter_ns reading where that is the
+# C library's clock (rti_phases.ENTRY_CLOCK).
 #: _feedback_at's code for a non-finite state (rti_feedback not called).
 NOT_FINITE = -(1 << 30)
 

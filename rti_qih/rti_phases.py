@@ -369,6 +369,15 @@ def _left_cap(ws, z, y) -> int:
     return CHECKED_INSIDE
 
 
+@nb.njit(cache=True, inline="always")
+def _checked_solution(ws, outcome, z, y):
+    """The solution to apply after _left_cap's ``outcome`` on (z, y): (z, y) itself after
+    MODEL_INSIDE (nothing was copied), else its checked copy (chk_z, chk_y)."""
+    if outcome == MODEL_INSIDE:
+        return z, y
+    return ws.chk_z, ws.chk_y
+
+
 @nb.njit(cache=True)
 def _check_terminal(ws):
     """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
@@ -560,10 +569,8 @@ def feedback(ws):
                 pr.used[0] = 0  # it left the carried cap: the ADMM continuation reselects
     if pr.used[0]:
         status, iterations, solve_time = SOLVED, 0, 0.0
-        if outcome == CHECKED_INSIDE:
-            solved = _apply_solution(ws, ws.chk_z, ws.chk_y)
-        else:
-            solved = _apply_solution(ws, pr.z, pr.y)
+        z, y = _checked_solution(ws, outcome, pr.z, pr.y)
+        solved = _apply_solution(ws, z, y)
     else:
         native.update_bounds(ws.solver, ws.l_s, ws.u_s)
         if ist[I_PRESOLVED]:
@@ -577,15 +584,12 @@ def feedback(ws):
         else:
             _solve_warm(ws)
         status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
+        outcome = MODEL_INSIDE
         if ws.fine and status == SOLVED:
             iterations, solve_time, outcome = _check_terminal(ws)
             status = ws.osqp_status[0]
-            if outcome == MODEL_INSIDE:
-                solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
-            else:
-                solved = status == SOLVED and _apply_solution(ws, ws.chk_z, ws.chk_y)
-        else:
-            solved = status == SOLVED and _apply_solution(ws, ws.sol_x, ws.sol_y)
+        z, y = _checked_solution(ws, outcome, ws.sol_x, ws.sol_y)
+        solved = status == SOLVED and _apply_solution(ws, z, y)
     if solved:
         ist[I_STATUS] = status
         if not _at(ws, ws.exact_weights) and violation <= ws.recovery_threshold:

@@ -2,14 +2,15 @@
 
 For each configuration (A-realtime, A-paper, B-paper) both controllers run the four Table 1 closed
 loops (10 s) once to warm up, then ``--repeats`` rounds in which they alternate (ellipsoid,
-polytope, ..., then the reverse order in the next round), so the machine's noise falls on both alike.  Every step's prepare and
-feedback are timed with time.perf_counter_ns (RTIController.records).  Reported per terminal set:
-total latency p50 / p99 / max [us], OSQP iterations, the largest predicted terminal level E(x_N) /
-alpha of any plan, the closed-loop costs, the within-step re-selections of the polytope's facets;
-and the ratios to the ellipsoid of the p50 and p99 latency, over all rounds and (by_round) the
-median of each round's ratio.  The ellipsoid and the polytope run the
-compiled phases (the default); ``polytope_8_python`` is the default polytope on the Python
-implementation of the phases (``compiled=False``), with its ratio to the compiled polytope.  With
+polytope, ..., then the reverse order in the next round), so the machine's noise falls on both
+alike.  Every step's prepare and feedback are timed with time.perf_counter_ns
+(RTIController.records).  Reported per terminal set: total latency p50 / p99 / max [us], OSQP
+iterations, the largest predicted terminal level E(x_N) / alpha of any plan, the closed-loop costs,
+the within-step re-selections of the polytope's facets; and the ratios to the ellipsoid of the p50
+and p99 latency, over all rounds and (by_round) the median of each round's ratio.  The ellipsoid
+and the polytope run the compiled phases (the default); ``polytope_8_python`` is the default
+polytope on the Python implementation of the phases (``compiled=False``), with its ratio to the
+compiled polytope.  With
 ``--carried 4,8,16`` the compiled polytope runs once per facet count (the trade-off table of
 docs/polytope.md).
 
