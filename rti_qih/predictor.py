@@ -17,8 +17,17 @@ the Schur complement S = A_a P^-1 A_a' (dense Cholesky, same pivot test: a degen
 rank-deficient active set gives no predictor):  dy_a = -S^-1 db,  dz = -P^-1 A_a' dy_a.  It keeps
 Z = dz/db (n, nx) and Y = dy_a/db (|a|, nx).
 
+The set-up also forms the products the feedback's test needs as affine maps of d, the change of the
+initial-state bounds (P, A and q do not change before the feedback):
+
+    A z = A z* + (A Z) d,   P z = P z* + (P Z) d,   A'y = A_a' y*_a + (A_a' Y) d,
+
+dense (m or n rows by nx), so that the feedback reads contiguous rows instead of the sparse P and A
+with their indices (cold, between two samples, A-realtime: about 1.1 us for the whole prediction
+and test, against 1.7 us through the sparse products).
+
 :func:`predict` (in the feedback) forms z = z* + Z d, y_a = y*_a + Y d, y = 0 off the active set,
-with d the change of the initial-state bounds, and accepts it only when it passes OSQP's own
+and the three products from the maps, and accepts the point only when it passes OSQP's own
 termination test (OSQP 1.x, src/auxil.c, unscaled criterion as with scaling=0) for the point
 ztilde = the active bound on active rows, the projection of A z onto [l, u] on the others:
   - y in the normal cone of [l, u] at ztilde: an active row's dual keeps its sign (zero allowed),
@@ -31,7 +40,10 @@ These are exactly the conditions under which OSQP reports "solved" (OSQP's retur
 normal cone of its z by the ADMM projection; it checks the gap when check_dualgap is set, the
 default, and this test checks it always).  An accepted (z, y) is therefore a solution of the
 feedback's QP to the same tolerance as one OSQP returns: the active set, the factorisations and
-their rounding only decide how often the test passes, never what a passed point means.  A point that
+their rounding only decide how often the test passes, never what a passed point means.  (The maps
+hold the products of P and A with the very Z, Y, z*, y*_a the point is formed from, so they are
+exact whatever the accuracy of the sensitivity; they differ from the direct sparse products by
+rounding, relative 1e-16 against the tolerances' 1e-3.)  A point that
 fails is discarded (the feedback continues ADMM from the presolve's iterates, as without the
 predictor).
 
@@ -79,7 +91,7 @@ structref.define_boxing(PredictorType, Predictor)
 FIELDS = ("nx", "P_indptr", "P_indices", "A_indptr", "A_indices", "row_ptr", "row_col", "row_pos",
           "block_start", "col_block", "eps_abs", "eps_rel",
           "L", "n_active", "active", "row_kind", "block_rows", "block_count", "block_mark", "W", "S", "S_first", "Y", "Z",
-          "z_base", "y_base", "l_base", "z", "y", "Az", "Aty", "Pz", "used")
+          "z_base", "y_base", "l_base", "d", "Az_base", "AZ", "Pz_base", "PZ", "Aty_base", "AtY", "z", "y", "used")
 
 
 def p_blocks(P_indptr: np.ndarray, P_indices: np.ndarray) -> np.ndarray:
@@ -111,8 +123,10 @@ def predictor_values(layout, eps_abs: np.ndarray, eps_rel: np.ndarray) -> dict:
             "block_count": np.zeros(nb_, dtype=np.int64), "block_mark": np.zeros(nb_, dtype=np.int64),
             "W": np.zeros((n, n)), "S": np.zeros((n, n)), "S_first": np.zeros(n, dtype=np.int64),
             "Y": np.zeros((n, nx)), "Z": np.zeros((n, nx)),
-            "z_base": np.zeros(n), "y_base": np.zeros(n), "l_base": np.zeros(nx), "z": np.zeros(n), "y": np.zeros(m),
-            "Az": np.zeros(m), "Aty": np.zeros(n), "Pz": np.zeros(n), "used": np.zeros(1, dtype=np.int64)}
+            "z_base": np.zeros(n), "y_base": np.zeros(n), "l_base": np.zeros(nx), "d": np.zeros(nx),
+            "Az_base": np.zeros(m), "AZ": np.zeros((m, nx)), "Pz_base": np.zeros(n), "PZ": np.zeros((n, nx)),
+            "Aty_base": np.zeros(n), "AtY": np.zeros((n, nx)), "z": np.zeros(n), "y": np.zeros(m),
+            "used": np.zeros(1, dtype=np.int64)}
 
 
 @nb.njit(cache=True)
@@ -278,80 +292,120 @@ def setup(pr, z, y, Px, Ax, l, u) -> int:
         pr.z_base[c] = z[c]
     for i in range(nx):
         pr.l_base[i] = l[i]
+    affine_maps(pr, k, Px, Ax)
     pr.n_active[0] = k
     return k
 
 
 @nb.njit(cache=True)
-def predict(pr, Px, Ax, q, l, u) -> bool:
-    """The predicted solution (pr.z (n,), pr.y (m,)) of the QP (Px, Ax, q, l, u) whose initial-state
-    bounds moved since :func:`setup`; True when it passes OSQP's termination test (module docstring).
-    (pr.used is the caller's: 1 when the step applied the prediction.)"""
+def affine_maps(pr, k, Px, Ax):
+    """A z, P z (P upper triangular, the symmetric product) and A'y of the prediction as affine maps of
+    d (module docstring): (Az_base (m,), AZ (m, nx)), (Pz_base, PZ), (Aty_base, AtY) from z_base, Z and
+    the k active rows' y_base, Y; and the prediction's duals y set to 0 (:func:`predict` writes only the
+    active rows)."""
+    n, m, nx = pr.z.shape[0], pr.y.shape[0], pr.nx
+    z_base, Z, y_base, Y = pr.z_base, pr.Z, pr.y_base, pr.Y
+    Az_base, AZ, Pz_base, PZ, Aty_base, AtY = pr.Az_base, pr.AZ, pr.Pz_base, pr.PZ, pr.Aty_base, pr.AtY
+    A_indptr, A_indices, P_indptr, P_indices = pr.A_indptr, pr.A_indices, pr.P_indptr, pr.P_indices
+    for r in range(m):
+        Az_base[r] = 0.0
+        pr.y[r] = 0.0
+        for i in range(nx):
+            AZ[r, i] = 0.0
+    for c in range(n):
+        Pz_base[c] = 0.0
+        Aty_base[c] = 0.0
+        for i in range(nx):
+            PZ[c, i] = 0.0
+            AtY[c, i] = 0.0
+    for c in range(n):
+        for p in range(A_indptr[c], A_indptr[c + 1]):
+            r, v = A_indices[p], Ax[p]
+            Az_base[r] += v * z_base[c]
+            for i in range(nx):
+                AZ[r, i] += v * Z[c, i]
+        for p in range(P_indptr[c], P_indptr[c + 1]):
+            r, v = P_indices[p], Px[p]
+            Pz_base[r] += v * z_base[c]
+            for i in range(nx):
+                PZ[r, i] += v * Z[c, i]
+            if r != c:
+                Pz_base[c] += v * z_base[r]
+                for i in range(nx):
+                    PZ[c, i] += v * Z[r, i]
+    active, row_ptr, row_col, row_pos = pr.active, pr.row_ptr, pr.row_col, pr.row_pos
+    for a in range(k):
+        r = active[a]
+        for p in range(row_ptr[r], row_ptr[r + 1]):
+            c, v = row_col[p], Ax[row_pos[p]]
+            Aty_base[c] += v * y_base[a]
+            for i in range(nx):
+                AtY[c, i] += v * Y[a, i]
+
+
+@nb.njit(cache=True)
+def predict(pr, q, l, u) -> bool:
+    """The predicted solution (pr.z (n,), pr.y (m,), formed whenever there is a predictor) of the QP
+    of :func:`setup` whose initial-state bounds moved to l[:nx] = u[:nx] since (its q, l and u given;
+    P and A as at the set-up); True when it passes OSQP's termination test (module docstring).  (pr.used is the caller's: 1 when the step
+    applied the prediction.)"""
     k = pr.n_active[0]
     if k == 0:
         return False
     nx, n, m = pr.nx, pr.z.shape[0], pr.y.shape[0]
-    z, y, Z, Y, z_base, y_base, l_base = pr.z, pr.y, pr.Z, pr.Y, pr.z_base, pr.y_base, pr.l_base
+    z, y, Z, Y, z_base, y_base, l_base, d = pr.z, pr.y, pr.Z, pr.Y, pr.z_base, pr.y_base, pr.l_base, pr.d
     row_kind, active = pr.row_kind, pr.active
-    A_indptr, A_indices, P_indptr, P_indices = pr.A_indptr, pr.A_indices, pr.P_indptr, pr.P_indices
+    Az_base, AZ, Pz_base, PZ, Aty_base, AtY = pr.Az_base, pr.AZ, pr.Pz_base, pr.PZ, pr.Aty_base, pr.AtY
+    for i in range(nx):
+        d[i] = l[i] - l_base[i]
     for c in range(n):
         acc = z_base[c]
         for i in range(nx):
-            acc += Z[c, i] * (l[i] - l_base[i])
+            acc += Z[c, i] * d[i]
         z[c] = acc
-    for r in range(m):
-        y[r] = 0.0
+    same_set = True
     for a in range(k):
         acc = y_base[a]
         for i in range(nx):
-            acc += Y[a, i] * (l[i] - l_base[i])
+            acc += Y[a, i] * d[i]
         r = active[a]
         kind = row_kind[r]
         if (kind == UPPER and acc < 0.0) or (kind == LOWER and acc > 0.0):
-            return False  # the active set changed
+            same_set = False  # the active set changed
         y[r] = acc
-    # A z, A'y, P z (P upper triangular, symmetric product)
-    Az, Aty, Pz = pr.Az, pr.Aty, pr.Pz
-    for r in range(m):
-        Az[r] = 0.0
-    for c in range(n):
-        Pz[c] = 0.0
-    for c in range(n):
-        acc = 0.0
-        for p in range(A_indptr[c], A_indptr[c + 1]):
-            r = A_indices[p]
-            Az[r] += Ax[p] * z[c]
-            acc += Ax[p] * y[r]
-        Aty[c] = acc
-    for c in range(n):
-        for p in range(P_indptr[c], P_indptr[c + 1]):
-            r = P_indices[p]
-            Pz[r] += Px[p] * z[c]
-            if r != c:
-                Pz[c] += Px[p] * z[r]
-    # primal residual against ztilde, duality-gap support term
+    if not same_set:
+        return False
+    # primal residual against ztilde (A z from its map), duality-gap support term
     prim, norm_Az, norm_zt, support = 0.0, 0.0, 0.0, 0.0
     for r in range(m):
+        Az = Az_base[r]
+        for i in range(nx):
+            Az += AZ[r, i] * d[i]
         kind = row_kind[r]
         if kind == UPPER:
             zt = u[r]
             support += u[r] * y[r]
         elif kind == INACTIVE:
-            zt = min(max(Az[r], l[r]), u[r])
+            zt = min(max(Az, l[r]), u[r])
         else:  # equality (l = u) or lower-active (y <= 0): u'max(y, 0) + l'min(y, 0) = l y
             zt = l[r]
             support += l[r] * y[r]
-        prim = max(prim, abs(Az[r] - zt))
-        norm_Az = max(norm_Az, abs(Az[r]))
+        prim = max(prim, abs(Az - zt))
+        norm_Az = max(norm_Az, abs(Az))
         norm_zt = max(norm_zt, abs(zt))
+    # the dual residual (P z and A'y from their maps)
     dual, norm_q, norm_Aty, norm_Pz, zPz, qz = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for c in range(n):
-        dual = max(dual, abs(Pz[c] + q[c] + Aty[c]))
+        zc, Pz, Aty = z[c], Pz_base[c], Aty_base[c]
+        for i in range(nx):
+            Pz += PZ[c, i] * d[i]
+            Aty += AtY[c, i] * d[i]
+        dual = max(dual, abs(Pz + q[c] + Aty))
         norm_q = max(norm_q, abs(q[c]))
-        norm_Aty = max(norm_Aty, abs(Aty[c]))
-        norm_Pz = max(norm_Pz, abs(Pz[c]))
-        zPz += Pz[c] * z[c]
-        qz += q[c] * z[c]
+        norm_Aty = max(norm_Aty, abs(Aty))
+        norm_Pz = max(norm_Pz, abs(Pz))
+        zPz += Pz * zc
+        qz += q[c] * zc
     eps_abs, eps_rel = pr.eps_abs[0], pr.eps_rel[0]
     if not prim < eps_abs + eps_rel * max(norm_Az, norm_zt):
         return False

@@ -826,7 +826,7 @@ class RTIController:
         the carried cap, check_solution's first check of _check_terminal, the node projected into
         _check_z); sets the predictor's ``used`` flag."""
         pa = self._pred_arrays
-        if not predictor.predict(self._pred, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s):
+        if not predictor.predict(self._pred, self.q_s, self.l_s, self.u_s):
             return False
         if self.fine is not None:
             self._check_z[:] = pa["z"]

@@ -561,7 +561,7 @@ def feedback(ws):
     fs[F_SOLVED_L1] = fs[F_W_PATH]
     pr.used[0] = 0
     outcome = MODEL_INSIDE
-    if ist[I_PRESOLVED] and not recovering and predictor.predict(pr, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s):
+    if ist[I_PRESOLVED] and not recovering and predictor.predict(pr, ws.q_s, ws.l_s, ws.u_s):
         pr.used[0] = 1
         if ws.fine:  # the predicted node against P_fine, as a solver's
             outcome = _left_cap(ws, pr.z, pr.y)

@@ -91,7 +91,7 @@ def _passes_osqp_test(P, q, A, l, u, z, y, eps_abs, eps_rel):
 
 def _predict(ctrl, delta):
     P, q, A, l, u = _qp(ctrl, delta)
-    ok = predictor.predict(ctrl._pred, ctrl.Px_s, ctrl.Ax_s, q, l, u)
+    ok = predictor.predict(ctrl._pred, q, l, u)
     pa = ctrl._pred_arrays
     return ok, pa["z"].copy(), pa["y"].copy(), (P, q, A, l, u)
 
@@ -123,6 +123,28 @@ def test_prediction_equals_the_solution_of_the_perturbed_qp(problem):
         inequality_active = max(inequality_active, int(np.sum(kind != predictor.INACTIVE)))
     if problem == "robot":
         assert inequality_active > 0  # the test covers active input/path/terminal rows, not only equalities
+
+
+@pytest.mark.parametrize("problem", ["robot", "pendulum"])
+def test_affine_maps_equal_the_direct_products(problem):
+    """The set-up's maps (A z, P z, A'y as affine functions of the change d of the initial-state
+    bounds) equal SciPy's products of the prepared QP's P and A with the prediction formed from the
+    same z*, Z, y*_a, Y, for random d, to 1e-12 of the products' size (rounding)."""
+    if problem == "robot":
+        ctrl, _ = _presolved(robot_problem("A", "realtime"), STATES[2], 2)
+    else:
+        ctrl, _ = _presolved(_pendulum_ocp(), [0.1, 0.15, 0.0, 0.0], 2)
+    pa, lay = ctrl._pred_arrays, ctrl.layout
+    P, _, A, _, _ = _qp(ctrl, 0.0)
+    P_full = P + sp.triu(P, 1).T
+    k = pa["n_active"][0]
+    assert np.all(pa["y"] == 0.0)  # the prediction's duals start at 0: predict writes the active rows only
+    for d in np.random.default_rng(5).standard_normal((3, lay.nx)):
+        z = pa["z_base"] + pa["Z"] @ d
+        y = np.zeros(lay.m)
+        y[pa["active"][:k]] = pa["y_base"][:k] + pa["Y"][:k] @ d
+        for base, gain, direct in (("Az_base", "AZ", A @ z), ("Pz_base", "PZ", P_full @ z), ("Aty_base", "AtY", A.T @ y)):
+            np.testing.assert_allclose(pa[base] + pa[gain] @ d, direct, rtol=0, atol=1e-12 * max(np.abs(direct).max(), 1.0))
 
 
 def test_rejects_a_change_of_the_active_set_and_accepts_only_solutions():
@@ -185,7 +207,7 @@ def test_degenerate_active_set_or_indefinite_p_gives_no_predictor():
     lay, pr = ctrl.layout, ctrl._pred
     z = np.zeros(lay.n)
     assert predictor.setup(pr, z, np.ones(lay.m), ctrl.Px_s, ctrl.Ax_s, ctrl.l_s, ctrl.u_s) == 0
-    assert not predictor.predict(pr, ctrl.Px_s, ctrl.Ax_s, ctrl.q_s, ctrl.l_s, ctrl.u_s)
+    assert not predictor.predict(pr, ctrl.q_s, ctrl.l_s, ctrl.u_s)
     y = np.zeros(lay.m)
     y[lay.row_in] = 1.0  # the first input row active at its upper bound
     assert predictor.setup(pr, z, y, ctrl.Px_s, ctrl.Ax_s, ctrl.l_s, ctrl.u_s) == lay.row_in + 1
@@ -295,6 +317,7 @@ def test_block_factors_and_a_wrong_sensitivity():
     w = np.random.default_rng(1).standard_normal(eq.size)
     w -= (w @ b) / (b @ b) * b
     pa["y_base"][eq] += w / np.abs(w).max()
+    predictor.affine_maps(pr, k, ctrl.Px_s, ctrl.Ax_s)  # the products formed from it, as the set-up would
     ok, z, y, qp = _predict(ctrl, delta)
     eps = (REALTIME_SETTINGS["eps_abs"], REALTIME_SETTINGS["eps_rel"])
     assert not ok and not _passes_osqp_test(*qp, z, y, *eps)

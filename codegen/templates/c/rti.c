@@ -925,7 +925,10 @@ static double pred_W[RTI_NV * RTI_NV], pred_S[RTI_NV * RTI_NV]; /* L^-1 A_a' by 
 static int pred_S_first[RTI_NV];                      /* S's envelope: the first nonzero of each row */
 static double pred_Y[RTI_NV * RTI_NX], pred_Z[RTI_NV * RTI_NX]; /* dy_a/db, dz/db */
 static double pred_zb[RTI_NV], pred_yb[RTI_NV], pred_lb[RTI_NX]; /* the presolve's solution, x0 bounds */
-static double pred_z[RTI_NV], pred_y[RTI_NC], pred_Az[RTI_NC], pred_Aty[RTI_NV], pred_Pz[RTI_NV];
+static double pred_z[RTI_NV], pred_y[RTI_NC], pred_d[RTI_NX]; /* the prediction, the change of the x0 bounds */
+static double pred_Azb[RTI_NC], pred_AZ[RTI_NC * RTI_NX];     /* A z = Azb + AZ d */
+static double pred_Pzb[RTI_NV], pred_PZ[RTI_NV * RTI_NX];     /* P z = Pzb + PZ d */
+static double pred_Atyb[RTI_NV], pred_AtY[RTI_NV * RTI_NX];   /* A'y = Atyb + AtY d */
 static int pred_n_active, pred_active[RTI_NV], pred_kind[RTI_NC];
 static int pred_block_rows[RTI_PRED_NB * RTI_NV], pred_block_count[RTI_PRED_NB], pred_block_mark[RTI_PRED_NB];
 
@@ -957,6 +960,53 @@ static int pred_factor_p_blocks(void)
 }
 
 /* predictor.setup: the active set of the solution (z, y) of the prepared QP and its sensitivity. */
+/* predictor.affine_maps: A z, P z and A'y of the prediction as affine maps of d; the prediction's
+ * duals set to 0 (pred_predict writes only the k active rows). */
+static void pred_affine_maps(int k)
+{
+    int a, c, i, p, r;
+    for (r = 0; r < RTI_NC; ++r) {
+        pred_Azb[r] = 0.0;
+        pred_y[r] = 0.0;
+        for (i = 0; i < RTI_NX; ++i) pred_AZ[r * RTI_NX + i] = 0.0;
+    }
+    for (c = 0; c < RTI_NV; ++c) {
+        pred_Pzb[c] = 0.0;
+        pred_Atyb[c] = 0.0;
+        for (i = 0; i < RTI_NX; ++i) {
+            pred_PZ[c * RTI_NX + i] = 0.0;
+            pred_AtY[c * RTI_NX + i] = 0.0;
+        }
+    }
+    for (c = 0; c < RTI_NV; ++c) {
+        for (p = rti_pred_A_indptr[c]; p < rti_pred_A_indptr[c + 1]; ++p) {
+            const double v = Ax_s[p];
+            r = rti_pred_A_indices[p];
+            pred_Azb[r] += v * pred_zb[c];
+            for (i = 0; i < RTI_NX; ++i) pred_AZ[r * RTI_NX + i] += v * pred_Z[c * RTI_NX + i];
+        }
+        for (p = rti_pred_P_indptr[c]; p < rti_pred_P_indptr[c + 1]; ++p) {
+            const double v = Px_s[p];
+            r = rti_pred_P_indices[p];
+            pred_Pzb[r] += v * pred_zb[c];
+            for (i = 0; i < RTI_NX; ++i) pred_PZ[r * RTI_NX + i] += v * pred_Z[c * RTI_NX + i];
+            if (r != c) {
+                pred_Pzb[c] += v * pred_zb[r];
+                for (i = 0; i < RTI_NX; ++i) pred_PZ[c * RTI_NX + i] += v * pred_Z[r * RTI_NX + i];
+            }
+        }
+    }
+    for (a = 0; a < k; ++a) {
+        r = pred_active[a];
+        for (p = rti_pred_row_ptr[r]; p < rti_pred_row_ptr[r + 1]; ++p) {
+            const double v = Ax_s[rti_pred_row_pos[p]];
+            c = rti_pred_row_col[p];
+            pred_Atyb[c] += v * pred_yb[a];
+            for (i = 0; i < RTI_NX; ++i) pred_AtY[c * RTI_NX + i] += v * pred_Y[a * RTI_NX + i];
+        }
+    }
+}
+
 static int pred_setup(const double *z, const double *yv)
 {
     int r, k = 0, a, b, c, t, t2, i, j, p;
@@ -1078,6 +1128,7 @@ static int pred_setup(const double *z, const double *yv)
     }
     for (c = 0; c < RTI_NV; ++c) pred_zb[c] = z[c];
     for (i = 0; i < RTI_NX; ++i) pred_lb[i] = l_s[i];
+    pred_affine_maps(k);
     pred_n_active = k;
     return k;
 }
@@ -1090,63 +1141,54 @@ static int pred_predict(void)
     const int k = pred_n_active;
     double prim = 0.0, norm_Az = 0.0, norm_zt = 0.0, support = 0.0;
     double dual = 0.0, norm_q = 0.0, norm_Aty = 0.0, norm_Pz = 0.0, zPz = 0.0, qz = 0.0, gap;
-    int a, c, i, p, r;
+    int a, c, i, r, same_set = 1;
     if (k == 0) return 0;
+    for (i = 0; i < RTI_NX; ++i) pred_d[i] = l_s[i] - pred_lb[i];
     for (c = 0; c < RTI_NV; ++c) {
         double acc = pred_zb[c];
-        for (i = 0; i < RTI_NX; ++i) acc += pred_Z[c * RTI_NX + i] * (l_s[i] - pred_lb[i]);
+        for (i = 0; i < RTI_NX; ++i) acc += pred_Z[c * RTI_NX + i] * pred_d[i];
         pred_z[c] = acc;
     }
-    for (r = 0; r < RTI_NC; ++r) pred_y[r] = 0.0;
     for (a = 0; a < k; ++a) {
         double acc = pred_yb[a];
         int kind;
-        for (i = 0; i < RTI_NX; ++i) acc += pred_Y[a * RTI_NX + i] * (l_s[i] - pred_lb[i]);
+        for (i = 0; i < RTI_NX; ++i) acc += pred_Y[a * RTI_NX + i] * pred_d[i];
         r = pred_active[a];
         kind = pred_kind[r];
-        if ((kind == PRED_UPPER && acc < 0.0) || (kind == PRED_LOWER && acc > 0.0)) return 0;
+        if ((kind == PRED_UPPER && acc < 0.0) || (kind == PRED_LOWER && acc > 0.0)) same_set = 0;
         pred_y[r] = acc;
     }
-    for (r = 0; r < RTI_NC; ++r) pred_Az[r] = 0.0;
-    for (c = 0; c < RTI_NV; ++c) pred_Pz[c] = 0.0;
-    for (c = 0; c < RTI_NV; ++c) {
-        double acc = 0.0;
-        for (p = rti_pred_A_indptr[c]; p < rti_pred_A_indptr[c + 1]; ++p) {
-            r = rti_pred_A_indices[p];
-            pred_Az[r] += Ax_s[p] * pred_z[c];
-            acc += Ax_s[p] * pred_y[r];
-        }
-        pred_Aty[c] = acc;
-    }
-    for (c = 0; c < RTI_NV; ++c)
-        for (p = rti_pred_P_indptr[c]; p < rti_pred_P_indptr[c + 1]; ++p) {
-            r = rti_pred_P_indices[p];
-            pred_Pz[r] += Px_s[p] * pred_z[c];
-            if (r != c) pred_Pz[c] += Px_s[p] * pred_z[r];
-        }
+    if (!same_set) return 0;
     for (r = 0; r < RTI_NC; ++r) {
         const int kind = pred_kind[r];
-        double zt;
+        double Az = pred_Azb[r], zt;
+        for (i = 0; i < RTI_NX; ++i) Az += pred_AZ[r * RTI_NX + i] * pred_d[i];
         if (kind == PRED_UPPER) {
             zt = u_s[r];
             support += u_s[r] * pred_y[r];
         } else if (kind == PRED_INACTIVE) {
-            zt = dmin(dmax(pred_Az[r], l_s[r]), u_s[r]);
+            zt = dmin(dmax(Az, l_s[r]), u_s[r]);
         } else { /* equality (l = u) or lower-active (y <= 0): u'max(y, 0) + l'min(y, 0) = l y */
             zt = l_s[r];
             support += l_s[r] * pred_y[r];
         }
-        prim = dmax(prim, fabs(pred_Az[r] - zt));
-        norm_Az = dmax(norm_Az, fabs(pred_Az[r]));
+        prim = dmax(prim, fabs(Az - zt));
+        norm_Az = dmax(norm_Az, fabs(Az));
         norm_zt = dmax(norm_zt, fabs(zt));
     }
     for (c = 0; c < RTI_NV; ++c) {
-        dual = dmax(dual, fabs(pred_Pz[c] + q_s[c] + pred_Aty[c]));
+        const double zc = pred_z[c];
+        double Pz = pred_Pzb[c], Aty = pred_Atyb[c];
+        for (i = 0; i < RTI_NX; ++i) {
+            Pz += pred_PZ[c * RTI_NX + i] * pred_d[i];
+            Aty += pred_AtY[c * RTI_NX + i] * pred_d[i];
+        }
+        dual = dmax(dual, fabs(Pz + q_s[c] + Aty));
         norm_q = dmax(norm_q, fabs(q_s[c]));
-        norm_Aty = dmax(norm_Aty, fabs(pred_Aty[c]));
-        norm_Pz = dmax(norm_Pz, fabs(pred_Pz[c]));
-        zPz += pred_Pz[c] * pred_z[c];
-        qz += q_s[c] * pred_z[c];
+        norm_Aty = dmax(norm_Aty, fabs(Aty));
+        norm_Pz = dmax(norm_Pz, fabs(Pz));
+        zPz += Pz * zc;
+        qz += q_s[c] * zc;
     }
     if (!(prim < st->eps_abs + st->eps_rel * dmax(norm_Az, norm_zt))) return 0;
     if (!(dual < st->eps_abs + st->eps_rel * dmax(norm_q, dmax(norm_Aty, norm_Pz)))) return 0;
