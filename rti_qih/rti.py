@@ -126,6 +126,7 @@ FINE_STARTUP_SETTLED = 3
 #: The feedback's fast-path checks: the clock and the one dtype taken without conversion.
 _now_ns = time.perf_counter_ns
 _FLOAT64 = np.dtype(np.float64)
+_NDARRAY = np.ndarray
 #: The compiled entry points time themselves from the caller's perf_counter_ns (else t0 is None).
 _ENTRY_CLOCK = rti_phases.ENTRY_CLOCK
 
@@ -523,11 +524,13 @@ class RTIController:
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
         self._step_entry = None
+        self._timed_entry = False
         if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
             # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
             ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
             self._ws_address = rti_phases.workspace_address(self._ws)
             self._entry_clock = _ENTRY_CLOCK  # the entry points time themselves
+            self._timed_entry = _ENTRY_CLOCK  # feedback()'s fast path
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
             vector = rti_phases.BorrowedVector()
             self._prepare_entry = rti_phases.prepare_at.compile((ref, t0_type))
@@ -733,6 +736,13 @@ class RTIController:
         from it; the caller decides what to apply).
         """
         t0 = _now_ns()
+        u = self._u_next
+        if u is not None and self._timed_entry and type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1:
+            # the fast path (a prepared output, a float64 vector): x's size and entries are checked inside
+            self._u_next = None
+            if self._feedback_entry(self._ws_address, x, u, t0) == 0:  # timed and recorded inside
+                return u
+            self._u_next = u  # x rejected, nothing done: the checked path raises the error naming it
         if self._ws is not None:
             return self._compiled_call(self._feedback_entry, x, t0)
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
@@ -765,12 +775,12 @@ class RTIController:
         u = self._u_next
         if u is None:
             u = np.empty(self._u_shape)
-        i = entry(self._ws_address, x, u, t0 if self._entry_clock else None)  # x, u borrowed: checked
-        if i < 0:  # not finite (a step's preparation is done); u is unused
-            as_finite_array(x, "x", self._x_shape)
+        if entry(self._ws_address, x, u, t0 if self._entry_clock else None) < 0:  # x, u borrowed: checked
+            as_finite_array(x, "x", self._x_shape)  # not finite (a step's preparation is done); u is unused
         self._u_next = None
         if not self._entry_clock:
-            self._feedback_ns[i] = _now_ns() - t0
+            rec = self.records
+            self._feedback_ns[(rec.count_array[0] - 1) % rec.capacity] = _now_ns() - t0
         return u
 
     def _embed(self, x) -> float:

@@ -747,18 +747,18 @@ def _take_state(ws, x, u) -> bool:
 def feedback_at(ref, x, u, t0):
     """:func:`feedback` at the state x (BorrowedVector, (nx,)) on the workspace ``ref``, the input
     written to u (BorrowedVector, (nu,)) as well as ws.u_apply; t0 as for :func:`prepare_at`, the
-    record's feedback_ns.  Returns the record slot, -1 when x is not finite and -2 when its size is
-    not nx or u's not nu (nothing done)."""
+    record's feedback_ns.  Returns 0 (a small integer: no Python int is made), -1 when x is not finite
+    and -2 when its size is not nx or u's not nu (nothing done)."""
     ws = _workspace_at(ref)
     if not _take_state(ws, x, u):
         return -2
     i = feedback(ws)
-    if i >= 0:
-        _copy(u, ws.u_apply)
+    if i < 0:
+        return i
+    _copy(u, ws.u_apply)
     if t0 is not None:  # alone in its test: Numba prunes the branch when t0 is typed None
-        if i >= 0:
-            ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
-    return i
+        ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
+    return 0
 
 
 @nb.njit(cache=True)
@@ -776,7 +776,8 @@ def step_at(ref, x, u, t0):
     if not _take_state(ws, x, u):
         return -2
     i = feedback(ws)
-    if i >= 0:
-        _copy(u, ws.u_apply)
-        ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
-    return i
+    if i < 0:
+        return i
+    _copy(u, ws.u_apply)
+    ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
+    return 0
