@@ -770,13 +770,13 @@ class RTIController:
         records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it.  Returns
         the output array prepare() allocated (a new one when none is left: a step, or two feedbacks
         without a preparation between), which the entry wrote the input into."""
-        if not (type(x) is np.ndarray and x.dtype is _FLOAT64 and x.shape == self._x_shape):
+        if not (type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1):  # the size is checked inside
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
         u = self._u_next
         if u is None:
             u = np.empty(self._u_shape)
         if entry(self._ws_address, x, u, t0 if self._entry_clock else None) < 0:  # x, u borrowed: checked
-            as_finite_array(x, "x", self._x_shape)  # not finite (a step's preparation is done); u is unused
+            as_finite_array(x, "x", self._x_shape)  # not finite or not nx (a step's preparation is done)
         self._u_next = None
         if not self._entry_clock:
             rec = self.records

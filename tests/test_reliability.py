@@ -211,7 +211,7 @@ def test_rejected_state_leaves_the_controller_usable(ocp):
     ctrl = RTIController(ocp)
     ctrl.reset(STATES[2])
     ctrl.prepare()
-    for bad in ([np.nan, 0, 0, 0], [0, 0, np.inf, 0], np.zeros(5)):
+    for bad in ([np.nan, 0, 0, 0], [0, 0, np.inf, 0], np.zeros(5), np.array([0, np.nan, 0, 0]), np.zeros((4, 1))):
         with pytest.raises(ValueError, match="x: expected"):
             ctrl.feedback(bad)
     assert ctrl.records.count == 0
