@@ -533,8 +533,10 @@ class RTIController:
             self._timed_entry = _ENTRY_CLOCK  # feedback()'s fast path
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
             vector = rti_phases.BorrowedVector()
-            self._prepare_entry = rti_phases.prepare_at.compile((ref, t0_type))
+            self._prepare_entry = rti_phases.prepare_at.compile((ref, vector, t0_type))
             self._feedback_entry = rti_phases.feedback_at.compile((ref, vector, vector, t0_type))
+            if _ENTRY_CLOCK:  # feedback()'s fast path: the output prepare() handed over
+                self._feedback_out_entry = rti_phases.feedback_out_at.compile((ref, vector, nb.types.int64))
             own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
             if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
                 self._step_entry = rti_phases.step_at.compile((ref, vector, vector, t0_type))
@@ -587,6 +589,7 @@ class RTIController:
             "xsub": lin.xsub, "Ssub": lin.Ssub, "qcost": lin.q, "g": lin.g, "H": lin.H, "hsub": lin.hsub,
             "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
             "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply, "x_in": self._x_in,
+            "out_at": np.zeros(1, dtype=np.int64),
             "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law, "work": work,
             "grid": lay.grid, "critical": lay.critical_path_rows, "linearised_ellipsoid": lay.linearised_ellipsoid,
             "pos_dynA": lay.pos_dynA, "pos_dynB": lay.pos_dynB, "pos_path": lay.pos_path,
@@ -668,14 +671,14 @@ class RTIController:
         if self._ws is None:
             self._prepare(self.presolve)
             return
+        if self._u_next is None:  # the next feedback's output, kept alive here until that feedback
+            self._u_next = np.empty(self._u_shape)
         if self._entry_clock:  # timed inside the call
-            self._prepare_entry(self._ws_address, _now_ns())
+            self._prepare_entry(self._ws_address, self._u_next, _now_ns())
         else:
             t0 = _now_ns()
-            self._prepare_entry(self._ws_address, None)
+            self._prepare_entry(self._ws_address, self._u_next, None)
             self._istate[I_PREPARE_NS] = _now_ns() - t0
-        if self._u_next is None:  # the next feedback's output
-            self._u_next = np.empty(self._u_shape)
 
     def _prepare(self, presolve: bool) -> None:
         t0 = time.perf_counter_ns()
@@ -740,7 +743,7 @@ class RTIController:
         if u is not None and self._timed_entry and type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1:
             # the fast path (a prepared output, a float64 vector): x's size and entries are checked inside
             self._u_next = None
-            if self._feedback_entry(self._ws_address, x, u, t0) == 0:  # timed and recorded inside
+            if self._feedback_out_entry(self._ws_address, x, t0) == 0:  # into u, timed and recorded inside
                 return u
             self._u_next = u  # x rejected, nothing done: the checked path raises the error naming it
         if self._ws is not None:

@@ -123,7 +123,7 @@ WORKSPACE_FIELDS = (
     "rec_count", "rec_prepare_ns", "rec_feedback_ns", "rec_status", "rec_osqp_status", "rec_iterations",
     "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
-    "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock",
+    "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock", "out_at",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -701,6 +701,19 @@ def _workspace_at(typingctx, ref_type):
     return ws_type(ref_type), codegen
 
 
+@nb.extending.intrinsic
+def _store_at(typingctx, address_type, index_type, value_type):
+    """value (float64) stored at the float64 array whose data starts at ``address`` (intp), entry
+    ``index``."""
+    def codegen(context, builder, sig, args):
+        f64p = context.get_value_type(types.float64).as_pointer()
+        base = builder.inttoptr(args[0], f64p)
+        builder.store(args[2], builder.gep(base, [args[1]]))
+        return context.get_dummy_value()
+
+    return types.void(types.intp, types.intp, types.float64), codegen
+
+
 @nb.njit(cache=True)
 def workspace_address(ws) -> int:
     """The address of the workspace's MemInfo (valid while the workspace is alive)."""
@@ -724,12 +737,15 @@ def _clock_ns(clock) -> int:
 
 
 @nb.njit(cache=True)
-def prepare_at(ref, t0):
+def prepare_at(ref, u, t0):
     """:func:`prepare` on the workspace ``ref`` (WorkspaceAt); with t0 an integer (perf_counter_ns,
     ENTRY_CLOCK) its time since t0 into istate[I_PREPARE_NS], with None (typed so, the branch is
-    compiled out) the caller times it."""
+    compiled out) the caller times it.  u (BorrowedVector, (nu,)): the next feedback's output, whose
+    data address is kept in out_at[0] for :func:`feedback_out_at` (the caller keeps u alive until
+    that feedback, or another entry, has used it); a u of another size is not kept."""
     ws = _workspace_at(ref)
     prepare(ws)
+    ws.out_at[0] = u.ctypes.data if u.shape[0] == ws.u_apply.shape[0] else 0
     if t0 is not None:
         ws.istate[I_PREPARE_NS] = _clock_ns(ws.clock) - t0
 
@@ -756,8 +772,31 @@ def feedback_at(ref, x, u, t0):
     if i < 0:
         return i
     _copy(u, ws.u_apply)
+    ws.out_at[0] = 0  # the prepared output is u or unused: never written after this feedback
     if t0 is not None:  # alone in its test: Numba prunes the branch when t0 is typed None
         ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
+    return 0
+
+
+@nb.njit(cache=True)
+def feedback_out_at(ref, x, t0):
+    """:func:`feedback_at` writing the input to the output prepare_at kept (out_at[0]), which it then
+    forgets: one argument fewer to convert from Python (about 0.2 us between control steps).  t0 an
+    integer (ENTRY_CLOCK).  Returns as feedback_at, and -3 when no output is kept (nothing done)."""
+    ws = _workspace_at(ref)
+    out = ws.out_at[0]
+    if out == 0:
+        return -3
+    if x.shape[0] != ws.x_in.shape[0]:
+        return -2
+    _copy(ws.x_in, x)
+    i = feedback(ws)
+    if i < 0:
+        return i
+    for j in range(ws.u_apply.shape[0]):
+        _store_at(out, j, ws.u_apply[j])
+    ws.out_at[0] = 0
+    ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0
     return 0
 
 
@@ -779,5 +818,6 @@ def step_at(ref, x, u, t0):
     if i < 0:
         return i
     _copy(u, ws.u_apply)
+    ws.out_at[0] = 0
     ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
     return 0

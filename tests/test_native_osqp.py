@@ -376,7 +376,8 @@ def test_feedback_output_allocated_before_the_state_arrives():
     """The compiled feedback writes its input into an array allocated by the preparation: no NumPy
     data is allocated inside feedback() (tracemalloc's NumPy domain), yet every returned input is its
     own array holding the input of its step (compared with a copy of u_apply taken at the step),
-    also for two feedbacks without a preparation between and for step()."""
+    also for two feedbacks without a preparation between, for step(), for a step after a
+    preparation and for a feedback after a rejected state."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp)
     assert ctrl.compiled
@@ -403,6 +404,18 @@ def test_feedback_output_allocated_before_the_state_arrives():
         returned.append(ctrl.step(x))
         applied.append(ctrl.u_apply.copy())
         x = _plant(ocp, x, returned[-1])
+    # the output a preparation prepared, taken by a step, then by nothing: a feedback after them
+    # writes its own array; a rejected state leaves the prepared output to the next feedback
+    ctrl.prepare()
+    for call in (ctrl.step, ctrl.feedback):
+        returned.append(call(x))
+        applied.append(ctrl.u_apply.copy())
+        x = _plant(ocp, x, returned[-1])
+    ctrl.prepare()
+    with pytest.raises(ValueError, match="x: expected"):
+        ctrl.feedback(np.full(4, np.nan))
+    returned.append(ctrl.feedback(x))
+    applied.append(ctrl.u_apply.copy())
     assert len({id(u) for u in returned}) == len(returned)
     assert not any(np.shares_memory(u, ctrl.u_apply) for u in returned)
     np.testing.assert_array_equal(np.array(returned), np.array(applied))
