@@ -503,7 +503,7 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
     return lost
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, work, iwork):
     """A relaxing step's selection (:func:`relaxed`): only the facet of the cell holding the direction
     of w = S y (the covering argument's cell, :meth:`FinePolytope.own_cell`), which is all the fixed
@@ -550,14 +550,14 @@ def carries_rehearsal(ids, rows) -> bool:
     return rows == 1 or ids[1] >= 0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def relaxed(E, alpha) -> bool:
     """The carried rows after the first are relaxed at a linearisation point of terminal level E:
     E < RELAX_LEVEL alpha (module docstring)."""
     return E < RELAX_LEVEL * alpha
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def relax_far_facets(E, alpha, H, h, y_ws, row_term):
     """Relax the carried rows after the first (H (K, nx) their normals, set to 0, h (K,) their
     offsets, set to RELAXED_OFFSET: a free row, exactly inert in the QP) when :func:`relaxed` (E the
@@ -573,7 +573,7 @@ def relax_far_facets(E, alpha, H, h, y_ws, row_term):
             y_ws[row_term + f] = 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def enforced_facets(h):
     """The number of leading carried rows (offsets h (K,)) not relaxed by :func:`relax_far_facets`."""
     for f in range(h.shape[0]):
@@ -582,7 +582,7 @@ def enforced_facets(h):
     return h.shape[0]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def facet_multiplier(y, E_row, row_term, nf, c):
     """Sum of the positive (unscaled) multipliers of the nf terminal rows from row_term: the scaled
     duals y (m,) times E_row / c (qp.QPScaling)."""
@@ -592,7 +592,7 @@ def facet_multiplier(y, E_row, row_term, nf, c):
     return total
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def inside_by_model(E, dE, HE, alpha, zhat, D, c0) -> bool:
     """The terminal node of a scaled QP solution zhat (its step dx_N = zhat[c0:c0 + nx] D[c0:c0 + nx])
     lies inside the ellipsoid by the linearised level E + dE' dx + dx' HE dx / 2 <= alpha, with E, dE
