@@ -343,7 +343,7 @@ def affine_maps(pr, k, Px, Ax):
                 AtY[c, i] += v * Y[a, i]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")  # into the feedback: no call passing each array's fields
 def predict(pr, q, l, u) -> bool:
     """The predicted solution (pr.z (n,), pr.y (m,), formed whenever there is a predictor) of the QP
     of :func:`setup` whose initial-state bounds moved to l[:nx] = u[:nx] since (its q, l and u given;
