@@ -781,7 +781,7 @@ def feedback_at(ref, x, u, t0):
 @nb.njit(cache=True)
 def feedback_out_at(ref, x, t0):
     """:func:`feedback_at` writing the input to the output prepare_at kept (out_at[0]), which it then
-    forgets: one argument fewer to convert from Python (about 0.2 us between control steps).  t0 an
+    forgets: one argument fewer to convert from Python (about 0.15 us between control steps).  t0 an
     integer (ENTRY_CLOCK).  Returns as feedback_at, and -3 when no output is kept (nothing done)."""
     ws = _workspace_at(ref)
     out = ws.out_at[0]
