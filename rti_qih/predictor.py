@@ -347,8 +347,8 @@ def affine_maps(pr, k, Px, Ax):
 def predict(pr, q, l, u) -> bool:
     """The predicted solution (pr.z (n,), pr.y (m,), formed whenever there is a predictor) of the QP
     of :func:`setup` whose initial-state bounds moved to l[:nx] = u[:nx] since (its q, l and u given;
-    P and A as at the set-up); True when it passes OSQP's termination test (module docstring).  (pr.used is the caller's: 1 when the step
-    applied the prediction.)"""
+    P and A as at the set-up); True when it passes OSQP's termination test (module docstring).
+    (pr.used is the caller's: 1 when the step applied the prediction.)"""
     k = pr.n_active[0]
     if k == 0:
         return False

@@ -524,13 +524,12 @@ class RTIController:
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
         self._step_entry = None
-        self._timed_entry = False
+        self._entry_clock = False  # the compiled entry points time themselves (feedback()'s fast path)
         if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
             # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
             ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
             self._ws_address = rti_phases.workspace_address(self._ws)
-            self._entry_clock = _ENTRY_CLOCK  # the entry points time themselves
-            self._timed_entry = _ENTRY_CLOCK  # feedback()'s fast path
+            self._entry_clock = _ENTRY_CLOCK
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
             vector = rti_phases.BorrowedVector()
             self._prepare_entry = rti_phases.prepare_at.compile((ref, vector, t0_type))
@@ -740,7 +739,7 @@ class RTIController:
         """
         t0 = _now_ns()
         u = self._u_next
-        if u is not None and self._timed_entry and type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1:
+        if u is not None and self._entry_clock and type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1:
             # the fast path (a prepared output, a float64 vector): x's size and entries are checked inside
             self._u_next = None
             if self._feedback_out_entry(self._ws_address, x, t0) == 0:  # into u, timed and recorded inside

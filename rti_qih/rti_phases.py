@@ -787,9 +787,8 @@ def feedback_out_at(ref, x, t0):
     out = ws.out_at[0]
     if out == 0:
         return -3
-    if x.shape[0] != ws.x_in.shape[0]:
+    if not _take_state(ws, x, ws.u_apply):  # x's size (u_apply's is nu)
         return -2
-    _copy(ws.x_in, x)
     i = feedback(ws)
     if i < 0:
         return i

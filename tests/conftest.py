@@ -33,6 +33,14 @@ def random_points(rng, model, n, scale=1.0):
     return x, u
 
 
+def plant_after(ocp, x, u, p=None):
+    """The plant's state (nx,) one sample (ocp.delta) after x with u held: the model's RK4 in 40
+    steps, with parameters p (default the model's)."""
+    out = np.empty_like(x)
+    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p if p is None else p, ocp.delta / 40, 40, out)
+    return out
+
+
 def central_difference(fun, z, eps=1e-6):
     """Jacobian of fun (vector -> vector) at z by central differences, (m, len(z))."""
     z = np.asarray(z, dtype=float)

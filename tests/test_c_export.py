@@ -17,6 +17,7 @@ from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import FALLBACK_SHIFTED_PLAN, FALLBACK_TERMINAL_LAW, RTIController
+from tests.conftest import plant_after
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -310,9 +311,7 @@ def test_harness_calls_are_compiled_timed_and_allocate_nothing(pair):
         assert not [d for d in after.compare_to(before, "traceback") if d.count_diff > 0], f"step {k}"
         outer.append((t1 - t0, t3 - t2))
         returned.append(u)
-        x_next = np.empty_like(x)
-        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, x_next)
-        x = x_next
+        x = plant_after(ocp, x, u)
     tracemalloc.stop()
     rec = c.records
     assert rec.count == 30
@@ -343,9 +342,7 @@ def test_harness_without_the_c_clock(monkeypatch):
     for k in range(10):
         u = timed.step(x)
         np.testing.assert_array_equal(u, untimed.step(x))
-        x_next = np.empty_like(x)
-        ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, x_next)
-        x = x_next
+        x = plant_after(ocp, x, u)
     assert untimed.records.count == 10
     for name in ("prepare_ns", "feedback_ns"):
         assert np.all(untimed.records.view(name) > 0), name

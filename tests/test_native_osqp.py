@@ -20,6 +20,7 @@ from rti_qih.osqp_solver import TIME_LIMIT_REACHED
 from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
 from rti_qih import terminal as T
+from tests.conftest import plant_after
 
 STATES = robot_arm_cart.table1_states()
 RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations",
@@ -29,11 +30,6 @@ native = pytest.mark.skipif(osqp_native.abi_problem() is not None,
 built = pytest.mark.skipif(osqp_native.native_problem() is not None,
                            reason=f"the native OSQP build is not usable here: {osqp_native.native_problem()}")
 
-
-def _plant(ocp, x, u):
-    out = np.empty_like(x)
-    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p, ocp.delta / 40, 40, out)
-    return out
 
 
 def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None, other=None,
@@ -68,7 +64,7 @@ def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytop
             np.testing.assert_array_equal(uc, up, err_msg=f"input at step {k} from {x0}")
             np.testing.assert_array_equal(c.facet_ids, p.facet_ids, err_msg=f"carried facets at step {k}")
             np.testing.assert_array_equal(c._y_facet_ids, p._y_facet_ids, err_msg=f"facets of the duals, step {k}")
-            x = _plant(ocp, x, uc)
+            x = plant_after(ocp, x, uc)
         for name in RECORDS:
             np.testing.assert_array_equal(c.records.view(name), p.records.view(name), err_msg=name)
         assert np.all(c.records.view("osqp_solve_ns")[c.records.view("iterations") > 0] > 0)  # OSQP's timer
@@ -213,7 +209,7 @@ def test_state_argument_borrowed_whatever_its_layout():
             other.prepare()
             u, v = plain.feedback(x.copy()), other.feedback(view)
         assert np.array_equal(u, v) and np.array_equal(view, kept)
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     assert np.array_equal(plain.xs, other.xs) and other.records.count == 12
     x32 = x.astype(np.float32)
     plain.prepare()
@@ -236,7 +232,7 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
         t0 = time.perf_counter_ns()
         u = ctrl.step(x)
         outside.append(time.perf_counter_ns() - t0)
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     prep, fb = ctrl.records.view("prepare_ns"), ctrl.records.view("feedback_ns")
     assert np.all(prep > 0) and np.all(fb > 0)
     assert len(set(prep.tolist())) > 10  # measured at every step, not left over from a previous call
@@ -250,7 +246,7 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
         t1 = time.perf_counter_ns()
         u = ctrl.feedback(x)
         outside.append((t1 - t0, time.perf_counter_ns() - t1))
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     outside = np.array(outside)
     prep, fb = ctrl.records.view("prepare_ns"), ctrl.records.view("feedback_ns")
     assert np.all((prep > 0) & (prep <= outside[:, 0])) and np.all((fb > 0) & (fb <= outside[:, 1]))
@@ -287,7 +283,7 @@ def test_entry_points_without_the_c_clock(monkeypatch):
     for k in range(10):
         u = timed.step(x)
         assert np.array_equal(u, untimed.step(x))
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     for name in ("prepare_ns", "feedback_ns"):
         assert np.all(untimed.records.view(name) > 0), name
 
@@ -349,7 +345,7 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
         else:
             allocations += _nrt_allocations(ctrl.prepare)
             allocations += _nrt_allocations(lambda: ctrl.feedback(x))
-        x = _plant(ocp, x, ctrl.u_apply)
+        x = plant_after(ocp, x, ctrl.u_apply)
     growth = tracemalloc.get_traced_memory()[0] - kept
     tracemalloc.stop()
     assert allocations == 0
@@ -395,7 +391,7 @@ def test_feedback_output_allocated_before_the_state_arrives():
         assert not grown, f"step {k}: NumPy data allocated in feedback(): {grown[0]}"
         returned.append(u)
         applied.append(ctrl.u_apply.copy())
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     tracemalloc.stop()
     again = ctrl.feedback(x)  # no preparation since the last feedback
     returned.append(again)
@@ -403,14 +399,14 @@ def test_feedback_output_allocated_before_the_state_arrives():
     for k in range(5):
         returned.append(ctrl.step(x))
         applied.append(ctrl.u_apply.copy())
-        x = _plant(ocp, x, returned[-1])
+        x = plant_after(ocp, x, returned[-1])
     # the output a preparation prepared, taken by a step, then by nothing: a feedback after them
     # writes its own array; a rejected state leaves the prepared output to the next feedback
     ctrl.prepare()
     for call in (ctrl.step, ctrl.feedback):
         returned.append(call(x))
         applied.append(ctrl.u_apply.copy())
-        x = _plant(ocp, x, returned[-1])
+        x = plant_after(ocp, x, returned[-1])
     ctrl.prepare()
     with pytest.raises(ValueError, match="x: expected"):
         ctrl.feedback(np.full(4, np.nan))
@@ -464,7 +460,7 @@ def test_native_source_edits_keep_the_wheels_solutions_and_info():
             assert np.array_equal(u, wheel_ctrl.step(x)), (k, setting)
             assert info(native_ctrl) == info(wheel_ctrl), (k, setting)
             seen.add(info(native_ctrl)[0])
-            x = _plant(ocp, x, u)
+            x = plant_after(ocp, x, u)
     assert seen == {1, 2, 7}  # solved, solved inaccurate and max_iter_reached (OSQP's status values)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(osqp_build, "SOURCE_EDITS", (("osqp_api.c", "no such text", ""),))
@@ -489,7 +485,7 @@ def test_native_time_limit_honoured():
         x = STATES[1].copy()
         for k in range(6):
             ctrl.solver.set_time_limit(1e-9 if k < 3 else 1.0)
-            x = _plant(ocp, x, ctrl.step(x))
+            x = plant_after(ocp, x, ctrl.step(x))
         rec = ctrl.records
         runs[backend] = [rec.status_names(), rec.view("iterations").tolist()]
         assert rec.view("osqp_status")[1:3].tolist() == [TIME_LIMIT_REACHED] * 2
@@ -518,13 +514,13 @@ def test_native_workspace_cached_and_one_solver_per_controller():
     for k in range(8):
         ua.append(a.step(xa))
         ub.append(b.step(xb))
-        xa, xb = _plant(ocp, xa, ua[-1]), _plant(ocp, xb, ub[-1])
+        xa, xb = plant_after(ocp, xa, ua[-1]), plant_after(ocp, xb, ub[-1])
     for x0, inputs in ((STATES[0], ua), (STATES[3], ub)):
         alone.reset(x0)
         x = x0.copy()
         for u in inputs:
             np.testing.assert_array_equal(alone.step(x), u)
-            x = _plant(ocp, x, u)
+            x = plant_after(ocp, x, u)
 
 
 def test_cache_dir_from_the_environment(monkeypatch, tmp_path):

@@ -13,6 +13,7 @@ from rti_qih.osqp_solver import REALTIME_SETTINGS, SOLVED
 from rti_qih.robot_example import robot_problem
 from rti_qih import terminal as T
 from rti_qih.rti import RTIController
+from tests.conftest import plant_after
 
 STATES = robot_arm_cart.table1_states()
 #: OSQP settings of the reference solves and of the controllers whose presolve is converged tightly.
@@ -27,11 +28,6 @@ def _pendulum_ocp():
     return make_ocp(model, design, delta=0.1, h=0.02, N=10)
 
 
-def _plant(ocp, x, u, p=None):
-    out = np.empty_like(x)
-    ocp.model.kernels.rk4_simulate(x, u, ocp.model.p if p is None else p, ocp.delta / 40, 40, out)
-    return out
-
 
 def _presolved(ocp, x0, steps, settings=None, terminal="ellipsoid"):
     """A presolve=True controller after `steps` closed-loop steps from x0 and a prepare: its presolve
@@ -43,7 +39,7 @@ def _presolved(ocp, x0, steps, settings=None, terminal="ellipsoid"):
     for _ in range(steps):
         u = ctrl.feedback(x)
         ctrl.prepare()
-        x = _plant(ocp, x, u)
+        x = plant_after(ocp, x, u)
     assert ctrl._presolved and ctrl._pred_arrays["n_active"][0] > 0
     return ctrl, x
 
@@ -236,7 +232,7 @@ def _lockstep_against_admm(ocp, x0, steps, plant_p=None, terminal="polytope"):
         u_ref.append(ref.feedback(x))
         ctrl.prepare(), ref.prepare()
         ref._pred_arrays["n_active"][0] = 0
-        x = _plant(ocp, x, u_pred[-1], plant_p)
+        x = plant_after(ocp, x, u_pred[-1], plant_p)
     return ctrl, ref, np.array(u_pred), np.array(u_ref)
 
 
@@ -337,7 +333,7 @@ def test_prediction_leaving_the_carried_cap_goes_to_admm():
         for _ in range(10):
             u = ctrl.feedback(x)
             ctrl.prepare()
-            x = _plant(ocp, x, u)
+            x = plant_after(ocp, x, u)
     c, p = ctrls
     lay, fp, N = c.layout, c.fine, ocp.N
     rng = np.random.default_rng(0)
