@@ -37,10 +37,14 @@ of about r cells around the linearisation point's direction.  Away from the boun
 RELAX_LEVEL alpha) only the first facet's row is enforced and the other K - 1 are relaxed
 (:func:`relax_far_facets`): an inactive inequality row still slows ADMM down along its normal, and
 K nearly parallel ones did so K-fold (A-realtime mid-loop steps of 15-21 ADMM iterations against 9
-with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  Such a step enforces
-the facet of the own cell (:func:`own_facet`: no scan, the other K - 1 ids are -1), which is all the
-fixed-point argument needs.  A solution that leaves P_fine by more than ADMM's tolerance is then
-re-solved with all K enforced (:func:`check_solution` counts only the enforced rows as carried).
+with the ellipsoid's one row); a relaxed row's normal is not built but zeroed.  Such a step carries
+no grid facet (the K ids are -1): its one enforced row is the half-space of the linearisation point's
+own direction w^ at the covering offset, w^' w <= c (:func:`radial_row`: from the terminal cost and its
+gradient alone, no scan, no polytope geometry read).  At a fixed point w = wbar satisfies it, |wbar|
+<= c: the terminal state lies in the ball of radius c, inside P_fine.  Between fixed points the
+solution's node is checked against P_fine as on every step: within ADMM's tolerance outside it is
+projected onto its most violated facet, beyond it (E / alpha > 1 + PROJECTION_LEVEL_TOL) the QP is
+re-solved with the K facets nearest to it enforced (:func:`check_solution`).
 
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
 for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
@@ -78,7 +82,7 @@ PROJECTION_STEPS = 4
 #: Within a step, the facets are re-selected at the solution at most this often (rti_qih.rti).
 MAX_RESELECTIONS = 3
 #: While the linearisation point's terminal level E(xbar_N) is below this fraction of alpha, the QP
-#: enforces only the own cell's facet (:func:`own_facet`); the others' rows are relaxed
+#: enforces only the radial row of its own direction (:func:`radial_row`); the other rows are relaxed
 #: (:func:`relax_far_facets`).
 RELAX_LEVEL = 0.99
 #: The offset of a relaxed row: OSQP treats a row with both bounds at its infinity as free.
@@ -504,50 +508,46 @@ def carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term,
 
 
 @nb.njit(cache=True, inline="always")
-def own_facet(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term, work, iwork):
-    """A relaxing step's selection (:func:`relaxed`): only the facet of the cell holding the direction
-    of w = S y (the covering argument's cell, :meth:`FinePolytope.own_cell`), which is all the fixed
-    point argument needs, instead of the scan of select_facets.  Arguments as select_facets's: writes
-    ids[0] that facet's id and ids[1:] = -1 (no facet), its row H[0], h[0] (H (1.., nx)), and the
-    terminal rows' dual warm start y_ws[row_term:row_term + K] summed onto the first row (where
-    select_facets' carry and relax_far_facets leave it).  Returns how many facets with a nonzero dual
-    in the QP of the facets y_ids are not ids[0].  No allocation."""
-    n, G = igeometry[0], igeometry[1]
-    S = geometry[2:2 + n * n].reshape((n, n))
-    edges = geometry[2 + n * n:3 + n * n + G]
+def radial_row(E, dE, x, alpha, offset, y_ids, ids, H, h, y_ws, row_term):
+    """A relaxing step's one enforced row (:func:`relaxed`, module docstring): the half-space of the
+    whitened direction of the linearisation point itself, w^ = S ybar / |S ybar| (ybar = Phi(x) at
+    x = xbar_N (nx,)), at the covering offset c (``offset``), w^' S Phi <= c, linearised in x' as the
+    other facets are.  With E = |S ybar|^2 alpha and its gradient dE = 2 J' P ybar (E, dE (nx,): the
+    terminal cost there) that row is dE' (x' - x) <= 2 c sqrt(alpha E) - 2 E, written with a unit normal
+    (H[0] of H (1.., nx), h[0]; a normal of length below 1e-12 is divided by 1e-12 instead: an inert row
+    at E's minimum).  No grid facet is carried: ids (K,) all -1.  The terminal rows' dual warm start
+    y_ws[row_term:row_term + K] is summed onto the first row (where relax_far_facets leaves it).
+    Returns how many rows with a nonzero dual in the QP of the facets y_ids held a facet (the active
+    facets not carried over).  No allocation."""
+    nx = x.shape[0]
+    nrm = 0.0
+    rhs = 2.0 * offset * math.sqrt(alpha * E) - 2.0 * E
+    for c in range(nx):
+        nrm += dE[c] * dE[c]
+        rhs += dE[c] * x[c]
+    nrm = max(math.sqrt(nrm), 1e-12)
+    for c in range(nx):
+        H[0, c] = dE[c] / nrm
+    h[0] = rhs / nrm
     K = ids.shape[0]
-    w = work[:n]
-    a, wa = _whitened(y, S, w)
-    Gm = 1
-    for _ in range(n - 1):
-        Gm *= G
-    fid = (2 * a + (0 if w[a] >= 0.0 else 1)) * Gm
-    stride = 1
-    for o in range(n):
-        if o == a:
-            continue
-        fid += _cell_of(w[o] / wa, edges) * stride
-        stride *= G
-    ids[0] = fid
-    for f in range(1, K):
-        ids[f] = -1
     total, lost = 0.0, 0
     for g in range(K):
         v = y_ws[row_term + g]
         total += v
         y_ws[row_term + g] = 0.0
-        if v != 0.0 and y_ids[g] != fid:
+        if v != 0.0 and y_ids[g] >= 0:
             lost += 1
+        ids[g] = -1
     y_ws[row_term] = total
-    _facet_rows(ids, y, J, x, geometry, igeometry, H[:1], h[:1], w, iwork[:n])
     return lost
 
 
-@nb.njit(cache=True)
-def carries_rehearsal(ids, rows) -> bool:
-    """A rehearsed step carries the rehearsal's facets ids (K,) with ``rows`` rows built: all K were
-    selected, or only the first row is built (an own_facet selection holds one facet, ids[1] = -1)."""
-    return rows == 1 or ids[1] >= 0
+@nb.njit(cache=True, inline="always")
+def carries_rehearsal(ids) -> bool:
+    """A rehearsed step carries the rehearsal's facets ids (K,) when that step carried facets (K of
+    them; a relaxing rehearsal step carried none, ids all -1: :func:`radial_row`), as the rows it
+    builds (the first one when it relaxes the others)."""
+    return ids[0] >= 0
 
 
 @nb.njit(cache=True, inline="always")

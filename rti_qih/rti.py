@@ -94,7 +94,7 @@ import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehearsal, carry_facets, check_solution,
-                                   enforced_facets, facet_multiplier, fine_polytope, inside_by_model, own_facet,
+                                   enforced_facets, facet_multiplier, fine_polytope, inside_by_model, radial_row,
                                    relax_far_facets, relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
@@ -638,31 +638,34 @@ class RTIController:
                 self._same_facets = 0
             if self._in_startup:
                 mu *= FLAT_DECAY ** self._same_facets
-            else:  # away from the boundary only the own cell's facet (the first row) is enforced
+            else:  # away from the boundary only the radial row (the first) is enforced
                 relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,
                                  self.layout.row_term)
         self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
                                           *self._write_args)
 
     def _select_facets(self, rehearsed: int = -1) -> int:
-        """The fine polytope's facets carried at the linearisation point, for a rehearsed step (entry
-        rehearsed >= 0) the rehearsal's, away from the boundary the own cell's alone (rows H_poly,
-        h_poly and the terminal rows' dual warm start, rti_qih.fine_polytope.select_facets,
-        own_facet, carry_facets, carries_rehearsal); returns how many facets with a nonzero
-        dual in the QP of the duals y_ws are no longer carried."""
+        """The fine polytope's rows at the linearisation point (H_poly, h_poly and the terminal rows'
+        dual warm start): for a rehearsed step (entry rehearsed >= 0) the rehearsal's facets when its
+        step carried facets (carry_facets, carries_rehearsal), else in a real-time step away from the
+        boundary the radial row of the linearisation point's direction alone
+        (rti_qih.fine_polytope.radial_row), else the K nearest (select_facets); returns how many
+        facets with a nonzero dual in the QP of the duals y_ws are no longer carried."""
         fp, xN = self.fine, self.xs[self.ocp.N]
         self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
-        # the rows a real-time step relaxes (relax_far_facets) are not rebuilt
-        rows = 1 if not self._in_startup and relaxed(self._last_level, self.ocp.terminal.alpha) else len(self.h_poly)
-        H, h = self.H_poly[:rows], self.h_poly[:rows]
-        if rehearsed >= 0 and carries_rehearsal(self._reh_ids[rehearsed], rows):
+        alpha, row_term = self.ocp.terminal.alpha, self.layout.row_term
+        relax = not self._in_startup and relaxed(self._last_level, alpha)
+        if rehearsed >= 0 and carries_rehearsal(self._reh_ids[rehearsed]):
+            rows = 1 if relax else len(self.h_poly)  # the relaxed rows are not rebuilt
             self.facet_ids[:] = self._reh_ids[rehearsed]
             return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry,
-                                self._reh_ids[rehearsed], H, h, self.y_ws, self.layout.row_term, self._sel_work,
-                                self._sel_iwork)
-        select = own_facet if rows == 1 else select_facets  # away from the boundary the own cell's facet
-        return select(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids, H, h,
-                      self.y_ws, self.layout.row_term, self._sel_work, self._sel_iwork)
+                                self._reh_ids[rehearsed], self.H_poly[:rows], self.h_poly[:rows], self.y_ws,
+                                row_term, self._sel_work, self._sel_iwork)
+        if relax:
+            return radial_row(self._last_level, self.dE, xN, alpha, fp.offset, self._y_facet_ids, self.facet_ids,
+                              self.H_poly[:1], self.h_poly[:1], self.y_ws, row_term)
+        return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids,
+                             self.H_poly, self.h_poly, self.y_ws, row_term, self._sel_work, self._sel_iwork)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with

@@ -33,7 +33,7 @@ from numba.np.arrayobj import make_array
 from rti_qih import osqp_native as native
 from rti_qih import predictor
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, carries_rehearsal, carry_facets, check_solution, enforced_facets,
-                                   facet_multiplier, inside_by_model, own_facet, relax_far_facets, relaxed,
+                                   facet_multiplier, inside_by_model, radial_row, relax_far_facets, relaxed,
                                    select_facets)
 from rti_qih.osqp_solver import SOLVED, TIME_LIMIT_REACHED
 from rti_qih.qp import appended_stage_duals, write_qp_values, write_slack_weights, write_terminal_rows
@@ -318,21 +318,24 @@ def linearise(ws, rehearsed):
 
 @nb.njit(cache=True)
 def _select_carried_facets(ws, rehearsed):
-    """The fine polytope's facets carried at the linearisation point: for a rehearsed step (entry
-    rehearsed >= 0) the rehearsal's (carries_rehearsal), away from the boundary the own cell's alone
-    (own_facet), else the K nearest; the rows after the first relaxed away from the boundary (as
+    """The fine polytope's rows at the linearisation point: for a rehearsed step (entry rehearsed >=
+    0) the rehearsal's facets when its step carried facets (carries_rehearsal), else away from the
+    boundary the radial row of the linearisation point's direction alone (radial_row), else the K
+    nearest (select_facets); the rows after the first relaxed away from the boundary (as
     RTIController._select_facets, its count of linearisations carrying the active facets and the
     real-time steps' relax_far_facets)."""
     xN = ws.xs[ws.us.shape[0]]
+    fs = ws.fstate
     ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
-    rows = 1 if relaxed(ws.fstate[F_LEVEL], ws.alpha) else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
-    if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed], rows):
+    relax = relaxed(fs[F_LEVEL], ws.alpha)
+    if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed]):
+        rows = 1 if relax else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
         _copy(ws.facet_ids, ws.reh_ids[rehearsed])
         lost = carry_facets(ws.facet_ids, ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.reh_ids[rehearsed],
                             ws.H_poly[:rows], ws.h_poly[:rows], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
-    elif rows == 1:
-        lost = own_facet(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids, ws.H_poly[:1],
-                         ws.h_poly[:1], ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
+    elif relax:
+        lost = radial_row(fs[F_LEVEL], ws.dE, xN, ws.alpha, ws.geometry[0], ws.y_facet_ids, ws.facet_ids,
+                          ws.H_poly[:1], ws.h_poly[:1], ws.y_ws, ws.row_term)
     else:
         lost = select_facets(ws.yN, ws.JN, xN, ws.geometry, ws.igeometry, ws.y_facet_ids, ws.facet_ids,
                              ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term, ws.sel_work, ws.sel_iwork)
@@ -340,7 +343,7 @@ def _select_carried_facets(ws, rehearsed):
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
-    relax_far_facets(ws.fstate[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
+    relax_far_facets(fs[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
 
 
 #: _left_cap's outcomes: the level's model puts the node inside the ellipsoid (nothing copied, the

@@ -14,7 +14,7 @@ from scipy.spatial import HalfspaceIntersection
 from rti_qih import terminal as T
 from rti_qih.closed_loop import simulate
 from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope, carries_rehearsal, check_solution,
-                                   covering_cosine, enforced_facets, fine_polytope, inside_by_model, own_facet,
+                                   covering_cosine, enforced_facets, fine_polytope, inside_by_model, radial_row,
                                    relax_far_facets, select_facets)
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
@@ -204,13 +204,14 @@ def test_check_solution_reselects_far_and_projects_near():
     assert code == 0 and np.allclose(fp.whiten(x), 0.5 * np.array([0.6, 0.8, 0.0, 0.0]), atol=1e-15)
 
 
-def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is_solved_again():
+def test_far_from_the_boundary_only_the_radial_row_is_enforced_and_an_escape_is_solved_again():
     """Relaxed rows (rti_qih.fine_polytope.relax_far_facets): below 0.99 alpha the kernel frees the rows
     after the first and moves their dual warm start onto it; at a plan whose terminal level is far below
-    alpha the QP enforces the own cell's facet only (the other K - 1 rows free, u = OSQP's infinity); at a
-    plan on the boundary (a Table 1 start-up) all K.  A solution whose terminal node leaves P_fine
-    through a relaxed row (crafted: 1.02 times the direction of a facet next to the enforced one) is not
-    accepted as carried: the facets are selected again at it and the QP solved again."""
+    alpha the QP enforces the radial row of its own direction only (no grid facet carried, the other
+    K - 1 rows free, u = OSQP's infinity); at a plan on the boundary (a Table 1 start-up) K facets.  A solution
+    whose terminal node leaves P_fine (crafted: 1.02 times the direction of a facet next to the own cell
+    of the plan's terminal output) is not accepted: the facets are selected again at it and the QP
+    solved again."""
     ocp = robot_problem("A", "realtime")
     h, y_ws = np.arange(1.0, 9.0), np.r_[7.0, np.arange(1.0, 9.0)]  # the kernel: rows from 1, K = 8
     H = np.arange(32.0).reshape(8, 4)
@@ -233,9 +234,8 @@ def test_far_from_the_boundary_only_the_nearest_row_is_enforced_and_an_escape_is
     ctrl.prepare()
     assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) < 0.5 * ocp.terminal.alpha
     assert ctrl.u_s[rt] < 1e30 and np.all(ctrl.u_s[rt + 1:rt + K] == 1e30)
-    # the enforced facet is the own cell's (FinePolytope.own_cell, numpy), the other ids none
-    assert ctrl.facet_ids[0] == fp.own_cell(fp.whiten(ctrl._yN)) and np.all(ctrl.facet_ids[1:] == -1)
-    escaped = ctrl.facet_ids[0] + 1  # the neighbouring cell on the face
+    assert np.all(ctrl.facet_ids == -1)  # no facet carried
+    escaped = fp.own_cell(fp.whiten(ctrl._yN)) + 1  # the neighbouring cell on the face
     assert fp.own_cell(fp.directions([escaped]))[0] == escaped
     w = 1.02 * fp.directions([escaped])[0]
     xbar = ctrl.xs[-1].copy()
@@ -256,8 +256,9 @@ def test_a_relaxed_step_rebuilds_only_the_enforced_row(compiled):
     """The selection writes the rows of the first R facets only (H (R, nx)): with R = 1 the ids, the
     first row and the dual carry are those of the full selection and the other rows are left as they
     were.  A real-time step that relaxes the rows after the first (terminal level below 0.99 alpha)
-    enforces the own cell's facet (own_facet), its row the linearised facet (numpy) at its
-    linearisation point, the relaxed rows zero with both bounds at OSQP's infinity (free)."""
+    carries no grid facet and enforces the radial row (radial_row): the half-space of the whitened
+    direction w^ of its terminal output at the covering offset, linearised (numpy, from the output and
+    its Jacobian), the relaxed rows zero with both bounds at OSQP's infinity (free)."""
     d = terminal_design("A")
     fp = fine_polytope(d.P, d.alpha)
     n, K = fp.n, fp.carried
@@ -288,49 +289,58 @@ def test_a_relaxed_step_rebuilds_only_the_enforced_row(compiled):
     ctrl.prepare()
     assert ocp.terminal.level(ocp.model, ctrl.xs[-1]) < 0.99 * ocp.terminal.alpha
     assert np.all(ctrl.h_poly[1:] == 1e30) and np.all(ctrl.H_poly[1:] == 0.0)  # relaxed: free, zero normals
-    assert ctrl.facet_ids[0] == fp.own_cell(fp.whiten(ctrl._yN)) and np.all(ctrl.facet_ids[1:] == -1)
-    H1, h1 = _facet_row(fp, ctrl.facet_ids[0], ctrl._yN, ctrl._JN, ctrl.xs[-1])
-    np.testing.assert_allclose(ctrl.H_poly[0], H1, rtol=0, atol=1e-14)
-    assert abs(ctrl.h_poly[0] - h1) < 1e-13
+    assert np.all(ctrl.facet_ids == -1)
+    w = fp.whiten(ctrl._yN)
+    H1, h1 = _half_space_row(fp, w / np.linalg.norm(w), ctrl._yN, ctrl._JN, ctrl.xs[-1])
+    np.testing.assert_allclose(ctrl.H_poly[0], H1, rtol=0, atol=1e-13)
+    assert abs(ctrl.h_poly[0] - h1) < 1e-12 * max(1.0, abs(h1))
 
 
-def _facet_row(fp, fid, y, J, xbar):
-    """The linearised facet d' S (y + J (x - xbar)) <= c of facet fid as a unit-normal row (H (nx,), h), numpy."""
-    wv = fp.S @ fp.directions([fid])[0]
+def _half_space_row(fp, d, y, J, xbar):
+    """The half-space d' S Phi <= c of the unit direction d (n,) linearised at xbar, d' S (y + J (x - xbar))
+    <= c with Phi(xbar) = y, Jacobian J, as a unit-normal row (H (nx,), h), numpy."""
+    wv = fp.S @ d
     normal = J.T @ wv
     nrm = np.linalg.norm(normal)
     return normal / nrm, (fp.offset - wv @ (y - J @ xbar)) / nrm
 
 
-def test_own_facet_is_the_covering_cell_with_its_row_and_the_duals_on_it():
-    """own_facet (a relaxing step's selection): the id of the cell holding the direction of S y
-    (FinePolytope.own_cell, numpy's searchsorted), whose direction d has d' w^ >= c (the covering
-    argument), the other ids -1, its linearised row (numpy), the terminal duals summed onto the first
-    row, and the count of nonzero duals of facets other than it; at random outputs and Jacobians."""
+def test_radial_row_is_the_half_space_of_its_own_direction_with_the_duals_on_it():
+    """radial_row (a relaxing step's one row), from the terminal cost E = alpha |S y|^2 and its gradient
+    dE = 2 J' P y: the half-space of w^ = S y / |S y| at the covering offset linearised in x (numpy, from
+    y and J), no grid facet carried (ids -1), the terminal duals summed onto the first row, and the
+    count of nonzero duals of rows that held a facet; at random outputs, Jacobians and duals.  At a
+    fixed point (x = xbar) the row holds exactly when |S y| <= c.  A gradient of length below 1e-12 gives
+    an inert row (normal 0, offset (2 c sqrt(alpha E) - 2 E) / 1e-12)."""
     d = terminal_design("A")
     fp = fine_polytope(d.P, d.alpha)
-    n, K = fp.n, fp.carried
+    n, K, P, alpha = fp.n, fp.carried, d.P, d.alpha
     rng = np.random.default_rng(7)
     for trial in range(200):
         y, J, xbar = rng.normal(size=n) * 0.5, np.eye(n) + 0.3 * rng.normal(size=(n, n)), rng.normal(size=n)
-        w = fp.whiten(y)
-        own = fp.own_cell(w)
-        y_ids = rng.permutation(np.r_[own, rng.integers(0, fp.facets, K - 1)]) if trial % 2 else np.full(K, -1)
-        y_ws = np.where(rng.random(K) < 0.5, 0.0, rng.normal(size=K))
+        E, dE = float(y @ P @ y), 2.0 * J.T @ P @ y
+        y_ids = np.where(rng.random(K) < 0.5, -1, rng.integers(0, fp.facets, K)) if trial % 2 else np.full(K, -1)
+        y_ws = np.r_[rng.normal(size=2), np.where(rng.random(K) < 0.5, 0.0, rng.normal(size=K))]
         duals = y_ws.copy()
         ids, H, h = np.zeros(K, np.int64), np.full((1, n), np.nan), np.full(1, np.nan)
-        lost = own_facet(y, J, xbar, fp.geometry, fp.igeometry, y_ids, ids, H, h, y_ws, 0, np.zeros(n + 2 * K),
-                         np.zeros(2 * n, np.int64))
-        assert ids[0] == own and np.all(ids[1:] == -1)
-        assert fp.directions([own])[0] @ w / np.linalg.norm(w) >= fp.offset
-        H1, h1 = _facet_row(fp, own, y, J, xbar)
+        lost = radial_row(E, dE, xbar, alpha, fp.offset, y_ids, ids, H, h, y_ws, 2)
+        w = fp.whiten(y)
+        H1, h1 = _half_space_row(fp, w / np.linalg.norm(w), y, J, xbar)
         np.testing.assert_allclose(H[0], H1, rtol=0, atol=1e-12)
-        assert abs(h[0] - h1) <= 1e-12 * max(1.0, abs(h1))
-        assert y_ws[0] == pytest.approx(duals.sum(), abs=1e-14) and np.all(y_ws[1:] == 0.0)
-        assert lost == np.count_nonzero((duals != 0.0) & (y_ids != own))
-    # a rehearsed step carries such a selection only while it builds one row (else it selects K anew)
-    assert carries_rehearsal(ids, 1) and not carries_rehearsal(ids, K)
-    assert carries_rehearsal(carried_at(fp, xbar)[0], K)
+        assert h[0] == pytest.approx(h1, rel=1e-11, abs=1e-11)
+        assert (H[0] @ xbar <= h[0]) == (np.linalg.norm(w) <= fp.offset)
+        assert np.all(ids == -1)
+        assert y_ws[2] == pytest.approx(duals[2:].sum(), abs=1e-14) and np.all(y_ws[3:] == 0.0)
+        np.testing.assert_array_equal(y_ws[:2], duals[:2])  # rows before row_term untouched
+        assert lost == np.count_nonzero((duals[2:] != 0.0) & (y_ids >= 0))
+    ids, H, h = np.zeros(K, np.int64), np.full((1, n), np.nan), np.full(1, np.nan)
+    E = 1e-30
+    radial_row(E, np.full(n, 1e-14), np.zeros(n), alpha, fp.offset, np.full(K, -1), ids, H, h, np.zeros(K), 0)
+    np.testing.assert_allclose(H[0], 1e-2, rtol=1e-15)
+    assert h[0] == pytest.approx((2 * fp.offset * math.sqrt(alpha * E) - 2 * E) / 1e-12, rel=1e-14)
+    # a rehearsed step carries the rehearsal's facets only where that step carried facets
+    assert not carries_rehearsal(ids)
+    assert carries_rehearsal(carried_at(fp, xbar)[0])
 
 
 def test_bad_arguments_are_named():

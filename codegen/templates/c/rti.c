@@ -418,35 +418,31 @@ static int select_facets(const double *yv, const double *J, const double *x, con
     return carry_facets(ids, yv, J, x, y_ids, H, h, y_w, K, rows);
 }
 
-/* A relaxing step's selection: the facet of the cell holding the direction of S y alone
- * (rti_qih.fine_polytope.own_facet, operation for operation): ids[0] its id, ids[1..K-1] = -1, its row
- * H[0], h[0], the terminal rows' duals y_w summed onto the first.  Returns how many facets with a
- * nonzero dual in the QP of the facets y_ids are not ids[0]. */
-static int own_facet(const double *yv, const double *J, const double *x, const long long *y_ids, long long *ids,
-                     double *H, double *h, double *y_w, int K)
+/* A relaxing step's one enforced row: the half-space of the linearisation point's own whitened direction at
+ * the covering offset c, linearised in x, dE'(x' - x) <= 2 c sqrt(alpha E) - 2 E, with a unit normal
+ * (rti_qih.fine_polytope.radial_row, operation for operation): its row H[0], h[0], no grid facet carried
+ * (ids all -1), the terminal rows' duals y_w summed onto the first.  Returns how many rows with a nonzero
+ * dual in the QP of the facets y_ids held a facet. */
+static int radial_row(double E, const double *x, const long long *y_ids, long long *ids, double *H, double *h,
+                      double *y_w, int K)
 {
-    const int n = RTI_NX, G = RTI_FINE_CELLS;
-    double w[RTI_NX], wa, total = 0.0;
-    long long Gm = 1, fid, stride = 1;
-    int i, o, g, lost = 0;
-    const int a = whitened(yv, w, &wa);
-    for (i = 0; i < n - 1; ++i) Gm *= G;
-    fid = (2 * a + (w[a] >= 0.0 ? 0 : 1)) * Gm;
-    for (o = 0; o < n; ++o) {
-        if (o == a) continue;
-        fid += cell_of(w[o] / wa) * stride;
-        stride *= G;
+    double nrm = 0.0, rhs = 2.0 * rti_fine_geometry[0] * sqrt(rti_alpha * E) - 2.0 * E, total = 0.0;
+    int c, g, lost = 0;
+    for (c = 0; c < RTI_NX; ++c) {
+        nrm += dE[c] * dE[c];
+        rhs += dE[c] * x[c];
     }
-    ids[0] = fid;
-    for (i = 1; i < K; ++i) ids[i] = -1;
+    nrm = dmax(sqrt(nrm), 1e-12);
+    for (c = 0; c < RTI_NX; ++c) H[c] = dE[c] / nrm;
+    h[0] = rhs / nrm;
     for (g = 0; g < K; ++g) {
         const double v = y_w[g];
         total += v;
         y_w[g] = 0.0;
-        if (v != 0.0 && y_ids[g] != fid) ++lost;
+        if (v != 0.0 && y_ids[g] >= 0) ++lost;
+        ids[g] = -1;
     }
     y_w[0] = total;
-    facet_rows(ids, yv, J, x, H, h, 1);
     return lost;
 }
 
@@ -1250,14 +1246,14 @@ int rti_prepare(void)
     E = terminal_cost(xs + RTI_N * RTI_NX);
     info.level = E;
 #if RTI_FINE_POLYTOPE  /* the facets carried at xbar_N (the real-time steps keep the full curvature) */
-    /* away from the boundary: the own cell's facet only (own_facet, relax_far_facets) */
+    /* away from the boundary: the radial row only (radial_row, relax_far_facets) */
     const int relax = E < RTI_FINE_RELAX_LEVEL * rti_alpha;
-    if (rehearsal >= 0 && (relax || reh_ids[rehearsal * RTI_NF + 1] >= 0)) { /* the rehearsal's (carries_rehearsal) */
+    if (rehearsal >= 0 && reh_ids[rehearsal * RTI_NF] >= 0) { /* the rehearsal's (carries_rehearsal) */
         memcpy(facet_ids, reh_ids + rehearsal * RTI_NF, sizeof facet_ids);
         carry_facets(facet_ids, yN, JN, xs + RTI_N * RTI_NX, reh_ids + rehearsal * RTI_NF, H_fine, h_fine,
                      y_ws + RTI_ROW_TERM, RTI_NF, relax ? 1 : RTI_NF);
-    } else if (relax) { /* the own cell's facet alone */
-        own_facet(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
+    } else if (relax) {
+        radial_row(E, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM, RTI_NF);
     } else {
         select_facets(yN, JN, xs + RTI_N * RTI_NX, y_facet_ids, facet_ids, H_fine, h_fine, y_ws + RTI_ROW_TERM,
                       RTI_NF, RTI_NF);
