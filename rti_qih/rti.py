@@ -573,7 +573,6 @@ class RTIController:
             "rollout_terminal_law_work": (kind, self.xs[0], self.K, m.p, h, M, o.u_min, o.u_max, self.xs, self.us,
                                           work),
             "terminal_law_work": (kind, self.xs[0], self.K, m.p, self.u_law, work),
-            "terminal_output_jac": (kind, self.xs[0], m.p, self._yN, self._JN),
         }
         arg_types = {name: tuple(nb.typeof(a) for a in args) for name, args in arg_types.items()}
         kern = rti_phases.make_kernels(m.kernels, arg_types)

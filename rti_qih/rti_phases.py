@@ -66,7 +66,7 @@ structref.define_boxing(KernelsType, Kernels)
 
 #: The model kernels the phases call: the forms taking their scratch from the caller (``ws.work``).
 KERNEL_NAMES = ("linearize_all_work", "terminal_cost_work", "shift_trajectory_work", "rk4_simulate_work",
-                "rollout_terminal_law_work", "terminal_law_work", "terminal_output_jac")
+                "rollout_terminal_law_work", "terminal_law_work")
 
 
 def make_kernels(kernels, arg_types: dict) -> Kernels:
@@ -80,7 +80,7 @@ def make_kernels(kernels, arg_types: dict) -> Kernels:
 
 
 def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simulate, rollout_terminal_law,
-                 terminal_law, terminal_output_jac):
+                 terminal_law):
     k = structref.new(ktype)
     k.linearize_all_work = linearize_all
     k.terminal_cost_work = terminal_cost
@@ -88,7 +88,6 @@ def _new_kernels(ktype, linearize_all, terminal_cost, shift_trajectory, rk4_simu
     k.rk4_simulate_work = rk4_simulate
     k.rollout_terminal_law_work = rollout_terminal_law
     k.terminal_law_work = terminal_law
-    k.terminal_output_jac = terminal_output_jac
     return k
 
 
@@ -305,7 +304,7 @@ def linearise(ws, rehearsed):
                          ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
-    if ws.fine:
+    if ws.fine:  # directly after the terminal cost: its output and Jacobian are in ws.work
         _select_carried_facets(ws, rehearsed)
     fs[F_TERM_NORM] = write_qp_values(
         fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
@@ -323,10 +322,15 @@ def _select_carried_facets(ws, rehearsed):
     boundary the radial row of the linearisation point's direction alone (radial_row), else the K
     nearest (select_facets); the rows after the first relaxed away from the boundary (as
     RTIController._select_facets, its count of linearisations carrying the active facets and the
-    real-time steps' relax_far_facets)."""
+    real-time steps' relax_far_facets).  Called directly after terminal_cost_work, whose terminal
+    output and Jacobian it takes from ws.work (into yN, JN)."""
     xN = ws.xs[ws.us.shape[0]]
     fs = ws.fstate
-    ws.kern.terminal_output_jac(ws.kind, xN, ws.p, ws.yN, ws.JN)
+    nx = xN.shape[0]
+    for i in range(nx):  # the terminal output and its Jacobian, left in ws.work by terminal_cost_work
+        ws.yN[i] = ws.work[i]
+        for j in range(nx):
+            ws.JN[i, j] = ws.work[nx + i * nx + j]
     relax = relaxed(fs[F_LEVEL], ws.alpha)
     if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed]):
         rows = 1 if relax else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt

@@ -33,3 +33,16 @@ def chain_spec(nx: int, nu: int, nh: int, feedback_linearisation: bool) -> Model
         states=x, inputs=u, params={a: 0.5, b: 1.0}, positive_params=("a", "b"), rhs=rhs,
         input_bounds=([-2.0] * nu, [2.0] * nu), path=x[:nh], path_bounds=([-1.0] * nh, [1.0] * nh),
         feedback_linearisation=fl)
+
+
+def curved_output_spec() -> ModelSpec:
+    """A model whose feedback-linearising output is not the state: s' = w + s^3, w' = u, with
+    z = Phi(x) = (s, w + s^3) (so z1' = z2, z2' = v), v = u + 3 s^2 (w + s^3); the Jacobian of Phi,
+    [[1, 0], [3 s^2, 1]], is not symmetric away from the origin.  |u| <= 2, path |s| <= 1."""
+    s, w, u, v = sp.symbols("s w u v", real=True)
+    fl = FeedbackLinearisation(z=[s, w + s ** 3], v=[v], v_of_u=[u + 3 * s ** 2 * (w + s ** 3)],
+                               u_of_v=[v - 3 * s ** 2 * (w + s ** 3)])
+    return ModelSpec(
+        name="curved_output", description="two states, a feedback-linearising output other than the state",
+        states=[s, w], inputs=[u], params={}, positive_params=(), rhs=[w + s ** 3, u],
+        input_bounds=([-2.0], [2.0]), path=[s], path_bounds=([-1.0], [1.0]), feedback_linearisation=fl)

@@ -124,6 +124,24 @@ def test_model_without_path_constraints_identical():
 
 
 @native
+def test_curved_terminal_output_identical(tmp_path):
+    """A user's model whose terminal output Phi(x) is not the state (its Jacobian not symmetric,
+    tests/model_shapes.curved_output_spec): the compiled phases take Phi and its Jacobian from the
+    terminal cost's scratch, the Python implementation evaluates them itself."""
+    from rti_qih.model import Model
+    from tests.model_shapes import curved_output_spec
+
+    model = Model.from_spec(curved_output_spec(), cache_dir=tmp_path)
+    ocp = make_ocp(model, T.design_A(model, np.eye(2), np.eye(1)), 0.1, 0.02, 3)
+    x0 = np.array([0.9, -0.6])
+    assert ocp.terminal.level(model, x0) > ocp.terminal.alpha  # the start is outside Omega: boundary steps
+    for presolve in (False, True):
+        c, _ = _lockstep(ocp, [x0], 30, presolve=presolve, polytope="polytope")
+        assert np.all(c.records.view("status") == 1)
+        assert np.any(c.terminal_levels() >= 0.99 * ocp.terminal.alpha)  # facets selected, not only radial rows
+
+
+@native
 def test_pendulum_identical():
     model = cart_pendulum.model()
     A, B = model.jacobians(np.zeros(4), np.zeros(1))

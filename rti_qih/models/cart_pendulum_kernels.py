@@ -691,7 +691,9 @@ def terminal_cost(kind, x, P, p, dE, HE):
 
 @nb.njit(cache=True)
 def terminal_cost_work(kind, x, P, p, dE, HE, work):
-    """terminal_cost with the caller's scratch work (WORK,)."""
+    """terminal_cost with the caller's scratch work (WORK,), which holds on return the terminal output
+    y = Phi(x) in work[:NX] and its Jacobian J (row-major) in work[NX:NX + NX * NX] (the compiled
+    phases' facet selection reads them there, rti_qih.rti_phases)."""
     x, P, p, dE, HE, work = _borrowed(x), _borrowed(P), _borrowed(p), _borrowed(dE), _borrowed(HE), _borrowed(work)
     y = work[:NX]
     J = _borrowed(work[NX:NX + NX * NX].reshape((NX, NX)))
