@@ -15,8 +15,10 @@ time.perf_counter_ns (RTIController.records).
 Reported per terminal set: total latency p50 / p99 / max [us], OSQP iterations, the largest
 predicted terminal level E(x_N) / alpha of any plan, the closed-loop costs, the within-step
 re-selections of the polytope's facets; and the ratios to the ellipsoid of the p50 and p99
-latency, over all rounds and (by_round) the median of each round's ratio.  The ellipsoid and the
-polytope run the compiled phases (the default); with ``--carried 4,8,16`` the compiled polytope runs
+latency, over all rounds, (by_round) the median of each round's ratio and (step_medians) the ratio
+of the percentiles over the steps of each step's median over the rounds (the rounds repeat the same
+steps, so a sample the machine preempted in one round drops out: the controller's own tail).  The
+ellipsoid and the polytope run the compiled phases (the default); with ``--carried 4,8,16`` the compiled polytope runs
 once per facet count (the trade-off table of docs/polytope.md).  ``polytope_8_python`` is the default
 polytope on the Python implementation of the phases (``compiled=False``), run in its own lockstep
 rounds beside the compiled default polytope, with its ratio to it.
@@ -131,6 +133,9 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
         sets[name] = {
             "terminal_rows": ctrl.layout.nf, "qp_rows": ctrl.layout.m, "steps": int(total.size),
             "latency_us": percentiles_us(total),
+            # every round runs the same steps: the median of each step over the rounds drops the samples
+            # the machine preempted in one round, leaving the controller's own tail
+            "step_median_latency_us": percentiles_us(np.median(np.stack([r["total"] for r in runs]), axis=0)),
             "osqp_iterations": {"p50": float(np.median(iters)), "p99": float(np.percentile(iters, 99)),
                                 "max": int(iters.max())},
             "max_terminal_level_over_alpha": max(loops[name]["levels"]),
@@ -143,6 +148,9 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
         if name != "ellipsoid":
             sets[name]["ratio_to_ellipsoid"] = {q: sets[name]["latency_us"][q] / ell[q] for q in ("p50", "p99")}
             sets[name]["ratio_to_ellipsoid_by_round"] = _ratios_by_round(acc[name], acc["ellipsoid"])
+            sets[name]["ratio_to_ellipsoid_step_medians"] = {
+                q: sets[name]["step_median_latency_us"][q] / sets["ellipsoid"]["step_median_latency_us"][q]
+                for q in ("p50", "p99")}
     compiled = percentiles_us(np.concatenate([r["total"] for r in acc_python["polytope_8"]]))
     sets["polytope_8_python"]["ratio_to_compiled_polytope"] = {
         q: sets["polytope_8_python"]["latency_us"][q] / compiled[q] for q in ("p50", "p99")}
