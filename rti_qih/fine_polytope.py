@@ -516,9 +516,9 @@ def radial_row(E, dE, x, alpha, offset, y_ids, ids, H, h, y_ws, row_term):
     terminal cost there) that row is dE' (x' - x) <= 2 c sqrt(alpha E) - 2 E, written with a unit normal
     (H[0] of H (1.., nx), h[0]; a normal of length below 1e-12 is divided by 1e-12 instead: an inert row
     at E's minimum).  No grid facet is carried: ids (K,) all -1.  The terminal rows' dual warm start
-    y_ws[row_term:row_term + K] is summed onto the first row (where relax_far_facets leaves it).
-    Returns how many rows with a nonzero dual in the QP of the facets y_ids held a facet (the active
-    facets not carried over).  No allocation."""
+    y_ws[row_term:row_term + K] is only read: relax_far_facets, which follows every relaxing step's
+    selection, moves it onto the first row.  Returns how many rows with a nonzero dual in the QP of
+    the facets y_ids held a facet (the active facets not carried over).  No allocation."""
     nx = x.shape[0]
     nrm = 0.0
     rhs = 2.0 * offset * math.sqrt(alpha * E) - 2.0 * E
@@ -529,16 +529,11 @@ def radial_row(E, dE, x, alpha, offset, y_ids, ids, H, h, y_ws, row_term):
     for c in range(nx):
         H[0, c] = dE[c] / nrm
     h[0] = rhs / nrm
-    K = ids.shape[0]
-    total, lost = 0.0, 0
-    for g in range(K):
-        v = y_ws[row_term + g]
-        total += v
-        y_ws[row_term + g] = 0.0
-        if v != 0.0 and y_ids[g] >= 0:
+    lost = 0
+    for g in range(ids.shape[0]):
+        if y_ws[row_term + g] != 0.0 and y_ids[g] >= 0:
             lost += 1
         ids[g] = -1
-    y_ws[row_term] = total
     return lost
 
 

@@ -305,13 +305,14 @@ def _half_space_row(fp, d, y, J, xbar):
     return normal / nrm, (fp.offset - wv @ (y - J @ xbar)) / nrm
 
 
-def test_radial_row_is_the_half_space_of_its_own_direction_with_the_duals_on_it():
+def test_radial_row_is_the_half_space_of_its_own_direction():
     """radial_row (a relaxing step's one row), from the terminal cost E = alpha |S y|^2 and its gradient
     dE = 2 J' P y: the half-space of w^ = S y / |S y| at the covering offset linearised in x (numpy, from
-    y and J), no grid facet carried (ids -1), the terminal duals summed onto the first row, and the
-    count of nonzero duals of rows that held a facet; at random outputs, Jacobians and duals.  At a
-    fixed point (x = xbar) the row holds exactly when |S y| <= c.  A gradient of length below 1e-12 gives
-    an inert row (normal 0, offset (2 c sqrt(alpha E) - 2 E) / 1e-12)."""
+    y and J), no grid facet carried (ids -1), the terminal duals left as they are (relax_far_facets moves
+    them onto the first row, test above), and the count of nonzero duals of rows that held a facet; at
+    random outputs, Jacobians and duals.  At a fixed point (x = xbar) the row holds exactly when |S y| <=
+    c.  A gradient of length below 1e-12 gives an inert row (normal 0, offset (2 c sqrt(alpha E) - 2 E) /
+    1e-12)."""
     d = terminal_design("A")
     fp = fine_polytope(d.P, d.alpha)
     n, K, P, alpha = fp.n, fp.carried, d.P, d.alpha
@@ -330,8 +331,7 @@ def test_radial_row_is_the_half_space_of_its_own_direction_with_the_duals_on_it(
         assert h[0] == pytest.approx(h1, rel=1e-11, abs=1e-11)
         assert (H[0] @ xbar <= h[0]) == (np.linalg.norm(w) <= fp.offset)
         assert np.all(ids == -1)
-        assert y_ws[2] == pytest.approx(duals[2:].sum(), abs=1e-14) and np.all(y_ws[3:] == 0.0)
-        np.testing.assert_array_equal(y_ws[:2], duals[:2])  # rows before row_term untouched
+        np.testing.assert_array_equal(y_ws, duals)
         assert lost == np.count_nonzero((duals[2:] != 0.0) & (y_ids >= 0))
     ids, H, h = np.zeros(K, np.int64), np.full((1, n), np.nan), np.full(1, np.nan)
     E = 1e-30

@@ -421,12 +421,12 @@ static int select_facets(const double *yv, const double *J, const double *x, con
 /* A relaxing step's one enforced row: the half-space of the linearisation point's own whitened direction at
  * the covering offset c, linearised in x, dE'(x' - x) <= 2 c sqrt(alpha E) - 2 E, with a unit normal
  * (rti_qih.fine_polytope.radial_row, operation for operation): its row H[0], h[0], no grid facet carried
- * (ids all -1), the terminal rows' duals y_w summed onto the first.  Returns how many rows with a nonzero
- * dual in the QP of the facets y_ids held a facet. */
+ * (ids all -1); the terminal rows' duals y_w only read (the relaxation that follows moves them onto the
+ * first row).  Returns how many rows with a nonzero dual in the QP of the facets y_ids held a facet. */
 static int radial_row(double E, const double *x, const long long *y_ids, long long *ids, double *H, double *h,
-                      double *y_w, int K)
+                      const double *y_w, int K)
 {
-    double nrm = 0.0, rhs = 2.0 * rti_fine_geometry[0] * sqrt(rti_alpha * E) - 2.0 * E, total = 0.0;
+    double nrm = 0.0, rhs = 2.0 * rti_fine_geometry[0] * sqrt(rti_alpha * E) - 2.0 * E;
     int c, g, lost = 0;
     for (c = 0; c < RTI_NX; ++c) {
         nrm += dE[c] * dE[c];
@@ -436,13 +436,9 @@ static int radial_row(double E, const double *x, const long long *y_ids, long lo
     for (c = 0; c < RTI_NX; ++c) H[c] = dE[c] / nrm;
     h[0] = rhs / nrm;
     for (g = 0; g < K; ++g) {
-        const double v = y_w[g];
-        total += v;
-        y_w[g] = 0.0;
-        if (v != 0.0 && y_ids[g] >= 0) ++lost;
+        if (y_w[g] != 0.0 && y_ids[g] >= 0) ++lost;
         ids[g] = -1;
     }
-    y_w[0] = total;
     return lost;
 }
 
