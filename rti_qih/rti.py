@@ -102,7 +102,8 @@ from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolv
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
                                 I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS,
-                                I_STEPS, N_FSTATE, N_ISTATE, rehearsed_step, rehearsed_warm_start, shift_warm_start)
+                                I_STEPS, N_FSTATE, N_ISTATE, NOT_A_VECTOR, rehearsed_step, rehearsed_warm_start,
+                                shift_warm_start)
 from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
                         write_terminal_rows)
 from rti_qih.validation import as_finite_array, positive_int
@@ -322,6 +323,21 @@ def _terminal_set(ocp: OCP, terminal):
     return terminal
 
 
+class _Entries:
+    """The compiled phases' entry points (rti_qih.rti_phases, "entry points"; None on the Python path)
+    with the workspace's address and the output the next feedback writes into (allocated by prepare(),
+    before the state arrives; None when there is none).  One small object, so that the per-step
+    Python work reads one cache line instead of probing the controller's attribute dictionary, which
+    is cold between two samples (the fast path of feedback() measured 0.7 us faster)."""
+
+    __slots__ = ("address", "prepare", "feedback", "feedback_out", "step", "u", "clock", "raw")
+
+    def __init__(self) -> None:
+        self.address, self.prepare, self.feedback, self.feedback_out, self.step = 0, None, None, None, None
+        self.u, self.clock = None, False
+        self.raw = False  # the entries take the state as an ObjectAddress and check it themselves
+
+
 class _Slot:
     """A scalar of the controller's state held in one of its state vectors (``_fstate`` float64,
     ``_istate`` int64, shared with the compiled phases), read as ``cast``."""
@@ -465,7 +481,6 @@ class RTIController:
         self.y = np.zeros(lay.m)
         self.y_ws = np.zeros(lay.m)
         self.u_apply = np.zeros(nu)
-        self._u_next = np.empty(nu)  # the compiled feedback's output, allocated before the state arrives
         self._x_shape, self._u_shape = (nx,), (nu,)
         self._x_in = np.zeros(nx)  # the measured state handed to the compiled feedback
         self.u_law = np.zeros(nu)  # scratch of the compiled fallback (the terminal law at the state)
@@ -523,22 +538,24 @@ class RTIController:
         self._pred_arrays = predictor.predictor_values(lay, *eps)
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
-        self._step_entry = None
-        self._entry_clock = False  # the compiled entry points time themselves (feedback()'s fast path)
+        self._entries = e = _Entries()
         if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
             # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
             ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
-            self._ws_address = rti_phases.workspace_address(self._ws)
-            self._entry_clock = _ENTRY_CLOCK
+            e.address = rti_phases.workspace_address(self._ws)
+            e.clock = _ENTRY_CLOCK  # the compiled entry points time themselves
             t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
             vector = rti_phases.BorrowedVector()
-            self._prepare_entry = rti_phases.prepare_at.compile((ref, vector, t0_type))
-            self._feedback_entry = rti_phases.feedback_at.compile((ref, vector, vector, t0_type))
+            # the state: any object by address, checked inside, where NumPy's layout is confirmed
+            e.raw = rti_phases.vector_abi() is not None
+            state = rti_phases.ObjectAddress() if e.raw else vector
+            e.prepare = rti_phases.prepare_at.compile((ref, vector, t0_type))
+            e.feedback = rti_phases.feedback_at.compile((ref, state, vector, t0_type))
             if _ENTRY_CLOCK:  # feedback()'s fast path: the output prepare() handed over
-                self._feedback_out_entry = rti_phases.feedback_out_at.compile((ref, vector, nb.types.int64))
+                e.feedback_out = rti_phases.feedback_out_at.compile((ref, state, nb.types.int64))
             own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
             if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
-                self._step_entry = rti_phases.step_at.compile((ref, vector, vector, t0_type))
+                e.step = rti_phases.step_at.compile((ref, state, vector, t0_type))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
@@ -588,6 +605,7 @@ class RTIController:
             "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
             "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply, "x_in": self._x_in,
             "out_at": np.zeros(1, dtype=np.int64),
+            "vector_abi": np.array(rti_phases.vector_abi() or (0, 0), dtype=np.int64),
             "x_last": self._x_last, "x_pred": self._x_pred, "u_law": self.u_law, "work": work,
             "grid": lay.grid, "critical": lay.critical_path_rows, "linearised_ellipsoid": lay.linearised_ellipsoid,
             "pos_dynA": lay.pos_dynA, "pos_dynB": lay.pos_dynB, "pos_path": lay.pos_path,
@@ -669,16 +687,17 @@ class RTIController:
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
         presolve, solve the QP at the predicted state (see the module docstring)."""
-        if self._ws is None:
+        e = self._entries
+        if e.prepare is None:
             self._prepare(self.presolve)
             return
-        if self._u_next is None:  # the next feedback's output, kept alive here until that feedback
-            self._u_next = np.empty(self._u_shape)
-        if self._entry_clock:  # timed inside the call
-            self._prepare_entry(self._ws_address, self._u_next, _now_ns())
+        if e.u is None:  # the next feedback's output, kept alive here until that feedback
+            e.u = np.empty(self._u_shape)
+        if e.clock:  # timed inside the call
+            e.prepare(e.address, e.u, _now_ns())
         else:
             t0 = _now_ns()
-            self._prepare_entry(self._ws_address, self._u_next, None)
+            e.prepare(e.address, e.u, None)
             self._istate[I_PREPARE_NS] = _now_ns() - t0
 
     def _prepare(self, presolve: bool) -> None:
@@ -740,15 +759,17 @@ class RTIController:
         from it; the caller decides what to apply).
         """
         t0 = _now_ns()
-        u = self._u_next
-        if u is not None and self._entry_clock and type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1:
-            # the fast path (a prepared output, a float64 vector): x's size and entries are checked inside
-            self._u_next = None
-            if self._feedback_out_entry(self._ws_address, x, t0) == 0:  # into u, timed and recorded inside
+        e = self._entries
+        u = e.u
+        if u is not None and e.clock and (e.raw or type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1):
+            # the fast path (a prepared output, a float64 vector): x's size and entries are checked inside,
+            # with e.raw also its type
+            e.u = None
+            if e.feedback_out(e.address, x, t0) == 0:  # into u, timed and recorded inside
                 return u
-            self._u_next = u  # x rejected, nothing done: the checked path raises the error naming it
-        if self._ws is not None:
-            return self._compiled_call(self._feedback_entry, x, t0)
+            e.u = u  # x rejected, nothing done: the checked path raises the error naming it
+        if e.feedback is not None:
+            return self._compiled_call(e.feedback, x, t0)
         if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
                 and math.isfinite(x.sum())):
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
@@ -764,25 +785,32 @@ class RTIController:
     def step(self, x) -> np.ndarray:
         """prepare() then feedback(x); on the compiled path one compiled call (rti_phases.step_at), its
         record's feedback time the call's less the preparation's."""
-        if self._step_entry is None:
+        t0 = _now_ns()
+        e = self._entries
+        if e.step is None:
             self.prepare()
             return self.feedback(x)
-        return self._compiled_call(self._step_entry, x, _now_ns())
+        return self._compiled_call(e.step, x, t0)
 
     def _compiled_call(self, entry, x, t0: int) -> np.ndarray:
         """The compiled feedback (or step) entry at the measured state x, called at t0 [ns]; it
         records its own time where it can (rti_phases.ENTRY_CLOCK), else this records it.  Returns
         the output array prepare() allocated (a new one when none is left: a step, or two feedbacks
         without a preparation between), which the entry wrote the input into."""
-        if not (type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1):  # the size is checked inside
+        e = self._entries
+        if not (e.raw or type(x) is _NDARRAY and x.dtype is _FLOAT64 and x.ndim == 1):  # size checked inside
             x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong, or converts
-        u = self._u_next
+        u = e.u
         if u is None:
             u = np.empty(self._u_shape)
-        if entry(self._ws_address, x, u, t0 if self._entry_clock else None) < 0:  # x, u borrowed: checked
+        code = entry(e.address, x, u, t0 if e.clock else None)  # x, u borrowed: checked
+        if code == NOT_A_VECTOR:  # (e.raw) not a 1-D float64 ndarray: nothing done
+            x = as_finite_array(x, "x", self._x_shape)  # names what is wrong, or converts
+            code = entry(e.address, x, u, t0 if e.clock else None)
+        if code < 0:
             as_finite_array(x, "x", self._x_shape)  # not finite or not nx (a step's preparation is done)
-        self._u_next = None
-        if not self._entry_clock:
+        e.u = None
+        if not e.clock:
             rec = self.records
             self._feedback_ns[(rec.count_array[0] - 1) % rec.capacity] = _now_ns() - t0
         return u

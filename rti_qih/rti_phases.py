@@ -17,8 +17,12 @@ and ``istate`` (int64, the I_* indices), the scalar state of the controller.
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
+import platform
+import sys
 import time
+import warnings
 
 import numba as nb
 import numpy as np
@@ -123,6 +127,7 @@ WORKSPACE_FIELDS = (
     "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
     "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock", "out_at",
+    "vector_abi",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -685,6 +690,113 @@ def _unbox_borrowed_vector(typ, obj, c):
     return NativeValue(c.builder.load(ary._getpointer()), is_error=failed)
 
 
+class ObjectAddress(types.Type):
+    """A Python object argument taken as its address (its PyObject*), without a reference or a
+    check: the caller keeps the object alive during the call.  The entry points read the state
+    vector from it through NumPy's array structure (VECTOR_LAYOUT), so that the caller's Python
+    code makes no NumPy call before the state reaches the compiled code (``x.dtype`` and
+    ``x.ndim`` cost about 1 us between two control steps, NumPy's code being cold then)."""
+
+    def __init__(self):
+        super().__init__(name="ObjectAddress")
+
+
+@nb.extending.register_model(ObjectAddress)
+class _ObjectAddressModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, dmm.lookup(types.intp).get_value_type())
+
+
+@nb.extending.unbox(ObjectAddress)
+def _unbox_object_address(typ, obj, c):
+    return NativeValue(c.builder.ptrtoint(obj, c.context.get_value_type(types.intp)))
+
+
+@nb.extending.intrinsic
+def _object_address(typingctx, obj_type):
+    """The address an ObjectAddress holds, as an intp."""
+    return types.intp(obj_type), lambda context, builder, sig, args: args[0]
+
+
+#: Byte offsets in CPython's object header and NumPy's array structure (PyArrayObject_fields in
+#: numpy/ndarraytypes.h, after PyObject_HEAD) on a 64-bit CPython: the type, the data pointer, the
+#: number of dimensions (an int), the dimensions' and the strides' pointers, the dtype.  The
+#: ObjectAddress entry points are used only where :func:`vector_abi` confirms them.
+OB_TYPE, ARRAY_DATA, ARRAY_ND, ARRAY_DIMENSIONS, ARRAY_STRIDES, ARRAY_DESCR = 8, 16, 24, 32, 40, 56
+VECTOR_LAYOUT = (OB_TYPE, ARRAY_DATA, ARRAY_ND, ARRAY_DIMENSIONS, ARRAY_STRIDES, ARRAY_DESCR)
+_CPYTHON_64 = platform.python_implementation() == "CPython" and sys.maxsize == 2 ** 63 - 1
+#: _take_state's results besides 0 (the entry points return them).
+WRONG_SIZE, NOT_A_VECTOR = -2, -4
+
+
+def _loader(value_type):
+    @nb.extending.intrinsic
+    def load(typingctx, address_type):
+        def codegen(context, builder, sig, args):
+            ptr = builder.inttoptr(args[0], context.get_value_type(value_type).as_pointer())
+            return builder.load(ptr)
+
+        return value_type(types.intp), codegen
+
+    return load
+
+
+#: The value of the given type at an address (intp).
+_load_intp, _load_int32, _load_float64 = _loader(types.intp), _loader(types.int32), _loader(types.float64)
+
+
+@nb.njit(cache=True)
+def _read_layout(address, layout, deref, out):
+    """The words at the offsets ``layout`` (6,) (VECTOR_LAYOUT's order) of the object at ``address``
+    into out (6,) int64: type, data, nd (an int), then with ``deref`` the first dimension and the first
+    stride through their pointers (else the pointers themselves), and the dtype."""
+    out[0] = _load_intp(address + layout[0])
+    out[1] = _load_intp(address + layout[1])
+    out[2] = _load_int32(address + layout[2])
+    out[3] = _load_intp(address + layout[3])
+    out[4] = _load_intp(address + layout[4])
+    if deref:
+        out[3] = _load_intp(out[3])
+        out[4] = _load_intp(out[4])
+    out[5] = _load_intp(address + layout[5])
+
+
+def layout_matches(layout=VECTOR_LAYOUT) -> bool:
+    """True when NumPy's arrays are laid out as the offsets ``layout`` say on this interpreter: read
+    from probe arrays of several shapes, strides, dtypes and an ndarray subclass, the words agree
+    with what NumPy reports (type, data address, ndim, dtype; then, these confirmed, the first
+    dimension and stride through their pointers, which a wrong layout could not safely follow).
+    A 64-bit CPython only (id() is the object's address there)."""
+    if not _CPYTHON_64:
+        return False
+    base = np.arange(24.0).reshape(4, 6)
+    probes = (np.array([1.5, -2.0, 3.25]), base[:, 1], base[::-1, 2], base, np.arange(5, dtype=np.int64),
+              np.arange(3, dtype=np.float32), np.arange(4.0).view(np.recarray))
+    offsets, got = np.array(layout, dtype=np.int64), np.zeros(6, dtype=np.int64)
+    for deref in (False, True):
+        for a in probes:
+            _read_layout(id(a), offsets, deref, got)
+            if (got[0], got[1], got[2], got[5]) != (id(type(a)), a.ctypes.data, a.ndim, id(a.dtype)):
+                return False
+            if deref and (got[3], got[4]) != (a.shape[0], a.strides[0]):
+                return False
+    return True
+
+
+@functools.cache
+def vector_abi() -> tuple[int, int] | None:
+    """The workspace's ``vector_abi``: the addresses of np.ndarray and of the float64 dtype where
+    VECTOR_LAYOUT is confirmed (:func:`layout_matches`), else None: the entry points then take the
+    state as a BorrowedVector, its type checked in Python (a one-line warning where a 64-bit
+    CPython's layout differs)."""
+    if layout_matches():
+        return id(np.ndarray), id(np.dtype(np.float64))
+    if _CPYTHON_64:
+        warnings.warn("rti_qih: NumPy's array layout is not the one expected; the state is checked in Python "
+                      "(about 1 us more per feedback)", RuntimeWarning, stacklevel=2)
+    return None
+
+
 @nb.extending.intrinsic
 def _address_of(typingctx, ws_type):
     def codegen(context, builder, sig, args):
@@ -757,13 +869,51 @@ def prepare_at(ref, u, t0):
         ws.istate[I_PREPARE_NS] = _clock_ns(ws.clock) - t0
 
 
-@nb.njit(cache=True, inline="always")
-def _take_state(ws, x, u) -> bool:
-    """x (BorrowedVector) into ws.x_in; False when its size is not nx or u's (the output) is not nu."""
-    if x.shape[0] != ws.x_in.shape[0] or u.shape[0] != ws.u_apply.shape[0]:
-        return False
-    _copy(ws.x_in, x)
-    return True
+def _is_vector(ws, x):
+    """True when x is a 1-D float64 vector: always for an array argument, and for an ObjectAddress
+    when the object is exactly an ndarray (not a subclass) of one dimension and of the float64
+    dtype (what ``type(x) is np.ndarray and x.dtype is np.dtype(np.float64) and x.ndim == 1`` tests),
+    read through NumPy's array structure (VECTOR_LAYOUT).  Compiled only (the overload below)."""
+
+
+@nb.extending.overload(_is_vector, jit_options={"cache": True})
+def _is_vector_impl(ws, x):
+    if isinstance(x, ObjectAddress):
+        def is_vector(ws, x):
+            a = _object_address(x)
+            return (_load_intp(a + OB_TYPE) == ws.vector_abi[0] and _load_int32(a + ARRAY_ND) == 1
+                    and _load_intp(a + ARRAY_DESCR) == ws.vector_abi[1])
+        return is_vector
+    return lambda ws, x: True
+
+
+def _take_state(ws, x, u):
+    """x into ws.x_in; returns 0, NOT_A_VECTOR (not _is_vector) or WRONG_SIZE (x's size not nx, or
+    u's, the output's, not nu).  Compiled only (the overload below)."""
+
+
+@nb.extending.overload(_take_state, jit_options={"cache": True})
+def _take_state_impl(ws, x, u):
+    if isinstance(x, ObjectAddress):
+        def take(ws, x, u):
+            if not _is_vector(ws, x):
+                return NOT_A_VECTOR
+            a = _object_address(x)
+            n = _load_intp(_load_intp(a + ARRAY_DIMENSIONS))
+            if n != ws.x_in.shape[0] or u.shape[0] != ws.u_apply.shape[0]:
+                return WRONG_SIZE
+            data, stride = _load_intp(a + ARRAY_DATA), _load_intp(_load_intp(a + ARRAY_STRIDES))
+            for i in range(n):
+                ws.x_in[i] = _load_float64(data + i * stride)
+            return 0
+        return take
+
+    def take_array(ws, x, u):
+        if x.shape[0] != ws.x_in.shape[0] or u.shape[0] != ws.u_apply.shape[0]:
+            return WRONG_SIZE
+        _copy(ws.x_in, x)
+        return 0
+    return take_array
 
 
 @nb.njit(cache=True)
@@ -771,10 +921,12 @@ def feedback_at(ref, x, u, t0):
     """:func:`feedback` at the state x (BorrowedVector, (nx,)) on the workspace ``ref``, the input
     written to u (BorrowedVector, (nu,)) as well as ws.u_apply; t0 as for :func:`prepare_at`, the
     record's feedback_ns.  Returns 0 (a small integer: no Python int is made), -1 when x is not finite
-    and -2 when its size is not nx or u's not nu (nothing done)."""
+    and WRONG_SIZE (-2) when its size is not nx or u's not nu, NOT_A_VECTOR (-4) when x (an
+    ObjectAddress) is not a 1-D float64 ndarray (nothing done)."""
     ws = _workspace_at(ref)
-    if not _take_state(ws, x, u):
-        return -2
+    taken = _take_state(ws, x, u)
+    if taken < 0:
+        return taken
     i = feedback(ws)
     if i < 0:
         return i
@@ -794,8 +946,9 @@ def feedback_out_at(ref, x, t0):
     out = ws.out_at[0]
     if out == 0:
         return -3
-    if not _take_state(ws, x, ws.u_apply):  # x's size (u_apply's is nu)
-        return -2
+    taken = _take_state(ws, x, ws.u_apply)  # x itself, its size (u_apply's is nu)
+    if taken < 0:
+        return taken
     i = feedback(ws)
     if i < 0:
         return i
@@ -812,14 +965,17 @@ def step_at(ref, x, u, t0):
     (ENTRY_CLOCK only: t0 is the caller's perf_counter_ns), the preparation timed into
     istate[I_PREPARE_NS] (what RTIController.prepare records) and the record's feedback_ns the rest
     of the time since t0.  Returns as :func:`feedback_at`; the preparation is done also when x is
-    rejected."""
+    rejected, except when it is not a vector (NOT_A_VECTOR: nothing done)."""
     ws = _workspace_at(ref)
+    if not _is_vector(ws, x):
+        return NOT_A_VECTOR
     t_prepare = _clock_ns(ws.clock)
     prepare(ws)
     t_fed = _clock_ns(ws.clock)
     ws.istate[I_PREPARE_NS] = t_fed - t_prepare
-    if not _take_state(ws, x, u):
-        return -2
+    taken = _take_state(ws, x, u)
+    if taken < 0:
+        return taken
     i = feedback(ws)
     if i < 0:
         return i

@@ -16,7 +16,9 @@ computed per condition in two stages:
    each condition on each ray located by bisection; the smallest E there is an upper bound of the
    level and the candidate set;
 2. optimisation: minimise E(x) subject to the condition's margin <= 0 (it reaches its bound) with
-   SLSQP from the best sampled crossings and further deterministic starts.
+   SLSQP from the best sampled crossings and further deterministic starts, each end point moved
+   onto the condition's boundary along its ray by bisection (whatever SLSQP's status: a point of
+   the set bounds the level from above).
 alpha = min over conditions of min(sampled, optimised); the binding condition and its argmin
 point are returned.  Everything is deterministic (fixed seed).  Run time for the robot example:
 about 0.3 s (A) and 0.6 s (B) (scripts/bench_terminal.py), recorded in `TerminalDesign.alpha_seconds`.
@@ -385,7 +387,14 @@ def _binding_name(cond: _Conditions, by_cond: dict, binding: str, rtol: float = 
 
 
 def _slsqp_level(model: Model, design: TerminalDesign, cond: _Conditions, j: int, x0: np.ndarray):
-    """argmin E(x) s.t. margin_j(x) <= 0 from x0 by SLSQP; None unless it converges onto the set."""
+    """argmin E(x) s.t. margin_j(x) <= 0 from x0 by SLSQP, moved onto the set's boundary along its ray
+    from the origin (:func:`_onto_boundary`); None when SLSQP's point is not finite or not within a
+    relative 1e-6 of the set.  Any point of the set bounds the level from above, as the sampled
+    crossings do, so SLSQP's own success flag is not required: with the constraint's
+    central-difference gradient it often ends at the minimum reporting that its line search can no
+    longer descend (SciPy 1.17, u1 >= -20 of the robot's controller A: 5.1363435740 against the
+    minimum 5.1363435741), a little inside or outside the set, where the point's last digits depend
+    on the BLAS library's thread count; the boundary point along the ray does not."""
     def obj(x):
         y, dy = model.terminal_output(x, design.kind)
         Py = design.P @ y
@@ -403,11 +412,35 @@ def _slsqp_level(model: Model, design: TerminalDesign, cond: _Conditions, j: int
     res = minimize(obj, x0, jac=True, method="SLSQP",
                    constraints=[{"type": "ineq", "fun": lambda x: -con(x)[0], "jac": lambda x: -con(x)[1]}],
                    options={"ftol": 1e-14, "maxiter": 200})
-    if not res.success or not np.all(np.isfinite(res.x)):
+    if not np.all(np.isfinite(res.x)):
         return None
-    if cond(res.x[None, :])[0, j] > 1e-9:
-        return None
-    return res.x
+    return _onto_boundary(cond, j, res.x)
+
+
+def _onto_boundary(cond: _Conditions, j: int, x: np.ndarray, reach: float = 1e-6):
+    """The first point s x (s within reach of 1) where margin_j turns negative along the ray through x,
+    bisected to the last bit (the violated side: a point of the set); x itself when it is inside the
+    set by more than reach, None when s = 1 + reach is not yet in it."""
+    def violated(s):
+        return cond((s * x)[None, :])[0, j] < 0
+
+    if violated(1.0):
+        lo, hi = 1.0 - reach, 1.0
+        if violated(lo):
+            return x
+    else:
+        lo, hi = 1.0, 1.0 + reach
+        if not violated(hi):
+            return None
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if violated(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi * x
 
 
 # -- certification ------------------------------------------------------------------------

@@ -235,6 +235,85 @@ def test_state_argument_borrowed_whatever_its_layout():
     assert np.array_equal(other.feedback(x32), plain.feedback(x32.astype(np.float64)))
 
 
+class _Vector(np.ndarray):
+    """An ndarray subclass (its type is not np.ndarray)."""
+
+
+@native
+@pytest.mark.skipif(rti_phases.vector_abi() is None, reason="NumPy's array layout is not confirmed here")
+def test_state_of_any_type_through_the_address_entries():
+    """With the state taken by address (rti_phases.ObjectAddress, NumPy's layout confirmed), what is
+    not exactly a 1-D float64 ndarray (an int64 or a big-endian or a float32 array, a subclass, a
+    list, a tuple) goes through the checked path and gives the inputs its float64 copy gives, split
+    and as one step; a column or a row matrix and a wrong size are rejected with the error naming x,
+    a rejected step doing nothing when x is not a vector."""
+    ocp = robot_problem("A", "realtime")
+    raw, plain = RTIController(ocp, presolve=True), RTIController(ocp, presolve=True)
+    assert raw._entries.raw
+    for c in (raw, plain):
+        c.reset(STATES[2])
+    x = STATES[2].copy()
+    for k in range(14):
+        as_int = np.round(x * 1e3).astype(np.int64)
+        x = as_int / 1e3 if k % 7 == 0 else x
+        given = [as_int, x.astype(">f8"), x.astype(np.float32), x.copy().view(_Vector), x.tolist(), tuple(x),
+                 x.copy()][k % 7]
+        reference = np.asarray(given, dtype=float)
+        if k % 2:
+            u, v = raw.step(given), plain.step(reference)
+        else:
+            for c in (raw, plain):
+                c.prepare()
+            u, v = raw.feedback(given), plain.feedback(reference)
+        assert np.array_equal(u, v), k
+        x = plant_after(ocp, x, u)
+    assert np.array_equal(raw.xs, plain.xs) and raw.records.count == 14
+    steps = raw.records.count
+    for bad in (x.reshape(4, 1), x.reshape(1, 4), x[:3].copy(), np.append(x, 0.0)):
+        with pytest.raises(ValueError, match="x: expected shape"):
+            raw.feedback(bad)
+        if bad.ndim == 2:  # not a vector: the step did nothing, not even its preparation
+            shifted = raw._shift_pending
+            with pytest.raises(ValueError, match="x: expected shape"):
+                raw.step(bad)
+            assert raw._shift_pending == shifted
+    assert raw.records.count == steps
+
+
+@native
+def test_state_layout_check_and_its_fallback(monkeypatch):
+    """rti_phases.layout_matches confirms NumPy's array layout on probe arrays and rejects a wrong one
+    (two fields swapped, the dtype read from the base pointer, the type from the reference count);
+    without a confirmed layout (vector_abi None) the entry points take a BorrowedVector checked in
+    Python, and give the same inputs bit for bit."""
+    layout = rti_phases.VECTOR_LAYOUT
+    assert rti_phases.layout_matches(layout) == (rti_phases.vector_abi() is not None)
+    if rti_phases.vector_abi() is not None:
+        data, nd = layout[1], layout[2]
+        for wrong in ((layout[0], nd, data, *layout[3:]), (*layout[:5], layout[5] - 8), (0, *layout[1:])):
+            assert not rti_phases.layout_matches(wrong)
+    ocp = robot_problem("A", "realtime")
+    default = RTIController(ocp, presolve=True)
+    monkeypatch.setattr(rti_phases, "vector_abi", lambda: None)
+    checked = RTIController(ocp, presolve=True)
+    assert not checked._entries.raw
+    for c in (default, checked):
+        c.reset(STATES[0])
+    x = STATES[0].copy()
+    for k in range(12):
+        given = x.copy() if k % 3 else x.astype(np.float32)
+        if k % 2:
+            u, v = default.step(given), checked.step(given)
+        else:
+            for c in (default, checked):
+                c.prepare()
+            u, v = default.feedback(given), checked.feedback(given)
+        assert np.array_equal(u, v), k
+        x = plant_after(ocp, x, u)
+    for name in RECORDS:
+        assert np.array_equal(default.records.view(name), checked.records.view(name), equal_nan=True), name
+
+
 @native
 @pytest.mark.skipif(not rti_phases.ENTRY_CLOCK, reason="perf_counter is not the C library's CLOCK_MONOTONIC here")
 def test_step_is_one_compiled_call_with_both_phases_timed():
@@ -243,7 +322,7 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
     at most the call's time measured outside it; a subclass's own phases are still called by step()."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp)
-    assert ctrl._step_entry is not None
+    assert ctrl._entries.step is not None
     ctrl.reset(STATES[2])
     x, outside = STATES[2].copy(), []
     for _ in range(20):
@@ -278,7 +357,7 @@ def test_step_is_one_compiled_call_with_both_phases_timed():
             super().prepare()
 
     sub = Counting(ocp)
-    assert sub._step_entry is None
+    assert sub._entries.step is None
     sub.reset(STATES[2])
     for _ in range(3):
         sub.step(STATES[2])
@@ -294,7 +373,7 @@ def test_entry_points_without_the_c_clock(monkeypatch):
     timed = RTIController(ocp)
     monkeypatch.setattr(rti, "_ENTRY_CLOCK", False)
     untimed = RTIController(ocp)
-    assert untimed._step_entry is None
+    assert untimed._entries.step is None
     for c in (timed, untimed):
         c.reset(STATES[3])
     x = STATES[3].copy()
