@@ -654,7 +654,9 @@ class WorkspaceAt(types.Type):
 
 
 @nb.extending.register_model(WorkspaceAt)
-class _WorkspaceAtModel(models.PrimitiveModel):
+class _IntpModel(models.PrimitiveModel):
+    """The data model of the types held as an intp (an address)."""
+
     def __init__(self, dmm, fe_type):
         super().__init__(dmm, fe_type, dmm.lookup(types.intp).get_value_type())
 
@@ -701,10 +703,7 @@ class ObjectAddress(types.Type):
         super().__init__(name="ObjectAddress")
 
 
-@nb.extending.register_model(ObjectAddress)
-class _ObjectAddressModel(models.PrimitiveModel):
-    def __init__(self, dmm, fe_type):
-        super().__init__(dmm, fe_type, dmm.lookup(types.intp).get_value_type())
+nb.extending.register_model(ObjectAddress)(_IntpModel)
 
 
 @nb.extending.unbox(ObjectAddress)

@@ -203,6 +203,20 @@ def test_nan_and_bad_state_rejected_on_the_compiled_path():
     assert u.shape == (2,) and ctrl.records.count == 1
 
 
+def _same_input(a, b, x_a, x_b, k):
+    """Control step k of the controllers a and b at the states x_a and x_b: step() for odd k,
+    prepare() then feedback() for even k.  Asserts the two inputs are the same bit for bit and
+    returns a's."""
+    if k % 2:
+        u, v = a.step(x_a), b.step(x_b)
+    else:
+        for c in (a, b):
+            c.prepare()
+        u, v = a.feedback(x_a), b.feedback(x_b)
+    assert np.array_equal(u, v), k
+    return u
+
+
 @native
 def test_state_argument_borrowed_whatever_its_layout():
     """The compiled entry points read x in place (rti_phases.BorrowedVector): a strided view, a
@@ -220,13 +234,8 @@ def test_state_argument_borrowed_whatever_its_layout():
         if k % 3 == 1:
             view.setflags(write=False)
         kept = view.copy()
-        if k % 2:
-            u, v = plain.step(x.copy()), other.step(view)
-        else:
-            plain.prepare()
-            other.prepare()
-            u, v = plain.feedback(x.copy()), other.feedback(view)
-        assert np.array_equal(u, v) and np.array_equal(view, kept)
+        u = _same_input(plain, other, x.copy(), view, k)
+        assert np.array_equal(view, kept)
         x = plant_after(ocp, x, u)
     assert np.array_equal(plain.xs, other.xs) and other.records.count == 12
     x32 = x.astype(np.float32)
@@ -258,14 +267,7 @@ def test_state_of_any_type_through_the_address_entries():
         x = as_int / 1e3 if k % 7 == 0 else x
         given = [as_int, x.astype(">f8"), x.astype(np.float32), x.copy().view(_Vector), x.tolist(), tuple(x),
                  x.copy()][k % 7]
-        reference = np.asarray(given, dtype=float)
-        if k % 2:
-            u, v = raw.step(given), plain.step(reference)
-        else:
-            for c in (raw, plain):
-                c.prepare()
-            u, v = raw.feedback(given), plain.feedback(reference)
-        assert np.array_equal(u, v), k
+        u = _same_input(raw, plain, given, np.asarray(given, dtype=float), k)
         x = plant_after(ocp, x, u)
     assert np.array_equal(raw.xs, plain.xs) and raw.records.count == 14
     steps = raw.records.count
@@ -302,13 +304,7 @@ def test_state_layout_check_and_its_fallback(monkeypatch):
     x = STATES[0].copy()
     for k in range(12):
         given = x.copy() if k % 3 else x.astype(np.float32)
-        if k % 2:
-            u, v = default.step(given), checked.step(given)
-        else:
-            for c in (default, checked):
-                c.prepare()
-            u, v = default.feedback(given), checked.feedback(given)
-        assert np.array_equal(u, v), k
+        u = _same_input(default, checked, given, given, k)
         x = plant_after(ocp, x, u)
     for name in RECORDS:
         assert np.array_equal(default.records.view(name), checked.records.view(name), equal_nan=True), name
