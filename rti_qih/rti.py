@@ -327,8 +327,8 @@ class _Entries:
     """The compiled phases' entry points (rti_qih.rti_phases, "entry points"; None on the Python path)
     with the workspace's address and the output the next feedback writes into (allocated by prepare(),
     before the state arrives; None when there is none).  One small object, so that the per-step
-    Python work reads one cache line instead of probing the controller's attribute dictionary, which
-    is cold between two samples (the fast path of feedback() measured 0.7 us faster)."""
+    Python work reads one cache line instead of five entries of the controller's attribute
+    dictionary, which is cold between two samples."""
 
     __slots__ = ("address", "prepare", "feedback", "feedback_out", "step", "u", "clock", "raw")
 
