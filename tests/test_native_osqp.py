@@ -263,9 +263,9 @@ def test_state_of_any_type_through_the_address_entries():
         c.reset(STATES[2])
     x = STATES[2].copy()
     for k in range(14):
-        as_int = np.round(x * 1e3).astype(np.int64)
-        x = as_int / 1e3 if k % 7 == 0 else x
-        given = [as_int, x.astype(">f8"), x.astype(np.float32), x.copy().view(_Vector), x.tolist(), tuple(x),
+        if k % 7 == 0:  # the int64 array's state: whole numbers (the arm 1 rad off, at rest)
+            x = np.array([1.0, 0.0, 0.0, 0.0])
+        given = [x.astype(np.int64), x.astype(">f8"), x.astype(np.float32), x.copy().view(_Vector), x.tolist(), tuple(x),
                  x.copy()][k % 7]
         u = _same_input(raw, plain, given, np.asarray(given, dtype=float), k)
         x = plant_after(ocp, x, u)
@@ -284,16 +284,20 @@ def test_state_of_any_type_through_the_address_entries():
 
 @native
 def test_state_layout_check_and_its_fallback(monkeypatch):
-    """rti_phases.layout_matches confirms NumPy's array layout on probe arrays and rejects a wrong one
-    (two fields swapped, the dtype read from the base pointer, the type from the reference count);
-    without a confirmed layout (vector_abi None) the entry points take a BorrowedVector checked in
-    Python, and give the same inputs bit for bit."""
+    """rti_phases.layout_matches confirms NumPy's array layout (VECTOR_LAYOUT) on a 64-bit CPython and
+    rejects a wrong one (two fields swapped, the dtype read from the base pointer, the type from the
+    reference count); a layout not confirmed gives vector_abi None with a one-line warning, and then
+    the entry points take a BorrowedVector checked in Python and give the same inputs bit for bit."""
     layout = rti_phases.VECTOR_LAYOUT
-    assert rti_phases.layout_matches(layout) == (rti_phases.vector_abi() is not None)
-    if rti_phases.vector_abi() is not None:
+    if rti_phases._CPYTHON_64:
+        assert rti_phases.layout_matches(layout)
         data, nd = layout[1], layout[2]
         for wrong in ((layout[0], nd, data, *layout[3:]), (*layout[:5], layout[5] - 8), (0, *layout[1:])):
             assert not rti_phases.layout_matches(wrong)
+        with monkeypatch.context() as m:
+            m.setattr(rti_phases, "layout_matches", lambda layout=layout: False)
+            with pytest.warns(RuntimeWarning, match="array layout"):
+                assert rti_phases.vector_abi.__wrapped__() is None
     ocp = robot_problem("A", "realtime")
     default = RTIController(ocp, presolve=True)
     monkeypatch.setattr(rti_phases, "vector_abi", lambda: None)
