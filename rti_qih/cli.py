@@ -1,7 +1,11 @@
-"""rti-qih: real-time-iteration quasi-infinite-horizon NMPC of the paper's robot arm-cart (Section 5).
+"""rti-qih: real-time-iteration quasi-infinite-horizon NMPC of any problem file, by default the paper's robot.
 
-Every verb prints a human summary, or one JSON object on stdout with --json.  States in JSON are
-deviation coordinates [x1, x2, x3, x4] (rad, rad/s, m, m/s); --x0 is given as Table 1 gives it,
+Every verb prints a human summary, or one JSON object on stdout with --json.  ``--problem FILE`` runs
+the problem of a TOML file (rti_qih.problem, docs/problem-files.md); without it, the verbs run the
+paper's robot arm-cart (Section 5), whose ``--controller A|B --config paper|realtime`` name one of
+its shipped problem files.  States in JSON are the model's coordinates (the robot's deviation
+coordinates [x1, x2, x3, x4] (rad, rad/s, m, m/s)); --x0 is a state name of the problem file or
+numbers in the model's coordinates, and for the robot without --problem as Table 1 gives it,
 PHI_DEG,DPHI,R,DR (phi in degrees, the physical angle 0..270; r in metres).  Errors print one
 line "rti-qih: error: ..." on stderr and exit with status 2.
 """
@@ -33,7 +37,8 @@ LATENCY_NOTE = (f"latency: prepare() and feedback() of every step, from their st
 NLP_LATENCY_NOTE = (f"latency: the NLP solve wall time of every step (prepare 0, feedback = total = solve), measured "
                     f"after a {WARMUP_SAMPLES}-sample warm-up closed loop in the same process")
 
-X0_HELP = ("initial state as Table 1 gives it: PHI_DEG,DPHI,R,DR (phi [deg], phi' [rad/s], r [m], r' [m/s]), "
+X0_HELP = ("with --problem, a state name of the file or the model's coordinates X1,...,XN; without, the robot's "
+           "state as Table 1 gives it: PHI_DEG,DPHI,R,DR (phi [deg], phi' [rad/s], r [m], r' [m/s]), "
            "e.g. 0,0,0.3,0; a leading minus needs the = form: --x0=-10,0,0.5,0.  Any finite phi is accepted "
            "(outside 0..270 deg violates the state bound: the RTI's soft constraints absorb it, the NLP reports "
            "it infeasible); r must be > 0 (the arm radius)")
@@ -117,34 +122,110 @@ def _fmt_counts(counts: dict) -> str:
 
 
 # -- building blocks -------------------------------------------------------------------------
-def _terminal_choice(args) -> tuple[str, int | None]:
-    """(terminal set name, facets carried per QP) of the RTI; CliError for contradictory options.
-    The NLP always uses the exact ellipsoid ("ellipsoid")."""
+def _load_problem(args):
+    """The Problem of ``--problem FILE``, or of the robot's shipped file named by --controller and --config."""
+    from rti_qih.problem import load_cached, shipped
+
+    if args.problem is None:
+        config = getattr(args, "config", None) or "realtime"  # the terminal ingredients do not depend on it
+        return load_cached(shipped(f"robot_{args.controller or 'A'}_{config}"))
+    for flag in ("controller", "config"):
+        if getattr(args, flag, None) is not None:
+            raise CliError(f"--{flag}: names one of the robot's shipped problem files; not with --problem")
+    path = Path(args.problem)
+    if not path.is_file():
+        raise CliError(f"--problem: expected an existing TOML problem file, got {args.problem!r}")
+    return load_cached(path)
+
+
+def _robot_shorthand(args) -> bool:
+    """True when the verb runs the robot without --problem (--x0 as Table 1 gives it)."""
+    return args.problem is None
+
+
+def _is_robot(problem) -> bool:
+    """The paper's robot model (its demo table and figure show Table 1 quantities)."""
+    from rti_qih.models import robot_arm_cart
+
+    return problem.model.name == robot_arm_cart.kernels.NAME
+
+
+def _x0_error(args, exc) -> CliError:
+    return CliError(f"{args.verb}: argument --x0: {exc} (see {PROG} {args.verb} --help)")
+
+
+def _states(args, problem) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(labels, shown states (n, nx), states (n, nx) in the model's coordinates) of --x0, or of every
+    state the problem file names when --x0 is not given.  Without --problem, --x0 is the robot's
+    PHI_DEG,DPHI,R,DR (shown as given)."""
+    from rti_qih.models import robot_arm_cart
+
+    if args.x0 is None:
+        if not problem.states:
+            raise CliError(f"--x0: {problem.path.name} names no initial states ([states]); give --x0")
+        states = np.array(list(problem.states.values()))
+        shown = problem.display.states(states)
+    elif _robot_shorthand(args):
+        try:
+            shown = np.array([parse_x0(args.x0)])
+        except argparse.ArgumentTypeError as exc:
+            raise _x0_error(args, exc) from None
+        states = robot_arm_cart.to_deviation(shown)
+    else:
+        try:
+            states = problem.state(args.x0)[None, :]
+        except ValueError as exc:
+            raise _x0_error(args, str(exc).removeprefix("x0: ")) from None
+        shown = problem.display.states(states)
+    labels = ["(" + ", ".join(f"{v:g}" for v in s) + ")" for s in shown]
+    return labels, shown, states
+
+
+def _one_state(args, problem) -> tuple[str, np.ndarray, np.ndarray]:
+    labels, shown, states = _states(args, problem)
+    return labels[0], shown[0], states[0]
+
+
+def _duration(args, problem) -> float:
+    return problem.duration if args.duration is None else args.duration
+
+
+def _terminal_choice(args, problem) -> tuple[str, int | None]:
+    """(terminal set name, facets carried per QP) of the RTI, the problem file's unless --terminal or
+    --facets say otherwise; CliError for contradictory options.  The NLP always uses the exact
+    ellipsoid ("ellipsoid")."""
     solver = getattr(args, "solver", "rti")
     if solver == "nlp" and args.terminal is not None:
         raise CliError(f"--terminal {args.terminal}: the NLP uses the exact terminal ellipsoid; the terminal set "
                        "is an RTI option")
     if solver == "nlp" and args.facets is not None:
         raise CliError("--facets: an RTI option (the NLP uses the exact terminal ellipsoid)")
-    terminal = "ellipsoid" if solver == "nlp" else args.terminal or "polytope"
-    if args.facets is not None and terminal != "polytope":
-        raise CliError("--facets: only with --terminal polytope")
     if solver == "nlp" and args.presolve:
         raise CliError("--presolve: an RTI option (the NLP solves once per step)")
-    return terminal, args.facets
+    if solver == "nlp":
+        return "ellipsoid", None
+    options = problem.options
+    terminal = args.terminal or options.terminal
+    facets = args.facets if args.facets is not None else (options.carried if terminal == "polytope" else None)
+    if args.facets is not None and terminal != "polytope":
+        raise CliError("--facets: only with --terminal polytope")
+    return terminal, facets
 
 
-def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
-             duration: float, presolve: bool = False, fine_grid: bool = True):
-    """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
-    every step of ``duration`` [s] (an RTI's ``make(compiled=False)``: with the Python phases).  Every timed closed loop gets a fresh controller, so its result
-    equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process.
-    A duration beyond what the closed loop records (with the plant's fine grid, or streamed:
-    ``fine_grid=False``) is a CliError before anything is allocated."""
+def _factory(problem, solver: str, terminal: str, facets: int | None, tol: float, duration: float,
+             presolve: bool = False, fine_grid: bool = True):
+    """(ocp, make) of a problem: ``make()`` builds a fresh controller whose records hold every step
+    of ``duration`` [s] (an RTI's ``make(compiled=False)``: with the Python phases), with the
+    problem file's RTI options, the terminal set and facets carried per QP of :func:`_terminal_choice`
+    and presolve when the file or --presolve asks for it.  Every timed closed loop gets a fresh
+    controller, so its result equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in
+    the process.  A duration beyond what the closed loop records (with the plant's fine grid, or
+    streamed: ``fine_grid=False``) is a CliError before anything is allocated."""
+    import dataclasses
+
     from rti_qih.closed_loop import sample_count
-    from rti_qih.robot_example import robot_problem, terminal_set
 
-    ocp = robot_problem(controller, config)
+    ocp = problem.ocp
     try:
         sample_count(ocp, duration, fine_grid=fine_grid)
     except ValueError as exc:
@@ -155,10 +236,22 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
         return ocp, lambda: NLPController(ocp, tol)
     from rti_qih.rti import RTIController
 
-    term = terminal_set(controller, terminal, facets)
-    capacity = max(20000, int(duration / ocp.delta) + 2)
-    return ocp, lambda compiled=None: RTIController(ocp, term, record_capacity=capacity, presolve=presolve,
-                                                    compiled=compiled)
+    options = problem.options
+    capacity = max(options.record_capacity, int(duration / ocp.delta) + 2)
+    options = dataclasses.replace(options, terminal=terminal, carried=facets, presolve=presolve or options.presolve,
+                                  record_capacity=capacity)
+    return ocp, lambda compiled=None: _rti(ocp, options if compiled is None else
+                                          dataclasses.replace(options, compiled=compiled))
+
+
+def _rti(ocp, options):  # INTERIM until RTIOptions lands on main
+    from rti_qih.rti import RTIController
+    from rti_qih.fine_polytope import fine_polytope
+    term = options.terminal
+    if term == "polytope" and options.carried is not None:
+        term = fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=options.carried)
+    return RTIController(ocp, term, record_capacity=options.record_capacity, presolve=options.presolve,
+                         compiled=options.compiled)
 
 
 def _warm_up(make, ocp, x0) -> float:
@@ -207,15 +300,19 @@ def _max_level_ratio(levels: np.ndarray, alpha: float) -> float | None:
 
 
 # -- verbs -----------------------------------------------------------------------------------
-def _cmd_closed_loop(args) -> None:
-    from rti_qih.models import robot_arm_cart
+def _state_names(problem) -> str:
+    """The shown state names with units, e.g. "phi [deg], phi' [rad/s], r [m], r' [m/s]"."""
+    return ", ".join(problem.display.state_labels())
 
-    terminal, facets = _terminal_choice(args)
-    x0 = robot_arm_cart.to_deviation(np.array(args.x0))
-    ocp, make = _factory(args.controller, args.config, args.solver, terminal, facets, args.tol, args.duration,
-                         args.presolve)
+
+def _cmd_closed_loop(args) -> None:
+    problem = _load_problem(args)
+    terminal, facets = _terminal_choice(args, problem)
+    _, _, x0 = _one_state(args, problem)
+    duration = _duration(args, problem)
+    ocp, make = _factory(problem, args.solver, terminal, facets, args.tol, duration, args.presolve)
     _warm_up(make, ocp, x0)
-    res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, args.duration)
+    res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, duration)
     lat = phase_latency_us(prep, feed)
     alpha = float(ocp.terminal.alpha)
     payload = {
@@ -223,21 +320,22 @@ def _cmd_closed_loop(args) -> None:
         "max_input_violation": res.max_input_violation, "max_state_violation": res.max_state_violation,
         "terminal_reached": res.terminal_reached, "qp_status_counts": counts, "latency_us": lat,
         "cpu_time_s": res.cpu_time_s,
-        "controller": args.controller, "config": args.config, "solver": args.solver, "terminal": terminal,
+        "controller": problem.controller, "config": problem.config, "solver": args.solver, "terminal": terminal,
         "facets": facets, "terminal_time": res.terminal_time, "startup": startup,
         "terminal_levels": levels, "alpha": alpha,
     }
-    phys = robot_arm_cart.to_physical(res.x[-1])
+    shown = problem.display.states(res.x[-1])
     top = _max_level_ratio(levels, alpha)
     term = "never" if res.terminal_time is None else f"at t = {res.terminal_time:g} s"
     lines = [
-        f"closed loop: controller {args.controller}, {args.config} configuration, solver {args.solver}, "
-        f"terminal set {terminal}{'' if facets is None else f' ({facets} facets)'}, {args.duration:g} s "
+        f"closed loop: controller {problem.controller}, {problem.config} configuration, solver {args.solver}, "
+        f"terminal set {terminal}{'' if facets is None else f' ({facets} facets)'}, {duration:g} s "
         f"({res.u.shape[0]} steps of {ocp.delta:g} s)",
         f"  cost (stage-cost integral along the plant) {res.cost:.6f}",
-        f"  max input violation {res.max_input_violation:.3g}, max state violation {res.max_state_violation:.3g} rad",
-        f"  entered the terminal region {term}; final state (phi deg, phi', r, r') = "
-        + ", ".join(f"{v:.4g}" for v in phys),
+        f"  max input violation {res.max_input_violation:.3g}, max state violation {res.max_state_violation:.3g} "
+        "(units of the path functions)",
+        f"  entered the terminal region {term}; final state ({_state_names(problem)}) = "
+        + ", ".join(f"{v:.4g}" for v in shown),
         "  largest predicted terminal level E(x_N) / alpha over the steps' plans: "
         + ("none (no plan)" if top is None else f"{top:.7f}") + f" (alpha {alpha:.6f})",
         f"  step status: {_fmt_counts(counts)}",
@@ -251,24 +349,24 @@ def _cmd_closed_loop(args) -> None:
 
 
 def _cmd_nlp(args) -> None:
-    from rti_qih.models import robot_arm_cart
     from rti_qih.nlp import solve_nlp
-    from rti_qih.robot_example import robot_problem
 
-    ocp = robot_problem(args.controller, args.config)
-    res = solve_nlp(ocp, robot_arm_cart.to_deviation(np.array(args.x0)), tol=args.tol)
+    problem = _load_problem(args)
+    _, _, x0 = _one_state(args, problem)
+    ocp = problem.ocp
+    res = solve_nlp(ocp, x0, tol=args.tol)
     payload = {
         "feasible": res.feasible, "cost": res.cost, "u": res.u, "x": res.x, "solve_time_s": res.solve_time_s,
         "status": res.status, "iterations": res.iterations, "terminal_level": res.terminal_level,
         "alpha": float(ocp.terminal.alpha), "max_violation": res.max_violation,
-        "violated_constraint": res.violated_constraint, "controller": args.controller, "config": args.config,
+        "violated_constraint": res.violated_constraint, "controller": problem.controller, "config": problem.config,
     }
     lines = [
-        f"NLP (single-shooting SLSQP, exact terminal ellipsoid): controller {args.controller}, {args.config} "
+        f"NLP (single-shooting SLSQP, exact terminal ellipsoid): controller {problem.controller}, {problem.config} "
         f"configuration, N = {ocp.N}, tol {args.tol:g}",
         f"  status {res.status} (feasible: {res.feasible}), {res.iterations} iterations, {res.solve_time_s:.3f} s",
         f"  cost (3) {res.cost:.8f}; terminal level E(x_N) = {res.terminal_level:.6f} (alpha {ocp.terminal.alpha:.6f})",
-        f"  u0 = [{res.u[0, 0]:.6f}, {res.u[0, 1]:.6f}]",
+        "  u0 = [" + ", ".join(f"{v:.6f}" for v in res.u[0]) + "]",
     ]
     if res.violated_constraint:
         lines.append(f"  violated: {res.violated_constraint}")
@@ -276,9 +374,10 @@ def _cmd_nlp(args) -> None:
 
 
 def _cmd_terminal(args) -> None:
-    from rti_qih.cli_terminal import format_terminal_report, terminal_report
+    from rti_qih.cli_terminal import format_terminal_report, problem_report
 
-    report = terminal_report(args.controller, args.facets)
+    problem = _load_problem(args)
+    report = problem_report(problem, args.facets)
     _emit(args, report, format_terminal_report(report))
 
 
@@ -322,92 +421,122 @@ def _cmd_fig1(args) -> None:
     _emit(args, {"plots": [str(p) for p in paths]}, "\n".join(f"wrote {p}" for p in paths))
 
 
-def _cmd_demo(args) -> None:
-    from rti_qih.models import robot_arm_cart
+def _margins(problem, res) -> dict:
+    """The demo's constraint columns of one closed loop.  The robot: the paper's (max |x1| [deg] and
+    its margin to 135 deg, max |T1|, |T2| and their margins); any other model: max_abs_u (nu,),
+    input_margin (nu,) and state_margin (None without path constraints), as the loop reports them."""
+    ocp = problem.ocp
+    max_u = np.abs(res.u).max(axis=0)
+    if _is_robot(problem):
+        max_x1 = math.degrees(float(np.abs(res.x_fine[:, 0]).max()))
+        u_max = np.asarray(ocp.u_max)
+        return {"max_abs_x1_deg": max_x1, "x1_margin_deg": math.degrees(float(ocp.h_max[0])) - max_x1,
+                "max_abs_T1": max_u[0], "max_abs_T2": max_u[1],
+                "T1_margin": u_max[0] - max_u[0], "T2_margin": u_max[1] - max_u[1]}
+    margin = np.minimum(ocp.u_max - res.u.max(axis=0), res.u.min(axis=0) - ocp.u_min)
+    state = (float(min(np.min(ocp.h_max - res.path_max), np.min(res.path_min - ocp.h_min)))
+             if ocp.model.nh else None)
+    return {"max_abs_u": max_u, "input_margin": margin, "state_margin": state}
 
+
+def _cmd_demo(args) -> None:
     t_wall = time.perf_counter()
-    terminal, facets = _terminal_choice(args)
+    problem = _load_problem(args)
+    terminal, facets = _terminal_choice(args, problem)
+    duration = _duration(args, problem)
     plot = None if args.no_plot else _output_folder(args.out, "--out") / args.plot
     if plot is not None and not plot.parent.is_dir():
         raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
-    states_phys = np.array(robot_arm_cart.TABLE1_STATES)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
-    warm = _warm_up(make, ocp, robot_arm_cart.to_deviation(states_phys[0]))
+    labels, shown, states = _states(args, problem)
+    ocp, make = _factory(problem, "rti", terminal, facets, 1e-4, duration, args.presolve)
+    warm = _warm_up(make, ocp, states[0])
 
-    u_max = np.asarray(ocp.u_max)
-    x1_max_deg = math.degrees(float(ocp.h_max[0]))
     entries, runs, all_prep, all_feed, total_counts = [], [], [], [], Counter()
-    for phys0 in states_phys:
-        x0 = robot_arm_cart.to_deviation(phys0)
-        res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, args.duration)
+    for label, shown0, x0 in zip(labels, shown, states):
+        res, prep, feed, counts, startup, levels = _timed_loop(make, ocp, x0, duration)
         all_prep.append(prep)
         all_feed.append(feed)
         total_counts.update(counts)
-        max_x1 = math.degrees(float(np.abs(res.x_fine[:, 0]).max()))
-        max_u = np.abs(res.u).max(axis=0)
         entries.append({
-            "x0_physical": phys0, "x0": x0, "cost": res.cost,
-            "max_abs_x1_deg": max_x1, "x1_margin_deg": x1_max_deg - max_x1,
-            "max_abs_T1": max_u[0], "max_abs_T2": max_u[1],
-            "T1_margin": u_max[0] - max_u[0], "T2_margin": u_max[1] - max_u[1],
+            "x0_physical": shown0, "x0": x0, "cost": res.cost, **_margins(problem, res),
             "max_input_violation": res.max_input_violation, "max_state_violation": res.max_state_violation,
             "terminal_reached": res.terminal_reached, "terminal_time": res.terminal_time,
             "final_state_norm": float(np.linalg.norm(res.x[-1])),
             "qp_status_counts": counts, "latency_us": phase_latency_us(prep, feed), "startup": startup,
             "cpu_time_s": res.cpu_time_s, "max_terminal_level_over_alpha": _max_level_ratio(levels, ocp.terminal.alpha),
         })
-        label = "(" + ", ".join(f"{v:g}" for v in phys0) + ")"
         runs.append((label, res, "-"))
     lat = phase_latency_us(np.concatenate(all_prep), np.concatenate(all_feed))
     if plot is not None:
-        from rti_qih.plots import save_profiles
+        from rti_qih.plots import save_problem_profiles, save_profiles
 
+        title = (f"rti-qih demo: controller {problem.controller}, {problem.config} configuration, RTI, terminal set "
+                 f"{terminal}")
         try:
-            save_profiles(runs, plot, title=f"rti-qih demo: controller {args.controller}, {args.config} "
-                                            f"configuration, RTI, terminal set {terminal}")
+            if _is_robot(problem):
+                save_profiles(runs, plot, title=title)
+            else:
+                save_problem_profiles(runs, problem, plot, title=title)
         except OSError as exc:
             raise CliError(f"--plot: cannot write {str(plot)!r}: {exc.strerror or exc}") from None
     wall = time.perf_counter() - t_wall
     payload = {
-        "controller": args.controller, "config": args.config, "solver": "rti", "terminal": terminal,
-        "facets": facets, "duration_s": args.duration, "delta": ocp.delta, "N": ocp.N, "states": entries,
+        "controller": problem.controller, "config": problem.config, "solver": "rti", "terminal": terminal,
+        "facets": facets, "duration_s": duration, "delta": ocp.delta, "N": ocp.N, "states": entries,
         "latency_us": lat, "qp_status_counts": dict(total_counts), "steps": int(sum(p.size for p in all_prep)),
         "warmup_s": warm, "wall_time_s": wall, "plot": None if plot is None else str(plot),
         "latency_note": LATENCY_NOTE,
     }
-    _emit(args, payload, _demo_summary(args, ocp, terminal, facets, entries, lat, total_counts, plot, wall))
+    _emit(args, payload, _demo_summary(problem, duration, terminal, facets, labels, entries, lat, total_counts,
+                                       plot, wall))
 
 
-def _demo_summary(args, ocp, terminal, facets, entries, lat, counts, plot, wall) -> str:
-    state_col = "initial state (phi deg, phi', r, r')"
-    head = (f"{state_col:<36}{'cost':>9}{'max|x1| deg (margin)':>22}{'max|T1|':>9}"
-            f"{'max|T2|':>9}{'t in Omega':>12}{'max E/a':>11}{'p50 us':>9}{'p99 us':>9}  {'step status':<14}"
-            "start-up SQP")
+def _demo_summary(problem, duration, terminal, facets, labels, entries, lat, counts, plot, wall) -> str:
+    ocp, robot = problem.ocp, _is_robot(problem)
+    if robot:
+        state_col = "initial state (phi deg, phi', r, r')"
+        head = (f"{state_col:<36}{'cost':>9}{'max|x1| deg (margin)':>22}{'max|T1|':>9}"
+                f"{'max|T2|':>9}")
+    else:
+        state_col = f"initial state ({', '.join(problem.display.state_names)})"
+        head = f"{state_col:<36}{'cost':>9}{'input margin':>14}{'state margin':>14}"
+    head += f"{'t in Omega':>12}{'max E/a':>11}{'p50 us':>9}{'p99 us':>9}  {'step status':<14}start-up SQP"
     lines = [
-        f"rti-qih demo: controller {args.controller}, {args.config} configuration (delta = {ocp.delta:g} s, "
+        f"rti-qih demo: controller {problem.controller}, {problem.config} configuration (delta = {ocp.delta:g} s, "
         f"h = {ocp.h:g} s, N = {ocp.N}), RTI with terminal set {terminal}"
-        f"{'' if facets is None else f' ({facets} facets)'}, {args.duration:g} s per Table 1 state",
+        f"{'' if facets is None else f' ({facets} facets)'}, {duration:g} s per "
+        + ("Table 1 state" if robot else "state"),
         "", head, "-" * len(head),
     ]
-    for e in entries:
-        label = "(" + ", ".join(f"{v:g}" for v in e["x0_physical"]) + ")"
+    for label, e in zip(labels, entries):
         t_in = "never" if e["terminal_time"] is None else f"{e['terminal_time']:.2f} s"
         top = e["max_terminal_level_over_alpha"]
         top = "-" if top is None else f"{top:.7f}"
         su = e["startup"]
+        if robot:
+            cols = (f"{e['max_abs_x1_deg']:>13.2f} ({e['x1_margin_deg']:5.2f}){e['max_abs_T1']:>9.3f}"
+                    f"{e['max_abs_T2']:>9.3f}")
+        else:
+            state = "-" if e["state_margin"] is None else f"{e['state_margin']:.4g}"
+            cols = f"{min(e['input_margin']):>14.4g}{state:>14}"
         lines.append(
-            f"{label:<36}{e['cost']:>9.4f}{e['max_abs_x1_deg']:>13.2f} ({e['x1_margin_deg']:5.2f}){e['max_abs_T1']:>9.3f}"
-            f"{e['max_abs_T2']:>9.3f}{t_in:>12}{top:>11}{e['latency_us']['total']['p50']:>9.1f}"
+            f"{label:<36}{e['cost']:>9.4f}{cols}{t_in:>12}{top:>11}{e['latency_us']['total']['p50']:>9.1f}"
             f"{e['latency_us']['total']['p99']:>9.1f}  {_fmt_counts(e['qp_status_counts']):<14}"
             f"{su['iterations']} it, {su['time_s'] * 1e3:.1f} ms")
+    if robot:
+        bounds = (f"bounds: |x1| <= {math.degrees(float(ocp.h_max[0])):g} deg (0 <= phi <= 270 deg), |T1| <= "
+                  f"{ocp.u_max[0]:g} Nm, |T2| <= {ocp.u_max[1]:g} N; margins are bound minus the largest value (0: "
+                  "on the bound)")
+    else:
+        bounds = ("margins: the smallest distance of the inputs to U and of the path functions to their bounds "
+                  "(0: on a bound; '-': no path constraints)")
     lines += [
         "",
-        f"bounds: |x1| <= {math.degrees(float(ocp.h_max[0])):g} deg (0 <= phi <= 270 deg), |T1| <= {ocp.u_max[0]:g} Nm, "
-        f"|T2| <= {ocp.u_max[1]:g} N; margins are bound minus the largest value (0: on the bound); max E/a: the "
-        f"largest predicted terminal level E(x_N) / alpha of any step's plan (alpha = {ocp.terminal.alpha:.6f})",
+        f"{bounds}; max E/a: the largest predicted terminal level E(x_N) / alpha of any step's plan "
+        f"(alpha = {ocp.terminal.alpha:.6f})",
         f"step status over all {sum(counts.values())} steps: {_fmt_counts(dict(counts))}",
         LATENCY_NOTE,
-        "latency over all four closed loops:",
+        f"latency over all {len(entries) if len(entries) != 4 else 'four'} closed loops:",
         format_latency(lat),
         f"plot: {plot}" if plot is not None else "plot: not written (--no-plot)",
         f"wall time {wall:.2f} s",
@@ -436,57 +565,53 @@ def _duration_s(text: str):
     return v
 
 
-def _loop_states(args) -> tuple[list[str], np.ndarray]:
-    from rti_qih.models import robot_arm_cart
-
-    phys = np.array([args.x0]) if getattr(args, "x0", None) is not None else np.array(robot_arm_cart.TABLE1_STATES)
-    labels = ["(" + ", ".join(f"{v:g}" for v in p) + ")" for p in phys]
-    return labels, robot_arm_cart.to_deviation(phys)
-
-
 def _cmd_loop(args) -> None:
     from rti_qih.realtime_loop import StatusLine, combined_summary, loop_summary, run_loop
 
-    terminal, facets = _terminal_choice(args)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve,
-                         fine_grid=False)
+    problem = _load_problem(args)
+    terminal, facets = _terminal_choice(args, problem)
+    duration = _duration(args, problem)
+    ocp, make = _factory(problem, "rti", terminal, facets, 1e-4, duration, args.presolve, fine_grid=False)
     budget = ocp.delta if args.budget is None else args.budget
     period = (ocp.delta if args.period is None else args.period) if args.paced else None
     if args.period is not None and not args.paced:
         raise CliError("--period: only with --paced")
-    labels, states = _loop_states(args)
+    labels, shown, states = _states(args, problem)
     _warm_up(make, ocp, states[0])
     live = sys.stdout.isatty() and not args.json
     entries, results = [], []
-    for label, x0 in zip(labels, states):
+    for label, shown0, x0 in zip(labels, shown, states):
         status = StatusLine(f"x0 = {label}") if live else None
         try:
-            res = run_loop(make(), ocp, x0, args.duration, budget_s=budget, period_s=period, on_step=status,
+            res = run_loop(make(), ocp, x0, duration, budget_s=budget, period_s=period, on_step=status,
                            fine_grid=False)  # streamed: memory ~0.3 kB per sample (records for the percentiles)
         finally:
             if status is not None:
                 status.close()
         results.append(res)
-        entries.append({"x0_physical": [float(v) for v in label.strip("()").split(",")], "x0": x0,
-                        **loop_summary(res, ocp)})
+        entries.append({"x0_physical": shown0, "x0": x0, **loop_summary(res, ocp)})
     total = combined_summary(results)
-    payload = {"controller": args.controller, "config": args.config, "terminal": terminal, "facets": facets,
+    payload = {"controller": problem.controller, "config": problem.config, "terminal": terminal, "facets": facets,
                "budget_s": budget, "mode": "paced" if args.paced else "fast", "period_s": period,
-               "delta": ocp.delta, "N": ocp.N, "duration_s": args.duration, **total, "states": entries,
+               "delta": ocp.delta, "N": ocp.N, "duration_s": duration, **total, "states": entries,
                "note": LOOP_NOTE}
-    lines = [f"time-budgeted loop: controller {args.controller}, {args.config} configuration (delta = {ocp.delta:g} s, "
-             f"N = {ocp.N}), budget {budget * 1e6:g} us per sample, "
-             + (f"paced at {period:g} s" if args.paced else "as fast as possible") + f", {args.duration:g} s per state",
-             "", f"{'initial state':<26}{'misses':>8}{'fallbacks':>10}{'late':>6}{'cost':>10}{'T1 marg':>9}"
-             f"{'T2 marg':>9}{'phi marg deg':>13}{'p50 us':>9}{'p99 us':>9}{'max us':>9}"]
+    inputs = problem.display.input_names
+    margin_cols = "".join(f"{n + ' marg':>9}" for n in inputs)
+    lines = [f"time-budgeted loop: controller {problem.controller}, {problem.config} configuration (delta = "
+             f"{ocp.delta:g} s, N = {ocp.N}), budget {budget * 1e6:g} us per sample, "
+             + (f"paced at {period:g} s" if args.paced else "as fast as possible") + f", {duration:g} s per state",
+             "", f"{'initial state':<26}{'misses':>8}{'fallbacks':>10}{'late':>6}{'cost':>10}{margin_cols}"
+             f"{'path marg':>11}{'p50 us':>9}{'p99 us':>9}{'max us':>9}"]
     for label, e in zip(labels, entries):
         lat = e["latency_us"]["total"]
+        state = "-" if e["state_margin"] is None else f"{e['state_margin']:.4g}"
         lines.append(f"{label:<26}{e['deadline_misses']:>4}/{e['samples']:<3}{e['fallbacks']:>10}"
-                     f"{e['late_solutions_replaced']:>6}{e['cost']:>10.4f}{e['input_margin'][0]:>9.3f}"
-                     f"{e['input_margin'][1]:>9.3f}{math.degrees(e['state_margin']):>13.3f}{lat['p50']:>9.1f}"
-                     f"{lat['p99']:>9.1f}{lat['max']:>9.1f}"
+                     f"{e['late_solutions_replaced']:>6}{e['cost']:>10.4f}"
+                     + "".join(f"{m:>9.3f}" for m in e["input_margin"])
+                     + f"{state:>11}{lat['p50']:>9.1f}{lat['p99']:>9.1f}{lat['max']:>9.1f}"
                      + (f"  overruns {e['overruns']}" if args.paced else ""))
-    lines += ["", f"all {total['samples']} samples: {total['deadline_misses']} deadline misses, {total['fallbacks']} "
+    lines += ["", "path marg: the smallest distance of the path functions to their bounds, in their units",
+              f"all {total['samples']} samples: {total['deadline_misses']} deadline misses, {total['fallbacks']} "
               f"fallback inputs ({total['late_solutions_replaced']} late solutions replaced), total cost "
               f"{total['cost_total']:.4f}", format_latency(total["latency_us"]), LOOP_NOTE]
     _emit(args, payload, "\n".join(lines))
@@ -503,7 +628,9 @@ def _cmd_profile(args) -> None:
     from rti_qih.profiling import (format_profile, histogram_figure, profile_closed_loops, save_figure,
                                    timeseries_figure)
 
-    terminal, facets = _terminal_choice(args)
+    problem = _load_problem(args)
+    terminal, facets = _terminal_choice(args, problem)
+    duration = _duration(args, problem)
     plots = {}
     if not args.no_plot:
         folder = _output_folder(args.out, "--out")
@@ -511,9 +638,9 @@ def _cmd_profile(args) -> None:
             if not Path(path).parent.is_dir():
                 raise CliError(f"--{key}: directory {str(Path(path).parent)!r} does not exist")
             plots[key] = str(path)
-    ocp, make = _factory(args.controller, args.config, "rti", terminal, facets, 1e-4, args.duration, args.presolve)
-    labels, states = _loop_states(args)
-    prof = profile_closed_loops(ocp, make, states, labels, args.duration, args.controller, args.config)
+    ocp, make = _factory(problem, "rti", terminal, facets, 1e-4, duration, args.presolve)
+    labels, _, states = _states(args, problem)
+    prof = profile_closed_loops(ocp, make, states, labels, duration, problem.controller, problem.config)
     for key, fig in (("histogram", histogram_figure), ("timeseries", timeseries_figure)):
         if key in plots:
             try:
@@ -531,27 +658,78 @@ def _cmd_profile(args) -> None:
 REGION_MAX_POINTS = 2000
 
 
-def _cmd_region(args) -> None:
-    from rti_qih.ocp import configuration
-    from rti_qih.region import robot_region
+def _state_axis(text: str, problem) -> tuple[int, object]:
+    """``NAME:START:STOP:STEP`` (--axis) -> (state index, GridAxis); NAME a state name of the model's
+    spec or x1..xn."""
+    names = problem.model.state_names
+    name, sep, grid = str(text).partition(":")
+    name = name.strip()
+    generic = [f"x{i + 1}" for i in range(len(names))]
+    if not sep or name not in names and name not in generic:
+        raise CliError(f"--axis: expected NAME:START:STOP:STEP with NAME a state of the model "
+                       f"({', '.join(dict.fromkeys([*names, *generic]))}), got {text!r}")
+    index = names.index(name) if name in names else generic.index(name)
+    try:
+        return index, parse_axis(grid, "--axis")
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
 
-    delta = configuration(args.config)["delta"]
+
+def _cmd_region(args) -> None:
+    from rti_qih.region import problem_region, robot_region
+
+    problem = _load_problem(args)
+    delta = problem.ocp.delta
     n_max = round(args.max_horizon / delta)
     if n_max < 1 or abs(n_max * delta - args.max_horizon) > 1e-9:
-        raise CliError(f"--max-horizon: expected a multiple of delta = {delta:g} s ({args.config} configuration), "
+        raise CliError(f"--max-horizon: expected a multiple of delta = {delta:g} s ({problem.config} configuration), "
                        f"got {args.max_horizon:g}")
-    if args.r.start <= 0.0:
-        raise CliError(f"--r: expected arm radii > 0 m, got START {args.r.start:g}")
-    points = args.phi.n * args.r.n
+    robot = _robot_shorthand(args)
+    if robot:
+        for flag in ("axis", "x0"):
+            if getattr(args, flag) is not None:
+                raise CliError(f"--{flag}: with --problem FILE (the robot's map takes --phi, --r, --dphi, --dr)")
+        for flag in ("phi", "r"):
+            if getattr(args, flag) is None:
+                raise CliError(f"the following arguments are required: --{flag} (or --problem FILE with --axis)")
+        if args.r.start <= 0.0:
+            raise CliError(f"--r: expected arm radii > 0 m, got START {args.r.start:g}")
+        grids, flags = (args.phi, args.r), "--phi, --r"
+    else:
+        for flag in ("phi", "r", "dphi", "dr"):
+            if getattr(args, flag) is not None:
+                raise CliError(f"--{flag}: the robot's map; with --problem, give the grid as --axis NAME:START:STOP:STEP")
+        if args.axis is None or len(args.axis) != 2:
+            raise CliError(f"--axis: expected two state axes NAME:START:STOP:STEP with --problem, got "
+                           f"{0 if args.axis is None else len(args.axis)}")
+        axes = [_state_axis(text, problem) for text in args.axis]
+        if axes[0][0] == axes[1][0]:
+            raise CliError(f"--axis: expected two different states, got {problem.model.state_names[axes[0][0]]} twice")
+        if args.x0 is None:
+            x0 = np.zeros(problem.model.nx)
+        else:
+            _, _, x0 = _one_state(args, problem)
+        grids, flags = (axes[0][1], axes[1][1]), "--axis"
+    points = grids[0].n * grids[1].n
     if points > REGION_MAX_POINTS and args.resume is None:
-        raise CliError(f"--phi, --r: {args.phi.n} x {args.r.n} = {points} points, more than {REGION_MAX_POINTS} "
+        raise CliError(f"{flags}: {grids[0].n} x {grids[1].n} = {points} points, more than {REGION_MAX_POINTS} "
                        f"without --resume FILE")
     plot = None if args.plot is None else Path(args.plot)
     if plot is not None and not plot.parent.is_dir():
         raise CliError(f"--plot: directory {str(plot.parent)!r} does not exist")
-    payload = robot_region(args.controller, args.config, args.phi.values, args.r.values, dphi=args.dphi, dr=args.dr,
-                           max_horizon_s=args.max_horizon, workers=args.workers, scheduler=args.scheduler,
-                           resume=args.resume, progress=not args.json)
+    engine = {"max_horizon_s": args.max_horizon, "workers": args.workers, "scheduler": args.scheduler,
+              "resume": args.resume, "progress": not args.json}
+    if robot:
+        payload = robot_region(problem.controller, problem.config, args.phi.values, args.r.values,
+                               dphi=args.dphi or 0.0, dr=args.dr or 0.0, **engine)
+        rows, cols = payload["phi_deg"], payload["r"]
+        corner, setting = "phi deg  r m", f"phi' = {payload['dphi']:g} rad/s, r' = {payload['dr']:g} m/s"
+    else:
+        payload = problem_region(problem.path, [(i, g.values) for i, g in axes], x0, **engine)
+        (a, rows), (b, cols) = ((ax["state"], ax["values"]) for ax in payload["axes"])
+        corner = f"{a}  {b}"
+        setting = "other states " + ", ".join(f"{n} = {v:g}" for k, (n, v) in
+                                              enumerate(zip(problem.model.state_names, x0)) if k not in (axes[0][0], axes[1][0]))
     if plot is not None:
         from rti_qih.plots import save_region_maps
 
@@ -560,14 +738,13 @@ def _cmd_region(args) -> None:
         except OSError as exc:
             raise CliError(f"--plot: cannot write {str(plot)!r}: {exc.strerror or exc}") from None
     fmt = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731
-    lines = [f"shortest feasible horizon T_p [s] at t = 0: controller {args.controller}, {args.config} configuration, "
-             f"phi' = {payload['dphi']:g} rad/s, r' = {payload['dr']:g} m/s; '-': none up to {args.max_horizon:g} s"]
-    if len(payload["r"]) <= 16 and len(payload["phi_deg"]) <= 60:
-        lines.append(f"{'phi deg  r m':>13}" + "".join(f"{v:>7g}" for v in payload["r"]))
-        lines += [f"{p:>13g}" + "".join(f"{fmt(v):>7}" for v in row)
-                  for p, row in zip(payload["phi_deg"], payload["min_horizon_s"])]
+    lines = [f"shortest feasible horizon T_p [s] at t = 0: controller {problem.controller}, {problem.config} "
+             f"configuration, {setting}; '-': none up to {args.max_horizon:g} s"]
+    if len(cols) <= 16 and len(rows) <= 60:
+        lines.append(f"{corner:>13}" + "".join(f"{v:>7g}" for v in cols))
+        lines += [f"{p:>13g}" + "".join(f"{fmt(v):>7}" for v in row) for p, row in zip(rows, payload["min_horizon_s"])]
     else:
-        lines.append(f"({len(payload['phi_deg'])} x {len(payload['r'])} grid: see --json or --plot)")
+        lines.append(f"({len(rows)} x {len(cols)} grid: see --json or --plot)")
     lines += ["feasible fraction of the grid per T_p: "
               + ", ".join(f"{T} s {f:.3f}" for T, f in payload["feasible_fraction"].items()),
               f"{payload['points']} points, {payload['wall_time_s']:.1f} s, {payload['workers']} workers "
@@ -578,12 +755,19 @@ def _cmd_region(args) -> None:
 
 
 # -- parser ----------------------------------------------------------------------------------
+PROBLEM_HELP = ("a TOML problem file (docs/problem-files.md): model, terminal design, grid, bounds, RTI options, "
+                "named initial states, duration; default: the robot's shipped file named by --controller and --config")
+
+
 def _add_problem(p, controller_help="controller: A (feedback-linearisation terminal ingredients) or B "
-                                    "(Jacobian linearisation, kappa = 0.48)") -> None:
-    p.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help=controller_help + " (default A)")
-    p.add_argument("--config", choices=("paper", "realtime"), default="realtime",
-                   help="paper: delta 0.1 s, h 0.005 s; realtime: delta 0.2 s, h 0.02 s (default realtime); "
-                        "horizon 1 s for A, 2 s for B")
+                                    "(Jacobian linearisation, kappa = 0.48)", config: bool = True) -> None:
+    p.add_argument("--problem", default=None, metavar="FILE", help=PROBLEM_HELP)
+    p.add_argument("--controller", type=str.upper, choices=("A", "B"), default=None,
+                   help="the robot (without --problem): " + controller_help + " (default A)")
+    if config:
+        p.add_argument("--config", choices=("paper", "realtime"), default=None,
+                       help="the robot (without --problem): paper: delta 0.1 s, h 0.005 s; realtime: delta 0.2 s, "
+                            "h 0.02 s (default realtime); horizon 1 s for A, 2 s for B")
 
 
 def _add_rti_options(p) -> None:
@@ -606,14 +790,15 @@ def _verb(sub, run, name: str, **kwargs) -> argparse.ArgumentParser:
     return p
 
 
-def _add_x0(p, required: bool) -> None:
-    p.add_argument("--x0", type=parse_x0, required=required, default=None, metavar="PHI_DEG,DPHI,R,DR",
-                   help=X0_HELP if required else "one initial state (default: the four Table 1 states). " + X0_HELP)
+def _add_x0(p, required: bool, default_help: str = "every state the problem file names (the robot: the four "
+                                                           "Table 1 states)") -> None:
+    p.add_argument("--x0", required=required, default=None, metavar="NAME|X1,...,XN",
+                   help=("" if required else f"one initial state (default: {default_help}): ") + X0_HELP)
 
 
 def _add_duration(p, what: str) -> None:
-    p.add_argument("--duration", type=_positive_float, default=10.0,
-                   help=f"{what} [s], a multiple of delta (default 10)")
+    p.add_argument("--duration", type=_positive_float, default=None,
+                   help=f"{what} [s], a multiple of delta (default: the problem file's, 10 for the robot)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -621,12 +806,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     demo = _verb(sub, _cmd_demo, "demo", help="closed loops of the four Table 1 states: cost, margins, latency, PNG",
-                 description="Controller A, realtime configuration, RTI, all four Table 1 states, 10 s "
-                             "each: prints cost, constraint margins, time to enter the terminal region, the largest "
+                 description="The RTI from every state of the problem file (default: the robot, controller "
+                             "A, realtime configuration, all four Table 1 states, 10 s each): prints cost, constraint margins, time to enter the terminal region, the largest "
                              "predicted terminal level E(x_N) / alpha, "
-                             "latency and step status; writes a PNG of phi, r, T1, T2. " + LATENCY_NOTE)
+                             "latency and step status; writes a PNG of the states and inputs (the robot: phi, r, T1, T2). JSON "
+                             "per state for another model than the robot: max_abs_u, input_margin, state_margin "
+                             "in place of the robot's x1 and T1, T2 columns. " + LATENCY_NOTE)
     _add_problem(demo)
     _add_rti_options(demo)
+    _add_x0(demo, required=False)
     _add_duration(demo, "simulated time per state")
     _add_out(demo)
     demo.add_argument("--plot", default="rti_qih_demo.png", metavar="PATH",
@@ -667,7 +855,7 @@ def build_parser() -> argparse.ArgumentParser:
                  description="JSON keys: controller, P, K, alpha, kappa, polytope {facets, volume_ratio, level, "
                              "carried, cells}, "
                              "binding_constraint, alpha_seconds.")
-    term.add_argument("--controller", type=str.upper, choices=("A", "B"), default="A", help="A or B (default A)")
+    _add_problem(term, "A or B", config=False)
     term.add_argument("--facets", type=_positive_int, default=None, help="facets of the polytope carried per QP")
 
     t1 = _verb(sub, _cmd_table1, "table1", help="the paper's Table 1: CPU time of 10 s closed loops, A and B, NLP and RTI",
@@ -731,7 +919,7 @@ def build_parser() -> argparse.ArgumentParser:
     prof.add_argument("--no-plot", action="store_true", help="do not write the PNGs")
 
     reg = _verb(sub, _cmd_region, "region",
-                help="minimal-horizon map over initial states (phi, r): the region of attraction per horizon",
+                help="minimal-horizon map over two state axes (the robot: phi, r): the region of attraction per horizon",
                 description="The shortest feasible horizon T_p (a multiple of delta up to --max-horizon) of "
                             "Problem 1 at t = 0 from every grid state (phi [deg], --dphi, r [m], --dr), by the "
                             "reference NLP's feasibility verdict; computed by local processes (default: all "
@@ -739,15 +927,26 @@ def build_parser() -> argparse.ArgumentParser:
                             "controller, config, phi_deg, r, dphi, dr, min_horizon_s [i_phi][j_r] (null: none "
                             "up to the maximum), max_horizon_s, feasible_fraction {T_p: fraction of the grid "
                             "with a shortest horizon <= T_p}, points, wall_time_s, workers, engine (local or "
-                            "dask), scheduler. A progress bar on a terminal (stderr), none with --json.")
+                            "dask), scheduler. With --problem: the grid over two --axis states, the others from --x0; JSON keys "
+                            "controller, config, axes [{state, index, values}], x0, min_horizon_s [i][j], and the "
+                            "same others. A progress bar on a terminal (stderr), none with --json.")
     _add_problem(reg)
     grid_axis = _argument_type(lambda text: parse_axis(text, "value"))
-    reg.add_argument("--phi", type=grid_axis, required=True, metavar="START:STOP:STEP",
-                     help="grid of phi [deg] (physical angle, the bound is 0..270); STOP is included when on the "
-                          "grid: 0:270:270 is {0, 270}")
-    reg.add_argument("--r", type=grid_axis, required=True, metavar="START:STOP:STEP", help="grid of r [m], r > 0")
-    reg.add_argument("--dphi", type=_finite_float, default=0.0, metavar="V", help="phi' [rad/s] of every state (default 0)")
-    reg.add_argument("--dr", type=_finite_float, default=0.0, metavar="V", help="r' [m/s] of every state (default 0)")
+    reg.add_argument("--axis", action="append", default=None, metavar="NAME:START:STOP:STEP",
+                     help="with --problem, twice: a state axis of the grid in the model's coordinates, NAME a state "
+                          "name of the spec or x1..xn, e.g. --axis x1:-1:1:0.1 --axis x2:-1:1:0.1")
+    reg.add_argument("--x0", default=None, metavar="NAME|X1,...,XN",
+                     help="with --problem: the other states, a state name of the file or the model's coordinates "
+                          "(default the origin)")
+    reg.add_argument("--phi", type=grid_axis, default=None, metavar="START:STOP:STEP",
+                     help="the robot (without --problem, required): grid of phi [deg] (physical angle, the bound "
+                          "is 0..270); STOP is included when on the grid: 0:270:270 is {0, 270}")
+    reg.add_argument("--r", type=grid_axis, default=None, metavar="START:STOP:STEP",
+                     help="the robot (without --problem, required): grid of r [m], r > 0")
+    reg.add_argument("--dphi", type=_finite_float, default=None, metavar="V",
+                     help="the robot: phi' [rad/s] of every state (default 0)")
+    reg.add_argument("--dr", type=_finite_float, default=None, metavar="V",
+                     help="the robot: r' [m/s] of every state (default 0)")
     reg.add_argument("--max-horizon", type=_positive_float, default=4.0, metavar="S",
                      help="longest horizon tried [s], a multiple of delta (default 4)")
     engine = reg.add_mutually_exclusive_group()

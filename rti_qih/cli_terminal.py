@@ -1,7 +1,9 @@
-"""The `rti-qih terminal` verb: terminal ingredients of the robot example (docs/design.md §1, §3) as a report.
+"""The `rti-qih terminal` verb: terminal ingredients of a problem file, or of the robot example
+(docs/design.md §1, §3), as a report.
 
-Controller A: design_A with Q, R of (25); controller B: design_B with kappa = KAPPA_B.  Both levels
-are computed (Step 4 / reference [6]); the terminal polytope is the fine one of `rti_qih.fine_polytope`.
+The robot: controller A is design_A with Q, R of (25), controller B design_B with kappa = KAPPA_B.
+Both levels are computed (Step 4 / reference [6]); the terminal polytope is the fine one of
+`rti_qih.fine_polytope`, with the facets carried per QP and the level the problem's RTI options ask for.
 """
 from __future__ import annotations
 
@@ -15,15 +17,8 @@ KAPPA_B = 0.48
 
 
 def terminal_report(controller: str, facets: int | None = None) -> dict:
-    """The docs/design.md §3 report of the robot's terminal ingredients for controller "A" or "B".
-
-    facets: the fine polytope's facets carried per QP (None: the default, 8).
-    Returns {"controller", "P" (4x4 list), "K" (2x4 list), "alpha", "kappa" (None for A),
-    "polytope": {"facets" (of P_fine, 2 n G^(n-1)), "volume_ratio" (its certified lower bound c^n:
-    P_fine contains the ball of radius c in whitened coordinates), "level" (c^2: the fraction of alpha
-    reached in every direction), "carried" (facets per QP), "cells" (G)}, "binding_constraint",
-    "alpha_seconds" [s]}.
-    """
+    """The docs/design.md §3 report of the robot's terminal ingredients for controller "A" or "B"
+    (:func:`design_report`)."""
     if not isinstance(controller, str) or controller.upper() not in ("A", "B"):
         raise ValueError(f"controller: expected 'A' or 'B', got {controller!r}")
     controller = controller.upper()
@@ -32,9 +27,32 @@ def terminal_report(controller: str, facets: int | None = None) -> dict:
         design = design_A(model, robot_arm_cart.Q, robot_arm_cart.R)
     else:
         design = design_B(model, robot_arm_cart.Q, robot_arm_cart.R, KAPPA_B)
+    return design_report(controller, design, facets)
+
+
+def problem_report(problem, facets: int | None = None) -> dict:
+    """:func:`design_report` of a :class:`rti_qih.problem.Problem`: its terminal design, the facets
+    carried per QP (``facets``, else the problem's ``carried`` option) and its ``polytope_level``."""
+    options = problem.options
+    return design_report(problem.controller, problem.ocp.terminal,
+                         options.carried if facets is None else facets, options.polytope_level)
+
+
+def design_report(controller: str, design, facets: int | None = None, level: float | None = None) -> dict:
+    """The report of a terminal design of controller "A" or "B".
+
+    facets: the fine polytope's facets carried per QP (None: the default, 8); level: the fraction of
+    alpha it reaches in every direction (None: the default).
+    Returns {"controller", "P" (nx x nx list), "K" (nu x nx list), "alpha", "kappa" (None for A),
+    "polytope": {"facets" (of P_fine, 2 n G^(n-1)), "volume_ratio" (its certified lower bound c^n:
+    P_fine contains the ball of radius c in whitened coordinates), "level" (c^2: the fraction of alpha
+    reached in every direction), "carried" (facets per QP), "cells" (G)}, "binding_constraint",
+    "alpha_seconds" [s]}.
+    """
     from rti_qih.fine_polytope import DEFAULT_CARRIED, fine_polytope
 
-    poly = fine_polytope(design.P, design.alpha, carried=DEFAULT_CARRIED if facets is None else facets)
+    poly = fine_polytope(design.P, design.alpha, carried=DEFAULT_CARRIED if facets is None else facets,
+                         **({} if level is None else {"level": level}))
     return {
         "controller": controller,
         "P": np.asarray(design.P).tolist(),

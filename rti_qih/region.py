@@ -24,7 +24,8 @@ Engines (:func:`minimal_horizon_map`):
     workers).
 The factory (horizon [s] -> OCP) goes to the workers by pickling for local processes
 (``pickle``: a module-level function, a ``functools.partial`` of one, or an instance of a module-level
-class such as :class:`RobotProblem`) and by Dask's cloudpickle on a cluster; the OCP itself
+class such as :class:`RobotProblem` or :class:`rti_qih.problem.ProblemHorizon`, which holds a
+problem file's path: the workers read the file, and its spec file, at that path) and by Dask's cloudpickle on a cluster; the OCP itself
 (model kernels are modules) is built on the worker.  Spawned processes import the caller's main
 module, so a script that maps with workers > 1 keeps its work under ``if __name__ == "__main__":``.
 
@@ -329,6 +330,55 @@ def robot_region(controller: str, config: str, phi_deg, r, *, dphi: float = 0.0,
     m = minimal_horizon_map(RobotProblem(controller, config), robot_arm_cart.to_deviation(phys), max_horizon_s,
                             label=label, **options)
     grid = m.min_horizon_s.reshape(phi_deg.size, r.size)
+    return {**label,
+            "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],
+            "max_horizon_s": m.max_horizon_s,
+            "feasible_fraction": {f"{T:g}": f for T, f in m.feasible_fraction().items()},
+            "points": m.points, "wall_time_s": m.wall_time_s, "workers": m.workers, "engine": m.engine,
+            "scheduler": m.scheduler}
+
+
+def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, **options) -> dict:
+    """The map of a problem file's OCP over two state axes, the other states those of x0.
+
+    path: the problem file (:class:`rti_qih.problem.ProblemHorizon` builds the OCP of every horizon
+    from it, also on the workers).  axes: two pairs (state index, grid (n_i,)) in the model's
+    coordinates, different states; x0 (nx,): the state the grid varies, in the model's coordinates.
+    options go to :func:`minimal_horizon_map` (``workers``, ``scheduler``, ``resume``, ``progress``,
+    ``tol``, ``chunk_size``).
+
+    Returns the JSON-ready dict of ``rti-qih region --problem FILE --json``: controller, config,
+    axes [{"state" (its name), "index", "values"}] (two), x0, min_horizon_s [i][j] (None where
+    infeasible up to max_horizon_s), max_horizon_s, feasible_fraction, points, wall_time_s,
+    workers, engine, scheduler.
+    """
+    from rti_qih.problem import ProblemHorizon, load_cached
+
+    problem = load_cached(path)
+    nx = problem.model.nx
+    x0 = as_finite_array(x0, "x0", (nx,))
+    axes = list(axes)
+    if len(axes) != 2:
+        raise ValueError(f"axes: expected two (state index, grid) pairs, got {len(axes)}")
+    grids = []
+    for k, (index, values) in enumerate(axes):
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < nx:
+            raise ValueError(f"axes[{k}]: expected a state index 0..{nx - 1}, got {index!r}")
+        values = as_finite_array(values, f"axes[{k}]", (...,))
+        if values.ndim != 1 or values.size < 1:
+            raise ValueError(f"axes[{k}]: expected a 1-D grid with at least one point, got shape {values.shape}")
+        grids.append((int(index), values))
+    (i, a), (j, b) = grids
+    if i == j:
+        raise ValueError(f"axes: expected two different states, got state {problem.model.state_names[i]} twice")
+    A, B = np.meshgrid(a, b, indexing="ij")
+    states = np.repeat(x0[None, :], A.size, axis=0)
+    states[:, i], states[:, j] = A.ravel(), B.ravel()
+    names = problem.model.state_names
+    label = {"controller": problem.controller, "config": problem.config,
+             "axes": [{"state": names[k], "index": k, "values": v.tolist()} for k, v in grids], "x0": x0.tolist()}
+    m = minimal_horizon_map(ProblemHorizon(str(problem.path)), states, max_horizon_s, label=label, **options)
+    grid = m.min_horizon_s.reshape(a.size, b.size)
     return {**label,
             "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],
             "max_horizon_s": m.max_horizon_s,
