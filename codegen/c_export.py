@@ -397,7 +397,7 @@ def _model_controller(args):
     if N < 1 or abs(N * args.delta - args.horizon) > 1e-9 * args.horizon:
         raise ValueError(f"--horizon: expected a positive multiple of --delta={args.delta} s, got {args.horizon}")
     ocp = make_ocp(model, design, args.delta, args.h, N)
-    ctrl = RTIController(ocp, args.terminal, presolve=args.presolve)
+    ctrl = RTIController(ocp, terminal=args.terminal, presolve=args.presolve)
     return ctrl, _numbers(args.x0, "--x0", model.nx, np.zeros(model.nx))
 
 
@@ -437,7 +437,7 @@ def main(argv=None) -> int:
     try:
         if args.model == "robot_arm_cart":
             ocp = robot_problem(args.controller, args.config)
-            ctrl = RTIController(ocp, terminal_set(args.controller, args.terminal), presolve=args.presolve)
+            ctrl = RTIController(ocp, terminal=terminal_set(args.controller, args.terminal), presolve=args.presolve)
             phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else parse_x0(args.x0)
             x0 = robot_arm_cart.to_deviation(phys)
         else:

@@ -294,10 +294,10 @@ class CController:
                     "rti_set_rehearsal")
         self.records.clear()
 
-    def reset(self, x0, **startup_options):
-        """Start-up at x0: the Python controller's SQP (``RTIController.reset``), then its plan
-        loaded into the C controller.  Returns the start-up report."""
-        self.startup = self.reference.reset(x0, **startup_options)
+    def reset(self, x0):
+        """Start-up at x0: the Python controller's SQP (``RTIController.reset``, with its options), then
+        its plan loaded into the C controller.  Returns the start-up report."""
+        self.startup = self.reference.reset(x0)
         self.load_plan()
         return self.startup
 

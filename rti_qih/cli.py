@@ -157,7 +157,7 @@ def _factory(controller: str, config: str, solver: str, terminal: str, facets: i
 
     term = terminal_set(controller, terminal, facets)
     capacity = max(20000, int(duration / ocp.delta) + 2)
-    return ocp, lambda compiled=None: RTIController(ocp, term, record_capacity=capacity, presolve=presolve,
+    return ocp, lambda compiled=None: RTIController(ocp, terminal=term, record_capacity=capacity, presolve=presolve,
                                                     compiled=compiled)
 
 

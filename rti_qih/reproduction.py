@@ -50,7 +50,7 @@ def _controller(solver: str, ocp, nlp_tol: float):
     if solver == "nlp":
         return NLPController(ocp, tol=nlp_tol)
     if solver == "rti":
-        return RTIController(ocp, None, record_capacity=20000)
+        return RTIController(ocp, terminal=None, record_capacity=20000)
     raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {solver!r}")
 
 

@@ -98,6 +98,7 @@ from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehea
                                    relax_far_facets, relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
+from rti_qih.options import RTIOptions, options_from
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
@@ -111,19 +112,6 @@ from rti_qih.validation import as_finite_array, positive_int
 if TYPE_CHECKING:
     from rti_qih.polytope import Polytope
 
-#: In the start-up SQP the curvature (1 + mu) HE of the fine polytope's rows shrinks by this factor per
-#: linearisation that still carries every facet with a nonzero dual in the last solved QP (their own
-#: geometry is flat; qp.write_qp_values), so the SQP converges onto a vertex of P_fine.  The real-time
-#: steps keep the full curvature: it makes each QP strongly convex along the boundary (A-realtime
-#: ADMM iterations p50 12 -> 9 against fading it there too; the same closed-loop costs).
-FLAT_DECAY = 0.1
-#: The start-up SQP with the fine polytope has converged once its step is below this [input units] with
-#: the active facets carried over FINE_STARTUP_SETTLED times in a row: a vertex of P_fine is the meeting
-#: point of n nearly parallel facets, which ADMM (and its polish) solves only to about 1e-6 in the
-#: inputs, so the SQP's step stalls there instead of reaching the ellipsoid's 1e-8.
-FINE_STARTUP_TOL = 1e-5
-FINE_STARTUP_SETTLED = 3
-
 #: The feedback's fast-path checks: the clock and the one dtype taken without conversion.
 _now_ns = time.perf_counter_ns
 _FLOAT64 = np.dtype(np.float64)
@@ -135,13 +123,10 @@ _ENTRY_CLOCK = rti_phases.ENTRY_CLOCK
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
-#: The start-up rehearsal's steps linearised at its converged plans, by default (module docstring, "Start-up
-#: rehearsal"): the first shifted steps' single QP is where the RTI lags the moving optimum most.
+#: The start-up rehearsal's steps linearised at its converged plans when RTIOptions.converged_steps is None
+#: (module docstring, "Start-up rehearsal"): the first shifted steps' single QP is where the RTI lags the
+#: moving optimum most.
 DEFAULT_CONVERGED_STEPS = 2
-#: Fixed rho values a start-up QP is retried with when OSQP (adaptive rho) does not solve it.
-STARTUP_RETRY_RHO = (1.0, 10.0)
-#: OSQP settings of the start-up SQP (cold, far from the solution; not time-critical).
-STARTUP_SETTINGS = {"max_iter": 20000, "eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": True, "polish_refine_iter": 10}
 
 
 @nb.njit(cache=True)
@@ -282,7 +267,7 @@ class StepRecords:
 @dataclass
 class StartupReport:
     """The start-up SQP at the initial state: iterations, final step size, wall time [s], status,
-    OSQP iterations in all, and the QP solves retried with a fixed rho (STARTUP_RETRY_RHO)."""
+    OSQP iterations in all, and the QP solves retried with a fixed rho (RTIOptions.startup_retry_rho)."""
 
     iterations: int
     step_norm: float
@@ -292,22 +277,22 @@ class StartupReport:
     qp_retries: int = 0
 
 
-def _terminal_set(ocp: OCP, terminal):
-    """The terminal set argument of RTIController as a FinePolytope, a fixed Polytope or None (the
-    linearised ellipsoid); TypeError/ValueError naming ``terminal`` otherwise."""
+def _terminal_set(ocp: OCP, options: RTIOptions):
+    """RTIOptions.terminal as a FinePolytope, a fixed Polytope or None (the linearised ellipsoid);
+    TypeError/ValueError naming ``terminal`` otherwise."""
+    terminal = options.terminal
     if terminal is None or (isinstance(terminal, str) and terminal == "ellipsoid"):
         return None
-    if isinstance(terminal, str):
-        if terminal != "polytope":
-            raise ValueError(f"terminal: expected 'polytope', 'ellipsoid', a FinePolytope or a Polytope, "
-                             f"got {terminal!r}")
+    if isinstance(terminal, str):  # "polytope" (RTIOptions checked the name)
         if ocp.model.nx == 1:  # the ellipsoid is an interval: two facets are exact
             from rti_qih.polytope import Polytope
 
             r = math.sqrt(ocp.terminal.alpha / float(ocp.terminal.P[0, 0]))
             return Polytope(H=np.array([[1.0], [-1.0]]), h=np.array([r, r]), vertices=np.array([[r], [-r]]),
                             method="interval", volume_ratio=1.0, volume_ratio_se=0.0)
-        return fine_polytope(ocp.terminal.P, ocp.terminal.alpha)
+        chosen = {name: value for name, value in (("carried", options.carried), ("level", options.polytope_level))
+                  if value is not None}
+        return fine_polytope(ocp.terminal.P, ocp.terminal.alpha, **chosen)
     if isinstance(terminal, FinePolytope):
         if terminal.n != ocp.model.nx:
             raise ValueError(f"terminal: a FinePolytope of dimension {terminal.n} for a model with nx={ocp.model.nx}")
@@ -355,35 +340,9 @@ class _Slot:
 class RTIController:
     """Real-time-iteration NMPC of an :class:`OCP`.
 
-    terminal: the terminal set of the QP (6d):
-      "polytope" (default): the fine polytope inside the terminal ellipsoid,
-        rti_qih.fine_polytope.fine_polytope(P, alpha) (level 0.9999 alpha in every direction, 8 facets
-        carried per QP, chosen at each linearisation; for nx = 1 the interval itself, two rows); or a
-        FinePolytope built with other options;
-      "ellipsoid" (or None): one linearised row of E(x_N) <= alpha (an outer approximation away
-        from convergence, exact at a fixed point);
-      a fixed Polytope (rti_qih.polytope.inner_polytope) inside the ellipsoid (every row in every QP).
-    settings: OSQP settings overriding ``osqp_solver.REALTIME_SETTINGS``.
-    record_capacity: steps kept in :attr:`records`.
-    path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
-    grid point); see rti_qih.qp.
-    presolve: solve the prepared QP at the predicted state in prepare() (module docstring): the
-    feedback then uses the presolve's verified tangential predictor (no ADMM iteration) or about
-    one ADMM iteration, for a second solve per step; False (the default) leaves every ADMM
-    iteration to the feedback.
-    compiled: None (default) runs each phase as one compiled call driving OSQP's C API
-    (rti_qih.rti_phases, rti_qih.osqp_native) when OSQP's ABI check passes, else (with a one-line
-    warning) the Python implementation over OSQP's Python API; True requires the compiled path
-    (RuntimeError when it is unavailable); False selects the Python implementation.  Both give
-    the same inputs, statuses and iterations (with the fine polytope also the same carried facets).
-    osqp_backend: the compiled path's OSQP: "native" (OSQP's embedded sources built on this machine
-    and cached, rti_qih.osqp_build; the default, falling back to "wheel" with a one-line warning when
-    it cannot be built or checked), "wheel" (the osqp wheel's extension); None reads the environment
-    variable RTI_QIH_OSQP_BACKEND (default "native").  :attr:`osqp_backend` reports the one in use.
-    rehearsal_steps: real-time steps after each start-up warm-started from the start-up rehearsal
-    (module docstring, "Start-up rehearsal"); None (default) the horizon's N, 0 none.
-    converged_steps: the first of them linearised at the rehearsal's converged plan; None (default)
-    min(2, rehearsal_steps), 0 none.
+    options: an :class:`rti_qih.options.RTIOptions` (default ``RTIOptions()``); keyword ``overrides``
+    replace its fields (``RTIController(ocp, terminal="ellipsoid", presolve=True)``).  The options in use
+    are :attr:`options`; ``rehearsal_steps`` and ``converged_steps`` hold their resolved values.
     """
 
     _mu = _Slot("_fstate", F_MU, float)
@@ -405,38 +364,25 @@ class RTIController:
     _rehearsed = _Slot("_istate", I_REHEARSED, int)  # steps of the start-up rehearsal held
     _converged = _Slot("_istate", I_CONVERGED, int)  # of which the first are converged plans
 
-    def __init__(self, ocp: OCP, terminal: "str | FinePolytope | Polytope | None" = "polytope",
-                 settings: dict | None = None, record_capacity: int = 20000, path_rows: str = "critical",
-                 presolve: bool = False, compiled: bool | None = None, osqp_backend: str | None = None,
-                 rehearsal_steps: int | None = None, converged_steps: int | None = None):
+    def __init__(self, ocp: OCP, options: RTIOptions | None = None, **overrides):
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
-        polytope = _terminal_set(ocp, terminal)
-        record_capacity = positive_int(record_capacity, "record_capacity")
-        if not isinstance(presolve, (bool, np.bool_)):
-            raise TypeError(f"presolve: expected True or False, got {presolve!r}")
-        if compiled is not None and not isinstance(compiled, (bool, np.bool_)):
-            raise TypeError(f"compiled: expected None, True or False, got {compiled!r}")
-        if osqp_backend is not None:
-            osqp_native.selected_backend(osqp_backend)  # ValueError naming the argument
-        if rehearsal_steps is None:
-            rehearsal_steps = ocp.N
-        elif isinstance(rehearsal_steps, (bool, np.bool_)) or not isinstance(rehearsal_steps, (int, np.integer)) \
-                or rehearsal_steps < 0:
-            raise ValueError(f"rehearsal_steps: expected None or an integer >= 0, got {rehearsal_steps!r}")
-        self.rehearsal_steps = int(rehearsal_steps)
-        if converged_steps is None:
-            converged_steps = min(DEFAULT_CONVERGED_STEPS, self.rehearsal_steps)
-        elif isinstance(converged_steps, (bool, np.bool_)) or not isinstance(converged_steps, (int, np.integer)) \
-                or not 0 <= converged_steps <= self.rehearsal_steps:
-            raise ValueError(f"converged_steps: expected None or an integer in [0, rehearsal_steps = "
-                             f"{self.rehearsal_steps}], got {converged_steps!r}")
-        self.converged_steps = int(converged_steps)
-        self.presolve = bool(presolve)
+        self.options = opts = options_from(options, overrides)
+        polytope = _terminal_set(ocp, opts)
+        self.rehearsal_steps = ocp.N if opts.rehearsal_steps is None else opts.rehearsal_steps
+        if opts.converged_steps is None:
+            self.converged_steps = min(DEFAULT_CONVERGED_STEPS, self.rehearsal_steps)
+        elif opts.converged_steps > self.rehearsal_steps:
+            raise ValueError(f"converged_steps: expected an integer in [0, rehearsal_steps = "
+                             f"{self.rehearsal_steps}], got {opts.converged_steps}")
+        else:
+            self.converged_steps = opts.converged_steps
+        self.presolve = opts.presolve
+        compiled, settings = opts.compiled, dict(opts.osqp_settings)
         self.ocp, self.polytope = ocp, polytope
         model, term = ocp.model, ocp.terminal
         self.model = model
-        self.layout = lay = QPLayout(ocp, polytope, path_rows)
+        self.layout = lay = QPLayout(ocp, polytope, opts.path_rows)
         self.lin = IntervalLinearisation(model, ocp.N, ocp.M, term.kind, ocp.W)
         self._h1, self._Jh1 = self.lin.hsub[0, 0], self.lin.Jhsub[0, 0]  # grid point 1 (views)
         nx, nu, N = model.nx, model.nu, ocp.N
@@ -484,7 +430,7 @@ class RTIController:
         self._x_shape, self._u_shape = (nx,), (nu,)
         self._x_in = np.zeros(nx)  # the measured state handed to the compiled feedback
         self.u_law = np.zeros(nu)  # scratch of the compiled fallback (the terminal law at the state)
-        self.records = StepRecords(record_capacity, nx)
+        self.records = StepRecords(opts.record_capacity, nx)
         self.startup: StartupReport | None = None
         self._fstate, self._istate = np.zeros(N_FSTATE), np.zeros(N_ISTATE, dtype=np.int64)
         self._exact_weights = np.array([ocp.slack_l1, ocp.terminal_slack_l1], dtype=float)
@@ -531,7 +477,7 @@ class RTIController:
             self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
             eps = (np.zeros(1), np.zeros(1))  # OSQP's tolerances, copied from its settings by _prepare
         else:
-            self.solver = osqp_native.make_solver(P, self.q_s, A, self.l_s, self.u_s, settings, osqp_backend)
+            self.solver = osqp_native.make_solver(P, self.q_s, A, self.l_s, self.u_s, settings, opts.osqp_backend)
             eps = (self.solver.eps_abs, self.solver.eps_rel)  # views of its live settings
         # the presolve's tangential predictor (rti_qih.predictor): its arrays, and the struct over them
         # (which borrows the arrays: rti_phases.new_struct)
@@ -654,7 +600,7 @@ class RTIController:
             else:
                 self._same_facets = 0
             if self._in_startup:
-                mu *= FLAT_DECAY ** self._same_facets
+                mu *= self.options.startup_flat_decay ** self._same_facets
             else:  # away from the boundary only the radial row (the first) is enforced
                 relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,
                                  self.layout.row_term)
@@ -1024,13 +970,11 @@ class RTIController:
                             self._solved_l1, self._presolve_iterations, int(self._pred_arrays["used"][0]))
 
     # -- start-up ------------------------------------------------------------------------
-    def reset(self, x0, max_iterations: int = 300, tol: float = 1e-8, qp_settings: dict | None = None) -> StartupReport:
+    def reset(self, x0) -> StartupReport:
         """Start at x0: initial guess from the terminal law (clipped to U), then SQP on the QP
-        path at x0 until the largest step entry is below tol, then the start-up rehearsal (module
-        docstring; its converged steps with the same SQP options).  Clears the records.
-
-        qp_settings: OSQP settings for the start-up solves only (default: tight tolerances and
-        a high iteration cap: the first QPs are cold and far from the solution)."""
+        path at x0 (at most RTIOptions.startup_max_iterations, until the largest step entry is below
+        startup_tol, with the startup_osqp_settings), then the start-up rehearsal (module docstring; its
+        converged steps with the same SQP options).  Clears the records."""
         x0 = as_finite_array(x0, "x0", (self.model.nx,))
         t0 = time.perf_counter()
         self._start_plan(x0)
@@ -1038,23 +982,25 @@ class RTIController:
         self._shift_pending = False
         self._steps, self._rehearsed, self._converged = 0, 0, 0
         self._weights[:] = [1.0, 1.0]
-        it, step_norm, converged, qp_iters, retries = self._sqp(x0, max_iterations, tol, qp_settings, homotopy=True)
-        self._rehearse(x0, max_iterations, tol, qp_settings)
+        it, step_norm, converged, qp_iters, retries = self._sqp(x0, homotopy=True)
+        self._rehearse(x0)
         self.startup = StartupReport(it, step_norm, time.perf_counter() - t0, converged, qp_iters, retries)
         self.records.clear()
         return self.startup
 
-    def _sqp(self, x0, max_iterations: int, tol: float, qp_settings: dict | None, homotopy: bool):
+    def _sqp(self, x0, homotopy: bool):
         """SQP on the QP path at x0 from the plan held, in the start-up scaling (qp.QPScaling; the
-        duals y enter and leave in the real-time one) until the largest step entry is below tol.
+        duals y enter and leave in the real-time one) until the largest step entry is below
+        RTIOptions.startup_tol.
         homotopy: the L1 weights from those in use up by 10x per iteration (reset: from 1), else the
         exact ones (the recovery ones beyond a path bound) from the first iteration.  Returns
         (iterations, last step, converged, ADMM iterations, retried solves)."""
-        o, sc = self.ocp, self.scaling
+        o, sc, opts = self.ocp, self.scaling, self.options
+        tol = opts.startup_tol
         self.y *= sc.E / sc.E_startup  # the duals into the start-up scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E_startup, sc.A_factor_startup  # plain Ruiz (qp.QPScaling)
         step_norm, qp_iters, it, converged = math.inf, 0, 0, False
-        startup_settings = {**STARTUP_SETTINGS, **(qp_settings or {})}
+        startup_settings = opts.startup_settings()
         run_settings = self.solver.current_settings([*startup_settings, "adaptive_rho", "rho"])
         fixed = {"adaptive_rho": run_settings["adaptive_rho"], "rho": run_settings["rho"]}
         self.solver.update_settings(**startup_settings)
@@ -1064,7 +1010,7 @@ class RTIController:
         start = [float(w) for w in self._weights]
         self._same_facets = 0  # linearisations of this SQP carrying its active facets (its convergence test)
         self._in_startup = True
-        for it in range(1, max_iterations + 1):
+        for it in range(1, opts.startup_max_iterations + 1):
             # homotopy on the exact-penalty weight: a far initial guess violates the path and
             # terminal rows, and slacks active at the full weight give multipliers of that size,
             # which ADMM builds up only slowly; from weight 1 (cost units) up by 10x per iteration,
@@ -1081,7 +1027,7 @@ class RTIController:
             if info.status_val != SOLVED:
                 # adaptive rho can run away on a QP near the solution (it drove rho to ~500 on one
                 # start-up); a fixed rho then converges in ~100 iterations
-                for rho in STARTUP_RETRY_RHO:
+                for rho in opts.startup_retry_rho:
                     self.solver.update_settings(adaptive_rho=False, rho=rho)
                     info = self._solve_at(x0)
                     qp_iters += info.iterations
@@ -1094,8 +1040,8 @@ class RTIController:
                 recovering = True
                 break
             step_norm = self._line_search(xs_old, us_old, grad, defect_norm)
-            if self._at_exact and (step_norm < tol or (self.fine is not None and step_norm < FINE_STARTUP_TOL
-                                                       and self._same_facets >= FINE_STARTUP_SETTLED)):
+            if self._at_exact and (step_norm < tol or (self.fine is not None and step_norm < opts.startup_fine_tol
+                                                       and self._same_facets >= opts.startup_fine_settled)):
                 converged = True
                 break
         self._in_startup = False
@@ -1105,7 +1051,7 @@ class RTIController:
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
         return it, step_norm, converged, qp_iters, retries
 
-    def _rehearse(self, x0, max_iterations: int, tol: float, qp_settings: dict | None) -> None:
+    def _rehearse(self, x0) -> None:
         """The start-up rehearsal (module docstring): the first rehearsal_steps real-time steps after
         the start-up, run on the model from x0 (the controller's integrator over delta under the inputs
         they compute) up to the first one not solved, the first converged_steps of them followed by the
@@ -1135,7 +1081,7 @@ class RTIController:
                 break
             if k < self.converged_steps:  # the plan at x to convergence (the step's linearisation point)
                 self._shift_pending = False  # the step's own plan is at x: the SQP starts from it unshifted
-                if not self._sqp(x, max_iterations, tol, qp_settings, homotopy=False)[2]:
+                if not self._sqp(x, homotopy=False)[2]:
                     break
                 np.clip(self.us[0], o.u_min, o.u_max, out=self.u_apply)
                 u = self.u_apply.copy()

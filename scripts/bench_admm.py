@@ -38,7 +38,7 @@ VARIANTS = {
 
 
 def run(ocp, settings, presolve, duration):
-    ctrl = RTIController(ocp, settings=settings, presolve=presolve, record_capacity=10000)
+    ctrl = RTIController(ocp, osqp_settings=settings, presolve=presolve, record_capacity=10000)
     loops = []
     for x0 in robot_arm_cart.table1_states():
         res = simulate(ctrl, ocp, x0, duration)

@@ -85,8 +85,8 @@ def run_case(name: str, duration: float, workdir: Path) -> dict:
     ocp = robot_problem(controller, config)
     steps = int(round(duration / ocp.delta))
     states = robot_arm_cart.table1_states()
-    python = RTIController(ocp, None, presolve=presolve)
-    c = CController(RTIController(ocp, None, presolve=presolve), workdir / name)
+    python = RTIController(ocp, terminal=None, presolve=presolve)
+    c = CController(RTIController(ocp, terminal=None, presolve=presolve), workdir / name)
     build(c.folder, targets=("all",))
     # start-up plans (Python SQP) for the timing main
     plan_file = workdir / f"{name}_plans.txt"

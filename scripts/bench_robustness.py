@@ -73,7 +73,7 @@ def scenarios() -> dict:
 def run_case(ocp, x0, duration, scale, input_noise, meas_noise, tail, seed):
     """One closed loop; returns its figures (dict)."""
     plant = None if scale is None else robot_arm_cart.model(m=scale[0], J=scale[1] * J_NOMINAL)
-    ctrl = RTIController(ocp, None, record_capacity=max(20000, int(duration / ocp.delta) + 2))
+    ctrl = RTIController(ocp, terminal=None, record_capacity=max(20000, int(duration / ocp.delta) + 2))
     res = simulate(ctrl, ocp, x0, duration, plant=plant,
                    input_disturbance=uniform_hook(INPUT_NOISE, seed) if input_noise else None,
                    measurement_noise=uniform_hook(MEAS_NOISE, seed + 1) if meas_noise else None)

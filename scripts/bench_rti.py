@@ -94,7 +94,8 @@ def run(config: str, repeats: int, settings: dict, polytope: bool, path_on_grid:
         presolve: bool = True) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg, path_on_grid=path_on_grid)
-    ctrl = RTIController(ocp, terminal_polytope(controller) if polytope else None, settings, presolve=presolve)
+    ctrl = RTIController(ocp, terminal=terminal_polytope(controller) if polytope else None, osqp_settings=settings,
+                         presolve=presolve)
     states = robot_arm_cart.table1_states()
     for x0 in states:  # warm-up: compilation, caches, branch predictors
         simulate(ctrl, ocp, x0, 10.0)

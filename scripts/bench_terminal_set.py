@@ -110,11 +110,11 @@ def run(config: str, repeats: int, carried: list[int]) -> dict:
     controller, cfg = config.split("-")
     ocp = robot_problem(controller, cfg)
     states = robot_arm_cart.table1_states()
-    ctrls = {"ellipsoid": RTIController(ocp, "ellipsoid")}
+    ctrls = {"ellipsoid": RTIController(ocp, terminal="ellipsoid")}
     for k in carried:
-        ctrls[f"polytope_{k}"] = RTIController(ocp, fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=k))
-    python = {"polytope_8": ctrls.get("polytope_8") or RTIController(ocp, "polytope"),
-              "polytope_8_python": RTIController(ocp, "polytope", compiled=False)}
+        ctrls[f"polytope_{k}"] = RTIController(ocp, terminal=fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=k))
+    python = {"polytope_8": ctrls.get("polytope_8") or RTIController(ocp, terminal="polytope"),
+              "polytope_8_python": RTIController(ocp, terminal="polytope", compiled=False)}
     loops = {name: _simulated(c, ocp, states) for name, c in {**ctrls, **python}.items()}  # also the warm-up
     inputs = {name: d["inputs"] for name, d in loops.items()}
     rng = np.random.default_rng(0)

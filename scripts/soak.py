@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     model, p = ocp.model, ocp.model.p
     hp = ocp.delta / PLANT_SUBSTEPS
     rng = np.random.default_rng(args.seed)
-    ctrl = RTIController(ocp, None, record_capacity=args.loop_steps + 1)
+    ctrl = RTIController(ocp, terminal=None, record_capacity=args.loop_steps + 1)
     # warm-up (Numba first calls), not counted
     x0 = random_feasible_state(ocp, rng)
     ctrl.reset(x0)

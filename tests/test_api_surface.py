@@ -110,7 +110,7 @@ def _native_solver_call(**bogus):
 
     if osqp_native.abi_problem() is not None:
         pytest.skip(f"OSQP's C API is not usable here: {osqp_native.abi_problem()}")
-    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", compiled=True, osqp_backend="wheel").solver
+    solver = RTIController(robot_problem("A", "realtime"), terminal="ellipsoid", compiled=True, osqp_backend="wheel").solver
     assert isinstance(solver, osqp_native.NativeQPSolver)
     return solver.update_settings(**bogus)
 
@@ -122,22 +122,9 @@ def _embedded_solver_call(**bogus):
 
     if osqp_native.native_problem() is not None:
         pytest.skip(f"the native OSQP build is not usable here: {osqp_native.native_problem()}")
-    solver = RTIController(robot_problem("A", "realtime"), "ellipsoid", osqp_backend="native").solver
+    solver = RTIController(robot_problem("A", "realtime"), terminal="ellipsoid", osqp_backend="native").solver
     assert isinstance(solver, osqp_native.EmbeddedQPSolver)
     return solver.update_settings(**bogus)
-
-
-def _c_reset_call(**bogus):
-    """CController.reset forwards to the Python controller's reset (no C build needed for that)."""
-    import types
-
-    from rti_qih.c_harness import CController
-    from rti_qih.models import robot_arm_cart
-    from rti_qih.robot_example import robot_problem
-    from rti_qih.rti import RTIController
-
-    me = types.SimpleNamespace(reference=RTIController(robot_problem("A", "realtime")), load_plan=lambda: None)
-    return CController.reset(me, robot_arm_cart.table1_states()[0], **bogus)
 
 
 #: The functions with **kwargs: a call that hands them a bogus option, and what the error must
@@ -150,7 +137,10 @@ FORWARDING = {
                                        "region_figure"),
     "rti_qih.region.robot_region": (lambda **bogus: rti_qih.region.robot_region("A", "realtime", [0.0], [0.5],
                                                                                  **bogus), "minimal_horizon_map"),
-    "rti_qih.c_harness.CController.reset": (_c_reset_call, "reset()"),
+    "rti_qih.rti.RTIController": (lambda **bogus: rti_qih.rti.RTIController(
+        rti_qih.robot_example.robot_problem("A"), **bogus), "RTIOptions field"),
+    "rti_qih.options.RTIOptions.replace": (lambda **bogus: rti_qih.options.RTIOptions().replace(**bogus),
+                                           "RTIOptions field"),
     "rti_qih.model.Model": (lambda **bogus: rti_qih.model.Model(
         importlib.import_module("rti_qih.models.robot_arm_cart_kernels"), **bogus), "params"),
     "rti_qih.robot_example.robot_problem": (lambda **bogus: rti_qih.robot_example.robot_problem("A", **bogus),

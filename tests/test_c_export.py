@@ -38,9 +38,9 @@ TOL = 1e-6  # inputs, relative to the bound range
 def _pair(controller, config, polytope=None, settings=None, presolve=False, rehearsal_steps=None):
     ocp = robot_problem(controller, config)
     poly = terminal_polytope(controller) if polytope else None
-    options = {"settings": settings, "presolve": presolve, "rehearsal_steps": rehearsal_steps}
-    python = RTIController(ocp, poly, **options)
-    c = CController(RTIController(ocp, poly, **options))
+    options = {"osqp_settings": settings, "presolve": presolve, "rehearsal_steps": rehearsal_steps}
+    python = RTIController(ocp, terminal=poly, **options)
+    c = CController(RTIController(ocp, terminal=poly, **options))
     return ocp, python, c
 
 
@@ -132,7 +132,8 @@ def test_fallback_decisions_match():
     assert FALLBACK_SHIFTED_PLAN in python.records.status_names()
     np.testing.assert_array_equal(run["status_c"], run["status_py"])
     assert run["max_rel_input_error"] <= TOL
-    python.reset(STATES[3], max_iterations=0)  # no plan: the first fallback is the terminal law
+    python = RTIController(ocp, python.options.replace(startup_max_iterations=0))
+    python.reset(STATES[3])  # no plan: the first fallback is the terminal law
     c.load_plan(python)
     x = STATES[3]
     for _ in range(3):
@@ -207,8 +208,9 @@ def test_rollout_start_matches_an_uniterated_python_start():
     """rti_set_rollout (pure-C start: terminal law rolled out, no SQP) against the Python
     controller started with zero SQP iterations and no start-up rehearsal: the same inputs and statuses."""
     ocp, python, c = _pair("A", "realtime", rehearsal_steps=0)
+    python = RTIController(ocp, python.options.replace(startup_max_iterations=0))
     x = STATES[0]
-    python.reset(x, max_iterations=0)
+    python.reset(x)
     c.reset_rollout(x)
     for _ in range(5):
         u_py, u_c = python.step(x), c.step(x)

@@ -34,7 +34,7 @@ def test_terminal_ingredients_match_the_paper(ocp):
 
 def test_rti_and_nlp_closed_loops_agree(ocp):
     rti = simulate(RTIController(ocp), ocp, X0, 5.0)
-    poly = simulate(RTIController(ocp, inner_polytope(ocp.terminal.P, ocp.terminal.alpha)), ocp, X0, 5.0)
+    poly = simulate(RTIController(ocp, terminal=inner_polytope(ocp.terminal.P, ocp.terminal.alpha)), ocp, X0, 5.0)
     nlp = simulate(NLPController(ocp), ocp, X0, 5.0)
     for res in (rti, poly):
         assert abs(res.cost - nlp.cost) <= 0.01 * nlp.cost

@@ -320,8 +320,8 @@ def test_json_output_is_strict():
 def two_runs():
     ocp = robot_problem("A", "realtime")
     x0 = robot_arm_cart.to_deviation([0, 0, 0.3, 0])
-    a = simulate(RTIController(ocp, None), ocp, x0, 2.0)
-    b = simulate(RTIController(ocp, None), ocp, x0, 1.0)
+    a = simulate(RTIController(ocp, terminal=None), ocp, x0, 2.0)
+    b = simulate(RTIController(ocp, terminal=None), ocp, x0, 1.0)
     return [("A", a, "-"), ("B", b, "-.")]
 
 

@@ -160,7 +160,7 @@ def test_a_violated_facet_is_carried_by_the_next_qp():
     ocp = robot_problem("A", "paper")
     d = ocp.terminal
     fp = fine_polytope(d.P, d.alpha, cells=12, carried=8)
-    ctrl = RTIController(ocp, fp)
+    ctrl = RTIController(ocp, terminal=fp)
     ctrl.reset(STATES[0])
     ids_all, D = all_facets(fp)
     w = -fp.whiten(ctrl.xs[-1])
@@ -353,9 +353,9 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="alpha"):
         fine_polytope(np.eye(4), -1.0)
     with pytest.raises(ValueError, match="terminal"):
-        RTIController(robot_problem("A", "realtime"), "circle")
+        RTIController(robot_problem("A", "realtime"), terminal="circle")
     with pytest.raises(ValueError, match="terminal"):
-        RTIController(robot_problem("A", "realtime"), fine_polytope(np.eye(3), 1.0))
+        RTIController(robot_problem("A", "realtime"), terminal=fine_polytope(np.eye(3), 1.0))
 
 
 # -- closed-loop and start-up targets -------------------------------------------------------------
@@ -425,10 +425,10 @@ def test_first_feedback_after_reset_costs_what_the_ellipsoid_does():
     ellipsoid's, whose start-up ends on its exact fixed point (measured: 3 for both on every state;
     the polytope took 12, 9, 69, 75 while its start-up's QPs were only ADMM-accurate)."""
     ocp = robot_problem("A", "realtime")
-    interval = RTIController(ocp, "ellipsoid").solver.settings["check_termination"]
+    interval = RTIController(ocp, terminal="ellipsoid").solver.settings["check_termination"]
     first = {}
     for terminal in ("ellipsoid", "polytope"):
-        ctrl = RTIController(ocp, terminal)
+        ctrl = RTIController(ocp, terminal=terminal)
         first[terminal] = []
         for x0 in STATES:
             assert ctrl.reset(x0).converged

@@ -39,8 +39,8 @@ def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytop
     are the same bit for bit; returns the two controllers (records of the last start).  other: the
     second controller's options (default compiled=False, the Python implementation); the first is the
     default compiled controller; rehearsal_steps: both controllers' (None: the default)."""
-    c = RTIController(ocp, polytope, presolve=presolve, compiled=True, rehearsal_steps=rehearsal_steps)
-    p = RTIController(ocp, polytope, presolve=presolve, rehearsal_steps=rehearsal_steps,
+    c = RTIController(ocp, terminal=polytope, presolve=presolve, compiled=True, rehearsal_steps=rehearsal_steps)
+    p = RTIController(ocp, terminal=polytope, presolve=presolve, rehearsal_steps=rehearsal_steps,
                       **(other or {"compiled": False}))
     assert c.compiled and p.compiled == (other is not None)
     for x0 in x0s:
@@ -423,7 +423,7 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     steps below one byte per step), no reference to the workspace kept by the entry points (it is
     passed by address), and every step recorded."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, terminal, record_capacity=1000, presolve=presolve)
+    ctrl = RTIController(ocp, terminal=terminal, record_capacity=1000, presolve=presolve)
     assert ctrl.compiled
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
@@ -576,7 +576,7 @@ def test_native_time_limit_honoured():
     ocp = robot_problem("A", "realtime")
     runs = {}
     for backend in ("native", "wheel"):
-        ctrl = RTIController(ocp, "ellipsoid", osqp_backend=backend, rehearsal_steps=0)
+        ctrl = RTIController(ocp, terminal="ellipsoid", osqp_backend=backend, rehearsal_steps=0)
         assert ctrl.osqp_backend == backend
         ctrl.reset(STATES[1])
         x = STATES[1].copy()
@@ -598,12 +598,12 @@ def test_native_workspace_cached_and_one_solver_per_controller():
     untouched) into memory of its own: run interleaved from two states, each gives the inputs of a
     controller run alone."""
     ocp = robot_problem("A", "realtime")
-    a = RTIController(ocp, "ellipsoid")
+    a = RTIController(ocp, terminal="ellipsoid")
     files = {f: f.stat().st_mtime_ns for f in osqp_native._NATIVE.folder.glob("ws-*.so")}
-    b = RTIController(ocp, "ellipsoid")
+    b = RTIController(ocp, terminal="ellipsoid")
     assert not b.solver.compiled_now and a.solver.address != b.solver.address
     assert {f: f.stat().st_mtime_ns for f in files} == files
-    alone = RTIController(ocp, "ellipsoid", osqp_backend="wheel")
+    alone = RTIController(ocp, terminal="ellipsoid", osqp_backend="wheel")
     for ctrl, x0 in ((a, STATES[0]), (b, STATES[3])):
         ctrl.reset(x0)
     xa, xb = STATES[0].copy(), STATES[3].copy()
@@ -646,7 +646,7 @@ def test_native_abi_mismatch_falls_back_to_the_wheel_with_a_warning(monkeypatch)
     monkeypatch.setattr(osqp_native, "native_problem", lambda header=None: "OSQPInfo.iter: simulated mismatch")
     with pytest.warns(RuntimeWarning, match=r"native OSQP build not usable \(OSQPInfo.iter: simulated mismatch\); "
                                             r"using the osqp wheel's extension"):
-        ctrl = RTIController(robot_problem("A", "realtime"), "ellipsoid")
+        ctrl = RTIController(robot_problem("A", "realtime"), terminal="ellipsoid")
     assert ctrl.compiled and ctrl.osqp_backend == "wheel"
     ctrl.reset(STATES[0])
     ctrl.step(STATES[0])
@@ -658,7 +658,7 @@ def test_native_build_failure_falls_back_to_the_wheel_with_a_warning(monkeypatch
     """A compiler error on the workspace (an unknown flag: a workspace not in the cache) falls back."""
     monkeypatch.setattr(osqp_build, "FLAGS", (*osqp_build.FLAGS, "-fno-such-option-rtiq"))
     with pytest.warns(RuntimeWarning, match=r"native OSQP build not usable \(compiling an OSQP workspace failed"):
-        ctrl = RTIController(robot_problem("A", "realtime"), "ellipsoid")
+        ctrl = RTIController(robot_problem("A", "realtime"), terminal="ellipsoid")
     assert ctrl.osqp_backend == "wheel"
     assert not list(osqp_native._NATIVE.folder.glob("*.tmp"))  # no partial file left
 
@@ -675,10 +675,10 @@ def test_backend_selection(monkeypatch):
     ocp = robot_problem("A", "realtime")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # forcing the wheel is no fallback: no warning
-        assert RTIController(ocp, "ellipsoid", osqp_backend="wheel").osqp_backend == "wheel"
+        assert RTIController(ocp, terminal="ellipsoid", osqp_backend="wheel").osqp_backend == "wheel"
         monkeypatch.setenv(osqp_native.BACKEND_ENV, "wheel")
-        assert RTIController(ocp, "ellipsoid").osqp_backend == "wheel"
-    assert RTIController(ocp, "ellipsoid", compiled=False).osqp_backend == "python"
+        assert RTIController(ocp, terminal="ellipsoid").osqp_backend == "wheel"
+    assert RTIController(ocp, terminal="ellipsoid", compiled=False).osqp_backend == "python"
     with pytest.raises(ValueError, match="osqp_backend: expected one of"):
         RTIController(ocp, osqp_backend="cuda")
     monkeypatch.setenv(osqp_native.BACKEND_ENV, "fast")

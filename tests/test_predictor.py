@@ -32,7 +32,7 @@ def _pendulum_ocp():
 def _presolved(ocp, x0, steps, settings=None, terminal="ellipsoid"):
     """A presolve=True controller after `steps` closed-loop steps from x0 and a prepare: its presolve
     solved, its predictor set up."""
-    ctrl = RTIController(ocp, terminal, presolve=True, settings=settings)
+    ctrl = RTIController(ocp, terminal=terminal, presolve=True, osqp_settings=settings)
     x = np.array(x0, dtype=float)
     ctrl.reset(x)
     ctrl.prepare()
@@ -225,8 +225,8 @@ def _lockstep_against_admm(ocp, x0, steps, plant_p=None, terminal="polytope"):
     is switched off after every prepare (the ADMM continuation), fed the same measured states (the plant
     driven by the predictor's inputs, with parameters plant_p).  Returns (predictor controller, reference,
     the two input sequences)."""
-    ctrl = RTIController(ocp, terminal, presolve=True)
-    ref = RTIController(ocp, terminal, presolve=True)
+    ctrl = RTIController(ocp, terminal=terminal, presolve=True)
+    ref = RTIController(ocp, terminal=terminal, presolve=True)
     x = np.array(x0, dtype=float)
     ctrl.reset(x), ref.reset(x)
     ctrl.prepare(), ref.prepare()
@@ -330,7 +330,7 @@ def test_prediction_leaving_the_carried_cap_goes_to_admm():
     (check_solution, found along random directions), the feedback does not use it: ADMM continues and
     reselects; the compiled and the Python path make the same step, bit for bit."""
     ocp = robot_problem("A", "realtime")
-    ctrls = [RTIController(ocp, "polytope", presolve=True, compiled=flag) for flag in (True, False)]
+    ctrls = [RTIController(ocp, terminal="polytope", presolve=True, compiled=flag) for flag in (True, False)]
     for ctrl in ctrls:
         x = STATES[3].copy()
         ctrl.reset(x)

@@ -37,7 +37,7 @@ def ocp():
 
 @pytest.fixture(scope="module")
 def ctrl(ocp):
-    return RTIController(ocp, None)
+    return RTIController(ocp, terminal=None)
 
 
 def states(max_speed: float):
@@ -104,7 +104,7 @@ def test_fallback_input_is_finite_and_inside_U(ocp):
     The comparison runs only where the previous step was solved and this one fell back to the
     shifted plan; it must run in at least 40 of the 60 examples.  No start-up rehearsal (its first
     steps are prepared on its plans, its warm starts pass OSQP's test within a few iterations)."""
-    ctrl = RTIController(ocp, None, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal=None, rehearsal_steps=0)
     compared = []
 
     @settings(max_examples=60, **SETTINGS)
@@ -135,7 +135,7 @@ def test_feasible_states_enter_omega_and_converge(ocp, x0):
     """Problem 1 feasible at t = 0 => the RTI closed loop (A-realtime, 10 s) solves every QP, keeps
     U, keeps X up to the RTI's first-order accuracy, enters Omega and ends near the origin."""
     assume(find_feasible(ocp, x0).status == "feasible")
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, terminal=None)
     res = simulate(ctrl, ocp, x0, 10.0, plant_substeps=40)
     assert set(ctrl.records.status_names()) == {"solved"}
     assert res.max_input_violation == 0.0

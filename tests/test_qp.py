@@ -45,7 +45,7 @@ def test_qp_rows_reproduce_the_linearisation_computed_independently(controller, 
     With path_rows="critical" each interval's path row is the grid point of smallest margin."""
     ocp = robot_problem(controller, config)
     poly = terminal_polytope(controller) if polytope else None
-    ctrl = RTIController(ocp, poly, path_rows=path_rows)
+    ctrl = RTIController(ocp, terminal=poly, path_rows=path_rows)
     _random_trajectory(ctrl, 3)
     ctrl._linearise()
     P, q, A, l, u = _unscaled(ctrl)
@@ -174,7 +174,7 @@ def test_sparsity_pattern_is_fixed_and_covers_every_nonzero_over_a_closed_loop(p
     has every nonzero inside that pattern and the values the assembly wrote (dynamics and
     identities to 1e-12, difference-based rows to 1e-6).  path_rows="all": the state-2 loop."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None, path_rows=path_rows)
+    ctrl = RTIController(ocp, terminal=None, path_rows=path_rows)
     lay = ctrl.layout
     indices, indptr = lay.A_indices.copy(), lay.A_indptr.copy()
     pattern = np.zeros((lay.m, lay.n), dtype=bool)
@@ -215,7 +215,7 @@ def test_per_step_python_allocation_does_not_grow():
     """tracemalloc over 1000 RTI steps: the memory held after the steps does not grow with the
     number of steps (records are a preallocated ring buffer; no per-step lists)."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None, record_capacity=2000)
+    ctrl = RTIController(ocp, terminal=None, record_capacity=2000)
     x = robot_arm_cart.table1_states()[0]
     ctrl.reset(x)
     for _ in range(50):

@@ -177,7 +177,7 @@ def test_rti_controller_rejects_bad_options(ocp):
     with pytest.raises(ValueError, match="path_rows: expected 'critical' or 'all'"):
         RTIController(ocp, path_rows="some")
     with pytest.raises(ValueError, match="bogus"):
-        RTIController(ocp, settings={"bogus": 1})
+        RTIController(ocp, osqp_settings={"bogus": 1})
 
 
 def test_rti_controller_rejects_a_non_ocp():
@@ -199,7 +199,7 @@ def test_rti_controller_rejects_a_bad_polytope(ocp, make):
 
 def test_rti_controller_rejects_an_invalid_osqp_setting(ocp):
     with pytest.raises(ValueError, match="max_iter"):
-        RTIController(ocp, settings={"max_iter": 0})
+        RTIController(ocp, osqp_settings={"max_iter": 0})
 
 
 def test_rejected_state_leaves_the_controller_usable(ocp):
@@ -563,7 +563,7 @@ def test_constraint_tightening_restores_the_state_bound_under_mismatch():
     plant = robot_arm_cart.model(m=1.1, J=1.1 * J)
 
     def violation(ocp):
-        ctrl = RTIController(ocp, "ellipsoid")  # the study's figures are the linearised ellipsoid's
+        ctrl = RTIController(ocp, terminal="ellipsoid")  # the study's figures are the linearised ellipsoid's
         res, _ = checked_loop(ctrl, ocp, x0, 6.0, plant=plant, plant_substeps=40)
         assert res.terminal_reached
         return float(np.max(np.abs(res.x_fine[:, 0])) - X1_MAX)

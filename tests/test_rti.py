@@ -23,7 +23,7 @@ FINAL_STATE_BOUND = {"A": 2.5e-2, "B": 1e-2}
 def closed_loops(request):
     controller, config = request.param
     ocp = robot_problem(controller, config)
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, terminal=None)
     runs = []
     for x0 in STATES:
         result = simulate(ctrl, ocp, x0, 10.0)
@@ -42,7 +42,7 @@ def test_closed_loop_respects_constraints_and_converges(closed_loops):
     inside its bound on the fine grid up to 1e-3 rad, Omega entered before 10 s, |x(10 s)| below FINAL_STATE_BOUND, OSQP solved every
     step, start-up converged."""
     controller, ocp, runs = closed_loops
-    ref = RTIController(ocp, None)
+    ref = RTIController(ocp, terminal=None)
     E_in = ref.scaling.E[ref.layout.row_in:ref.layout.row_path]
     for result, startup, status, projection in runs:
         assert startup.converged
@@ -67,7 +67,7 @@ def test_final_state_decays_as_the_terminal_law_predicts():
     A, B = ocp.model.linear_z_system()
     i6, i10 = int(round(6.0 / ocp.delta)), int(round(10.0 / ocp.delta))
     for x0 in STATES:
-        result = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        result = simulate(RTIController(ocp, terminal=None), ocp, x0, 10.0)
         predicted = expm((A + B @ ocp.terminal.K) * 4.0) @ result.x[i6]
         assert np.linalg.norm(result.x[i10]) == pytest.approx(np.linalg.norm(predicted), rel=0.02)
         assert np.linalg.norm(result.x[i10]) > 1e-2  # a bound of 1e-2 (a faster controller's) is out of reach
@@ -82,23 +82,23 @@ def test_sqp_at_a_fixed_state_converges_and_is_a_fixed_point():
     ocp = robot_problem("A", "paper")
     x0 = STATES[2]
 
-    def further_move(**reset_options):
-        ctrl = RTIController(ocp, None)
-        report = ctrl.reset(x0, **reset_options)
+    def further_move(**startup_options):
+        ctrl = RTIController(ocp, terminal=None, **startup_options)
+        report = ctrl.reset(x0)
         xs0, us0 = ctrl.plan
         ctrl.prepare()
         ctrl._solve_at(x0)
         xs1, us1 = ctrl.plan
         return report, xs0, us0, max(np.abs(us1 - us0).max(), np.abs(xs1 - xs0).max())
 
-    report, xs, us, move = further_move(tol=1e-12)
+    report, xs, us, move = further_move(startup_tol=1e-12)
     assert report.converged and report.iterations < 100
     nxt = np.empty(ocp.model.nx)
     for k in range(ocp.N):
         ocp.model.kernels.rk4_simulate(xs[k], us[k], ocp.model.p, ocp.h, ocp.M, nxt)
         np.testing.assert_allclose(nxt, xs[k + 1], rtol=0, atol=1e-12)
     assert move < 1e-9
-    report, _, _, move = further_move(max_iterations=3)
+    report, _, _, move = further_move(startup_max_iterations=3)
     assert not report.converged and move > 1e-3
 
 
@@ -107,7 +107,7 @@ def test_polytopic_terminal_set_keeps_the_prediction_inside_the_polytope():
     state), each converged start-up plan ends inside the polytope, hence inside Omega."""
     ocp = robot_problem("A", "realtime", horizon=1.2)
     poly = terminal_polytope("A")
-    ctrl = RTIController(ocp, poly)
+    ctrl = RTIController(ocp, terminal=poly)
     for x0 in STATES:
         assert ctrl.reset(x0).converged
         xN = ctrl.plan[0][-1]
@@ -121,7 +121,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers():
     rehearsal (its first steps are prepared on its plans, its warm starts pass OSQP's test in one
     iteration)."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal=None, rehearsal_steps=0)
     x = STATES[1]
     ctrl.reset(x)
     ctrl.step(x)
@@ -138,7 +138,7 @@ def test_solver_failure_falls_back_to_the_shifted_plan_and_recovers():
 
 def test_failure_without_a_plan_falls_back_to_the_clipped_terminal_law():
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None, settings={"max_iter": 1})
+    ctrl = RTIController(ocp, terminal=None, osqp_settings={"max_iter": 1})
     x = STATES[2]
     ctrl.prepare()
     u = ctrl.feedback(x)
@@ -149,7 +149,7 @@ def test_failure_without_a_plan_falls_back_to_the_clipped_terminal_law():
 @pytest.mark.parametrize("x", [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, 0], "abcd"])
 def test_bad_measured_state_is_rejected(x):
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, terminal=None)
     ctrl.reset(STATES[0])
     ctrl.prepare()
     with pytest.raises((ValueError, TypeError), match="x"):
@@ -171,7 +171,7 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config, path_ro
     x0 = robot_arm_cart.to_deviation([255.0, 1.2, 0.635, 0.0])
     ref = solve_nlp(ocp, x0, tol=1e-12)
     assert ref.status == "optimal"
-    ctrl = RTIController(ocp, None, path_rows=path_rows)
+    ctrl = RTIController(ocp, terminal=None, path_rows=path_rows)
     assert ctrl.reset(x0).converged
     xs, us = ctrl.plan
     cost = ctrl.lin.evaluate(xs, us, ocp.h) + ocp.terminal.level(ocp.model, xs[-1])
@@ -183,15 +183,16 @@ def test_startup_matches_the_nlp_where_the_state_bound_is_active(config, path_ro
 def test_startup_retries_a_qp_that_adaptive_rho_does_not_solve():
     """Start-up QP settings with a fixed rho = 1e-4 (far below what these QPs need) and 1000
     iterations: OSQP does not solve some of the start-up QPs (A-paper, Table 1 state 1); each is
-    retried with the fixed rho values of STARTUP_RETRY_RHO, the report counts the retries, and
+    retried with the fixed rho values of RTIOptions.startup_retry_rho, the report counts the retries, and
     the start-up converges to the optimum of the default start-up.  Without the retry the same
     start-up stops unconverged at its first unsolved QP."""
     ocp = robot_problem("A", "paper")
-    ctrl = RTIController(ocp, None)
-    report = ctrl.reset(STATES[0], qp_settings={"adaptive_rho": False, "rho": 1e-4, "max_iter": 1000})
+    ctrl = RTIController(ocp, terminal=None,
+                         startup_osqp_settings={"adaptive_rho": False, "rho": 1e-4, "max_iter": 1000})
+    report = ctrl.reset(STATES[0])
     assert report.qp_retries >= 1
     assert report.converged
-    reference = RTIController(ocp, None)
+    reference = RTIController(ocp, terminal=None)
     assert reference.reset(STATES[0]).converged
     np.testing.assert_allclose(ctrl.plan[1], reference.plan[1], rtol=0, atol=1e-5 * 40.0)
     assert ctrl.solver.current_settings(["adaptive_rho"])["adaptive_rho"] == 1  # restored after the retry
@@ -204,8 +205,8 @@ def test_presolve_feedback_takes_a_few_iterations_and_the_same_closed_loop():
     1e-3 relative (OSQP's tolerance)."""
     ocp = robot_problem("A", "realtime")
     for x0 in STATES:  # the linearised ellipsoid: the fine polytope's vertices take up to 16 (docs/polytope.md)
-        ref = simulate(RTIController(ocp, "ellipsoid"), ocp, x0, 10.0)
-        ctrl = RTIController(ocp, "ellipsoid", presolve=True)
+        ref = simulate(RTIController(ocp, terminal="ellipsoid"), ocp, x0, 10.0)
+        ctrl = RTIController(ocp, terminal="ellipsoid", presolve=True)
         res = simulate(ctrl, ocp, x0, 10.0)
         assert np.all(ctrl.records.view("status") == SOLVED)
         assert np.all(ctrl.records.view("presolve_iterations") > 0)
@@ -223,9 +224,9 @@ def test_path_rows_all_closed_loop_matches_the_critical_rows():
     eps_abs + eps_rel max(|A z|, |z|), about 1e-2 there, and the two QPs differ in their rows)."""
     ocp = robot_problem("A", "realtime")
     for x0 in STATES:
-        ctrl = RTIController(ocp, None, path_rows="all")
+        ctrl = RTIController(ocp, terminal=None, path_rows="all")
         res = simulate(ctrl, ocp, x0, 10.0)
-        ref = simulate(RTIController(ocp, None), ocp, x0, 10.0)
+        ref = simulate(RTIController(ocp, terminal=None), ocp, x0, 10.0)
         assert ctrl.startup.converged and ctrl.layout.G == ocp.M
         assert set(ctrl.records.status_names()) == {"solved"}
         assert res.max_input_violation == 0.0 and res.max_state_violation <= 1e-3
@@ -238,7 +239,7 @@ def test_records_ring_buffer_keeps_the_last_steps_in_order():
     """StepRecords of capacity 7 over a 12-step loop hold exactly the last 7 steps of a controller
     with room for all (same loop, deterministic), in step order; terminal_levels() follows."""
     ocp = robot_problem("A", "realtime")
-    small, big = RTIController(ocp, None, record_capacity=7), RTIController(ocp, None)
+    small, big = RTIController(ocp, terminal=None, record_capacity=7), RTIController(ocp, terminal=None)
     simulate(small, ocp, STATES[2], 12 * ocp.delta)
     simulate(big, ocp, STATES[2], 12 * ocp.delta)
     assert small.records.count == big.records.count == 12
@@ -284,8 +285,8 @@ def test_a_failed_presolve_leaves_the_feedback_as_without_presolve():
     rehearsal: its warm starts pass OSQP's test within one iteration."""
     ocp = robot_problem("A", "realtime")
     x = STATES[1]
-    pre = RTIController(ocp, "ellipsoid", presolve=True, rehearsal_steps=0)
-    plain = RTIController(ocp, "ellipsoid", rehearsal_steps=0)
+    pre = RTIController(ocp, terminal="ellipsoid", presolve=True, rehearsal_steps=0)
+    plain = RTIController(ocp, terminal="ellipsoid", rehearsal_steps=0)
     for c in (pre, plain):
         c.reset(x)
         c.step(x)
@@ -309,7 +310,7 @@ def test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan(ter
     QP handed to OSQP); the shift's plain copy does not (measured residual O(1)).  No start-up
     rehearsal: its steps are warm-started from the rehearsal instead of the shift."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, terminal, compiled=compiled, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal=terminal, compiled=compiled, rehearsal_steps=0)
     x = STATES[2]
     ctrl.reset(x)
     ctrl.step(x)
@@ -340,8 +341,8 @@ def test_startup_rehearsal_holds_the_loops_steps_on_the_model_and_restores_the_s
     duals, bit for bit; after reset the controller's state is the unrehearsed start-up's (warm_state,
     weights, rho)."""
     ocp = robot_problem(controller, config)
-    ctrl = RTIController(ocp, terminal, converged_steps=0)
-    ref = RTIController(ocp, terminal, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal=terminal, converged_steps=0)
+    ref = RTIController(ocp, terminal=terminal, rehearsal_steps=0)
     x = STATES[3].copy()
     ctrl.reset(x), ref.reset(x)
     N = ocp.N
@@ -416,8 +417,8 @@ def test_converged_rehearsal_steps_hold_the_nmpc_plans_at_the_predicted_states(c
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "3"])
 def test_rehearsal_steps_is_checked(bad):
     with pytest.raises(ValueError, match="rehearsal_steps"):
-        RTIController(robot_problem("A", "realtime"), "ellipsoid", rehearsal_steps=bad)
+        RTIController(robot_problem("A", "realtime"), terminal="ellipsoid", rehearsal_steps=bad)
     with pytest.raises(ValueError, match="converged_steps"):
-        RTIController(robot_problem("A", "realtime"), "ellipsoid", converged_steps=bad)
+        RTIController(robot_problem("A", "realtime"), terminal="ellipsoid", converged_steps=bad)
     with pytest.raises(ValueError, match="converged_steps"):
-        RTIController(robot_problem("A", "realtime"), "ellipsoid", rehearsal_steps=1, converged_steps=2)
+        RTIController(robot_problem("A", "realtime"), terminal="ellipsoid", rehearsal_steps=1, converged_steps=2)

@@ -62,7 +62,7 @@ def test_every_shape_runs_the_rti_with_both_terminal_sets_and_the_real_time_loop
     x0 = np.full(model.nx, 0.3)
     terminal_sets = [None] if model.nx > 5 else [None, inner_polytope(d.P, d.alpha)]  # nx = 8: polytope ~8 s
     for poly in terminal_sets:
-        _check_loop(simulate(RTIController(ocp, poly), ocp, x0, 2.0), ocp, x0)
+        _check_loop(simulate(RTIController(ocp, terminal=poly), ocp, x0, 2.0), ocp, x0)
     loop = run_loop(RTIController(ocp), ocp, x0, 1.0)
     summary = loop_summary(loop, ocp)
     assert summary["samples"] == 10 and summary["inputs_finite"]

@@ -123,7 +123,7 @@ def test_startup_sqp_reaches_nlp_optimum(controller, index):
     x0 = STATES[index]
     ref = solve_nlp(ocp, x0, tol=T0_NLP_TOL)
     assert ref.status == "optimal" and ref.feasible
-    ctrl = RTIController(ocp, None)
+    ctrl = RTIController(ocp, terminal=None)
     rep = ctrl.reset(x0)
     assert rep.converged, rep
     _, us = ctrl.plan
@@ -162,7 +162,7 @@ def test_polytope_costs_at_least_the_ellipsoid(controller, horizon, index):
     x0 = STATES[index]
     ell = solve_nlp(ocp, x0, tol=T0_NLP_TOL)
     assert ell.status == "optimal"
-    ctrl = RTIController(ocp, poly)
+    ctrl = RTIController(ocp, terminal=poly)
     rep = ctrl.reset(x0)
     assert rep.converged, rep
     _, us = ctrl.plan
@@ -208,7 +208,7 @@ def test_polytope_startup_converges_state_2_at_1s():
     poly = terminal_polytope("A")
     x0 = STATES[1]
     ell = solve_nlp(ocp, x0, tol=T0_NLP_TOL)
-    ctrl = RTIController(ocp, poly)
+    ctrl = RTIController(ocp, terminal=poly)
     assert ctrl.reset(x0).converged
     cost, _ = _plan_cost(ocp, x0, ctrl.plan[1])
     ref_cost, ref_u, _, _ = _polytope_nlp(ocp, x0, poly, ell.u)
@@ -223,9 +223,9 @@ def test_polytope_startup_converges_state_2_at_1s():
 class _RecordingRTI(RTIController):
     """RTIController that keeps every step's plan (for the terminal level of its nonlinear rollout)."""
 
-    def reset(self, x0, *args, **kwargs):
+    def reset(self, x0):
         self.plans = []
-        return super().reset(x0, *args, **kwargs)
+        return super().reset(x0)
 
     def step(self, x):
         u = super().step(x)
