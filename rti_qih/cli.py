@@ -240,18 +240,8 @@ def _factory(problem, solver: str, terminal: str, facets: int | None, tol: float
     capacity = max(options.record_capacity, int(duration / ocp.delta) + 2)
     options = dataclasses.replace(options, terminal=terminal, carried=facets, presolve=presolve or options.presolve,
                                   record_capacity=capacity)
-    return ocp, lambda compiled=None: _rti(ocp, options if compiled is None else
-                                          dataclasses.replace(options, compiled=compiled))
-
-
-def _rti(ocp, options):  # INTERIM until RTIOptions lands on main
-    from rti_qih.rti import RTIController
-    from rti_qih.fine_polytope import fine_polytope
-    term = options.terminal
-    if term == "polytope" and options.carried is not None:
-        term = fine_polytope(ocp.terminal.P, ocp.terminal.alpha, carried=options.carried)
-    return RTIController(ocp, term, record_capacity=options.record_capacity, presolve=options.presolve,
-                         compiled=options.compiled)
+    return ocp, lambda compiled=None: RTIController(ocp, options, **({} if compiled is None else
+                                                                     {"compiled": compiled}))
 
 
 def _warm_up(make, ocp, x0) -> float:
