@@ -22,9 +22,10 @@ expressions through the same common-subexpression elimination as the Numba kerne
 ``codegen.generate``, and the RK4, QP-writing, shift and step code follows
 ``codegen/templates/rk4_kernels.py.in``, ``rti_qih.qp`` and ``rti_qih.rti`` operation by operation.
 
-Run ``python -m codegen.c_export --controller A --config realtime OUT`` for the robot example, or
-``python -m codegen.c_export --model path/to/spec.py --controller B OUT`` for the model of a spec
-file (see docs/embedded.md).
+Run ``python -m codegen.c_export --controller A --config realtime OUT`` for the robot example,
+``python -m codegen.c_export --problem problem.toml OUT`` for the problem of a problem file
+(docs/problem-files.md), or ``python -m codegen.c_export --model path/to/spec.py --controller B OUT``
+for the model of a spec file (see docs/embedded.md).
 """
 from __future__ import annotations
 
@@ -397,8 +398,33 @@ def _model_controller(args):
     if N < 1 or abs(N * args.delta - args.horizon) > 1e-9 * args.horizon:
         raise ValueError(f"--horizon: expected a positive multiple of --delta={args.delta} s, got {args.horizon}")
     ocp = make_ocp(model, design, args.delta, args.h, N)
-    ctrl = RTIController(ocp, terminal=args.terminal, presolve=args.presolve)
+    ctrl = RTIController(ocp, terminal=args.terminal or "polytope", presolve=args.presolve)
     return ctrl, _numbers(args.x0, "--x0", model.nx, np.zeros(model.nx))
+
+
+#: The command line's model options, which a problem file replaces.
+_MODEL_FLAGS = ("model", "controller", "config", "Q", "R", "kappa", "delta", "h", "horizon")
+
+
+def _problem_controller(args, parser):
+    """(RTIController, start-up state) of --problem FILE: its OCP and RTI options (--terminal and
+    --presolve over them)."""
+    from rti_qih.problem import Problem
+    from rti_qih.rti import RTIController
+
+    mixed = [f"--{name}" for name in _MODEL_FLAGS if getattr(args, name) != parser.get_default(name)]
+    if mixed:
+        raise ValueError(f"{', '.join(mixed)}: the problem file names the model and the OCP; not with --problem")
+    problem = Problem.load(args.problem)
+    overrides = {"presolve": True} if args.presolve else {}
+    if args.terminal is not None and args.terminal != problem.options.terminal:
+        overrides.update(terminal=args.terminal, carried=None, polytope_level=None)
+    ctrl = RTIController(problem.ocp, problem.options, **overrides)
+    if args.x0 is not None:
+        x0 = problem.state(args.x0)
+    else:
+        x0 = next(iter(problem.states.values()), np.zeros(problem.model.nx))
+    return ctrl, x0
 
 
 def main(argv=None) -> int:
@@ -409,9 +435,12 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(
         prog="python -m codegen.c_export",
-        description="Export an RTI controller as a C99 folder: the robot example (default), another shipped "
-                    "model, or the model of a spec file (--model SPEC.py).")
+        description="Export an RTI controller as a C99 folder: the robot example (default), the problem of a "
+                    "problem file (--problem FILE), another shipped model, or the model of a spec file (--model SPEC.py).")
     parser.add_argument("folder", type=Path)
+    parser.add_argument("--problem", default=None, metavar="FILE",
+                        help="a TOML problem file (docs/problem-files.md): its OCP and RTI options; not with the "
+                             "model options below")
     parser.add_argument("--model", default="robot_arm_cart", metavar="NAME|SPEC.py",
                         help="a shipped model or a .py file defining spec() (default robot_arm_cart)")
     parser.add_argument("--controller", choices=("A", "B"), default="A",
@@ -425,19 +454,24 @@ def main(argv=None) -> int:
     parser.add_argument("--delta", type=float, default=0.1, help="sampling time [s] (other models; default 0.1)")
     parser.add_argument("--h", type=float, default=0.01, help="RK4 step [s] (other models; default 0.01)")
     parser.add_argument("--horizon", type=float, default=1.0, help="horizon T_p [s] (other models; default 1)")
-    parser.add_argument("--terminal", choices=("polytope", "ellipsoid"), default="polytope",
-                        help="terminal set: the fine polytope (default, rti_qih.fine_polytope) or the linearised "
-                             "ellipsoid row")
+    parser.add_argument("--terminal", choices=("polytope", "ellipsoid"), default=None,
+                        help="terminal set: the fine polytope (default, rti_qih.fine_polytope; with --problem the "
+                             "file's) or the linearised ellipsoid row")
     parser.add_argument("--x0", default=None,
-                        help="start-up state: robot PHI_DEG,DPHI,R,DR (default Table 1 state 1); other models "
+                        help="start-up state: with --problem a state name of the file or the model's coordinates "
+                             "(default its first named state, else the origin); robot PHI_DEG,DPHI,R,DR (default "
+                             "Table 1 state 1); other models "
                              "X1,...,XN in the model's coordinates (default the origin; write --x0=-1,2 for a leading minus)")
     parser.add_argument("--presolve", action="store_true",
                         help="export RTIController(presolve=True): the feedback continues from a presolve")
     args = parser.parse_args(argv)
     try:
-        if args.model == "robot_arm_cart":
+        if args.problem is not None:
+            ctrl, x0 = _problem_controller(args, parser)
+        elif args.model == "robot_arm_cart":
             ocp = robot_problem(args.controller, args.config)
-            ctrl = RTIController(ocp, terminal=terminal_set(args.controller, args.terminal), presolve=args.presolve)
+            ctrl = RTIController(ocp, terminal=terminal_set(args.controller, args.terminal or "polytope"),
+                                 presolve=args.presolve)
             phys = robot_arm_cart.TABLE1_STATES[0] if args.x0 is None else parse_x0(args.x0)
             x0 = robot_arm_cart.to_deviation(phys)
         else:

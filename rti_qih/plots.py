@@ -1,4 +1,7 @@
-"""Time profiles of robot closed loops: φ [deg], r [m], T1 [Nm], T2 [N] against t [s], with the constraints.
+"""Time profiles of closed loops against t [s]: the robot's φ [deg], r [m], T1 [Nm], T2 [N] with the
+constraints (:func:`profile_figure`), or every state and input of a problem file's model, labelled with
+its names and units and drawn in its shown coordinates (:func:`problem_profile_figure`); and
+minimal-horizon maps (:func:`region_figure`).
 
 Matplotlib without pyplot (``matplotlib.figure.Figure`` renders with the Agg canvas): no display
 is needed and the global backend of the caller is untouched.  ``runs`` is a list of
@@ -94,6 +97,50 @@ def save_profiles(runs: Sequence[Run], path, title: str | None = None, colors: S
     return path
 
 
+def problem_profile_figure(runs: Sequence[Run], problem, title: str | None = None) -> Figure:
+    """Every state (in the problem's shown coordinates, rti_qih.problem.Display) and every input (held,
+    with the bounds of U as dotted lines) of the runs against t, one panel each, two columns,
+    labelled with the problem's state and input names and units."""
+    runs = _check_runs(runs)
+    display, ocp = problem.display, problem.ocp
+    nx, nu = ocp.model.nx, ocp.model.nu
+    panels = nx + nu
+    rows = -(-panels // 2)
+    fig = Figure(figsize=(11, max(3.0, 2.2 * rows)), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, 2, sharex=True)).ravel()
+    for i, (label, res, style) in enumerate(runs):
+        color = f"C{i % 10}"
+        stride = max(1, -(-res.t_fine.size // MAX_POINTS))
+        idx = np.unique(np.r_[np.arange(0, res.t_fine.size, stride), res.t_fine.size - 1])
+        shown = display.states(res.x_fine[idx])
+        for j in range(nx):
+            axes[j].plot(res.t_fine[idx], shown[:, j], linestyle=style, color=color, label=label)
+        u_held = np.vstack([res.u, res.u[-1:]])
+        for j in range(nu):
+            axes[nx + j].step(res.t, u_held[:, j], where="post", linestyle=style, color=color, label=label)
+    for j, name in enumerate(display.state_labels() + display.input_labels()):
+        axes[j].set_ylabel(name)
+        axes[j].grid(True, alpha=0.3)
+    for j in range(nu):
+        for b in (ocp.u_min[j], ocp.u_max[j]):
+            axes[nx + j].axhline(b, color="0.4", linestyle=":", linewidth=1.0)
+    for ax in axes[panels:]:
+        ax.set_visible(False)
+    for ax in axes[max(0, panels - 2):panels]:
+        ax.set_xlabel("t [s]")
+    axes[0].legend(fontsize="small", loc="best")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def save_problem_profiles(runs: Sequence[Run], problem, path, title: str | None = None, dpi: int = 110) -> Path:
+    """Write :func:`problem_profile_figure` of the runs to ``path`` (format from the suffix)."""
+    path = Path(path)
+    problem_profile_figure(runs, problem, title).savefig(path, dpi=dpi)
+    return path
+
+
 # -- minimal-horizon maps (rti_qih.region) -------------------------------------------------
 def _cell_edges(centres: np.ndarray) -> np.ndarray:
     """Cell edges (n+1,) around grid centres (n,): midpoints, the outer cells as wide as their neighbour."""
@@ -109,7 +156,8 @@ def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> F
 
     maps: dicts as returned by :func:`rti_qih.region.robot_region` (keys controller, config,
     phi_deg, r, dphi, dr, min_horizon_s [i_phi][j_r], max_horizon_s, feasible_fraction (its keys
-    are the candidate horizons)); one shared, discrete colour scale (up to the longest horizon found) of the
+    are the candidate horizons)) or by :func:`rti_qih.region.problem_region` (axes [{state, values}]
+    in place of phi_deg, r; its axes labelled with the state names, no robot marks); one shared, discrete colour scale (up to the longest horizon found) of the
     shortest feasible horizon [s], grey where no horizon up to max_horizon_s is feasible.  Marked:
     the state constraint 0 <= phi <= 270 deg (24b) (dotted lines), the Table 1 states (numbered;
     filled when their velocities are the map's, hollow otherwise) and, when mark_horizon_s is
@@ -133,13 +181,22 @@ def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> F
     norm = mpl.colors.BoundaryNorm(edges, len(horizons))
     mesh = None
     for ax, m in zip(axes, maps):
-        phi, r = np.asarray(m["phi_deg"], float), np.asarray(m["r"], float)
+        robot = "phi_deg" in m
+        if robot:
+            phi, r = np.asarray(m["phi_deg"], float), np.asarray(m["r"], float)
+        else:
+            phi, r = (np.asarray(a["values"], float) for a in m["axes"])
         T = np.array([[np.nan if v is None else v for v in row] for row in m["min_horizon_s"]], dtype=float)
         mesh = ax.pcolormesh(_cell_edges(phi), _cell_edges(r), np.ma.masked_invalid(T.T), cmap=cmap, norm=norm)
         if mark_horizon_s is not None and phi.size > 1 and r.size > 1:
             inside = np.nan_to_num(T, nan=np.inf) <= mark_horizon_s + 1e-9
             if inside.any() and not inside.all():
                 ax.contour(phi, r, inside.T.astype(float), levels=[0.5], colors="white", linewidths=1.2)
+        ax.set_title(f"controller {m['controller']}, {m['config']} configuration")
+        if not robot:
+            for set_label, a in zip((ax.set_xlabel, ax.set_ylabel), m["axes"]):
+                set_label(a["state"] if a["unit"] in ("", "1") else f"{a['state']} [{a['unit']}]")
+            continue
         for b in (robot_arm_cart.PHI_MIN_DEG, robot_arm_cart.PHI_MAX_DEG):
             ax.axvline(b, color="k", linestyle=":", linewidth=1.2)
         for k, (p, dp, rr, dr) in enumerate(robot_arm_cart.TABLE1_STATES, start=1):
@@ -148,13 +205,16 @@ def region_figure(maps: Sequence[dict], mark_horizon_s: float | None = 1.0) -> F
                     markerfacecolor="red" if at_rest else "none", clip_on=False)
             ax.annotate(str(k), (p, rr), textcoords="offset points", xytext=(5, 4), color="red", fontsize=9)
         ax.set_xlabel("phi [deg]")
-        ax.set_title(f"controller {m['controller']}, {m['config']} configuration")
-    axes[0].set_ylabel("r [m]")
+    if "phi_deg" in maps[0]:
+        axes[0].set_ylabel("r [m]")
     ticks = horizons if len(horizons) <= 12 else horizons[1::2]
     cbar = fig.colorbar(mesh, ax=list(axes), shrink=0.9, ticks=ticks)
     cbar.set_label(f"shortest feasible T_p [s] (grey: none up to {vmax:g} s)")
     first = maps[0]
-    note = f"phi' = {first['dphi']:g} rad/s, r' = {first['dr']:g} m/s; dotted: 0 <= phi <= 270 deg\nred: Table 1 states"
+    if "phi_deg" in first:
+        note = f"phi' = {first['dphi']:g} rad/s, r' = {first['dr']:g} m/s; dotted: 0 <= phi <= 270 deg\nred: Table 1 states"
+    else:
+        note = "other states: " + ", ".join(f"{v:g}" for v in first["x0"]) + " (the map's axes replace theirs)"
     if mark_horizon_s is not None:
         note += f"; white: boundary of T_p <= {mark_horizon_s:g} s"
     fig.suptitle(note, fontsize=9)

@@ -269,8 +269,9 @@ class _Reader:
                 design = design_A(model, Q, R, alpha, **bounds)
             else:
                 design = design_B(model, Q, R, kappa, alpha, **bounds)
-        except (TypeError, ValueError) as exc:
-            raise self.wrapped("design", exc) from None
+        except (TypeError, ValueError) as exc:  # bounds the file gives are [ocp]'s keys
+            bound = str(exc).split(":")[0].replace("/", ",").split(",")[0].strip() in bounds
+            raise self.wrapped("ocp" if bound else "design", exc) from None
         try:
             ocp = make_ocp(model, design, delta, h, N, **ocp_options)
         except (TypeError, ValueError) as exc:

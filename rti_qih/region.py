@@ -348,7 +348,7 @@ def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, **options) -> 
     ``tol``, ``chunk_size``).
 
     Returns the JSON-ready dict of ``rti-qih region --problem FILE --json``: controller, config,
-    axes [{"state" (its name), "index", "values"}] (two), x0, min_horizon_s [i][j] (None where
+    axes [{"state" (its name), "index", "unit" (the spec's), "values"}] (two), x0, min_horizon_s [i][j] (None where
     infeasible up to max_horizon_s), max_horizon_s, feasible_fraction, points, wall_time_s,
     workers, engine, scheduler.
     """
@@ -376,7 +376,8 @@ def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, **options) -> 
     states[:, i], states[:, j] = A.ravel(), B.ravel()
     names = problem.model.state_names
     label = {"controller": problem.controller, "config": problem.config,
-             "axes": [{"state": names[k], "index": k, "values": v.tolist()} for k, v in grids], "x0": x0.tolist()}
+             "axes": [{"state": names[k], "index": k, "unit": problem.model.units.get(names[k], ""),
+                       "values": v.tolist()} for k, v in grids], "x0": x0.tolist()}
     m = minimal_horizon_map(ProblemHorizon(str(problem.path)), states, max_horizon_s, label=label, **options)
     grid = m.min_horizon_s.reshape(a.size, b.size)
     return {**label,
