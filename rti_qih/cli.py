@@ -238,8 +238,9 @@ def _factory(problem, solver: str, terminal: str, facets: int | None, tol: float
 
     options = problem.options
     capacity = max(options.record_capacity, int(duration / ocp.delta) + 2)
-    options = dataclasses.replace(options, terminal=terminal, carried=facets, presolve=presolve or options.presolve,
-                                  record_capacity=capacity)
+    level = options.polytope_level if terminal == "polytope" else None
+    options = dataclasses.replace(options, terminal=terminal, carried=facets, polytope_level=level,
+                                  presolve=presolve or options.presolve, record_capacity=capacity)
     return ocp, lambda compiled=None: RTIController(ocp, options, **({} if compiled is None else
                                                                      {"compiled": compiled}))
 

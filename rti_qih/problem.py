@@ -126,8 +126,7 @@ class Problem:
         N = _horizon_steps(horizon_s, ocp.delta)
         if N is None:
             raise ValueError(f"horizon: expected a positive multiple of delta = {ocp.delta:g} s, got {horizon_s!r}")
-        keyword = [p.name for p in inspect.signature(make_ocp).parameters.values() if p.kind == p.KEYWORD_ONLY]
-        return make_ocp(ocp.model, ocp.terminal, ocp.delta, ocp.h, N, **{k: getattr(ocp, k) for k in keyword})
+        return make_ocp(ocp.model, ocp.terminal, ocp.delta, ocp.h, N, **{k: getattr(ocp, k) for k in _ocp_keywords()})
 
     def state(self, text: str) -> np.ndarray:
         """An initial state from a name of the file's ``[states]`` or nx comma-separated numbers in the
@@ -147,6 +146,12 @@ class Problem:
             raise ValueError(f"x0: expected {nx} comma-separated finite numbers (the model's states "
                              f"{', '.join(self.model.state_names)}), got {text!r}")
         return x
+
+
+def _ocp_keywords() -> list[str]:
+    """The keyword-only parameters of make_ocp (bounds, path_on_grid, the soft rows' weights): the
+    keys of ``[ocp]`` besides delta, h and horizon, and fields of the OCP by the same names."""
+    return [p.name for p in inspect.signature(make_ocp).parameters.values() if p.kind == p.KEYWORD_ONLY]
 
 
 def _horizon_steps(horizon_s, delta: float) -> int | None:
@@ -343,7 +348,7 @@ class _Reader:
 
     def grid(self, model: Model):
         t = self.table("ocp")
-        keyword = [p.name for p in inspect.signature(make_ocp).parameters.values() if p.kind == p.KEYWORD_ONLY]
+        keyword = _ocp_keywords()
         self.known(t, "ocp.", ["delta", "h", "horizon"] + keyword)
         delta = self.positive(t, "ocp.", "delta")
         h = self.positive(t, "ocp.", "h")

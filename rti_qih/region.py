@@ -338,14 +338,14 @@ def robot_region(controller: str, config: str, phi_deg, r, *, dphi: float = 0.0,
             "scheduler": m.scheduler}
 
 
-def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, **options) -> dict:
+def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, tol: float = 1e-6, workers: int | None = None,
+                   scheduler=None, resume=None, progress: bool = False, chunk_size: int | None = None) -> dict:
     """The map of a problem file's OCP over two state axes, the other states those of x0.
 
     path: the problem file (:class:`rti_qih.problem.ProblemHorizon` builds the OCP of every horizon
     from it, also on the workers).  axes: two pairs (state index, grid (n_i,)) in the model's
     coordinates, different states; x0 (nx,): the state the grid varies, in the model's coordinates.
-    options go to :func:`minimal_horizon_map` (``workers``, ``scheduler``, ``resume``, ``progress``,
-    ``tol``, ``chunk_size``).
+    tol, workers, scheduler, resume, progress, chunk_size: those of :func:`minimal_horizon_map`.
 
     Returns the JSON-ready dict of ``rti-qih region --problem FILE --json``: controller, config,
     axes [{"state" (its name), "index", "unit" (the spec's), "values"}] (two), x0, min_horizon_s [i][j] (None where
@@ -378,7 +378,8 @@ def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, **options) -> 
     label = {"controller": problem.controller, "config": problem.config,
              "axes": [{"state": names[k], "index": k, "unit": problem.model.units.get(names[k], ""),
                        "values": v.tolist()} for k, v in grids], "x0": x0.tolist()}
-    m = minimal_horizon_map(ProblemHorizon(str(problem.path)), states, max_horizon_s, label=label, **options)
+    m = minimal_horizon_map(ProblemHorizon(str(problem.path)), states, max_horizon_s, tol=tol, workers=workers,
+                            scheduler=scheduler, resume=resume, label=label, progress=progress, chunk_size=chunk_size)
     grid = m.min_horizon_s.reshape(a.size, b.size)
     return {**label,
             "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],

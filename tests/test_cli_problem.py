@@ -40,9 +40,9 @@ REGION_KEYS = {"controller", "config", "axes", "x0", "min_horizon_s", "max_horiz
 
 @pytest.fixture(scope="module", autouse=True)
 def kernel_cache(tmp_path_factory):
-    """The spec file's kernels in a folder of this module (not the user's cache)."""
+    """The spec file's kernels in a folder of this test session (not the user's cache)."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RTI_QIH_CACHE_DIR", str(tmp_path_factory.mktemp("cli_problem_kernels")))
+        mp.setenv("RTI_QIH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "problem_kernels"))  # shared by both modules
         yield
 
 
@@ -85,7 +85,8 @@ def test_closed_loop_from_a_named_state(rti_loop, problem):
     np.testing.assert_array_equal(x[0], STATES["left"])
     check_inputs(u)
     assert np.abs(u).max() == pytest.approx(U_MAX)  # the file's bound is active (the spec's 2 would not be)
-    assert (d["controller"], d["config"], d["solver"], d["terminal"]) == ("B", "pendulum", "rti", "polytope")
+    assert (d["controller"], d["config"], d["solver"], d["terminal"], d["facets"]) == ("B", "pendulum", "rti",
+                                                                                        "polytope", 4)
     assert d["qp_status_counts"] == {"solved": STEPS} and d["terminal_reached"] is True
     E = problem.ocp.terminal.level(problem.model, np.stack([x[0], x[-1]]))
     assert E[1] < 0.05 * E[0]
@@ -120,14 +121,15 @@ def test_nlp_verb(problem):
 
 # -- terminal ingredients ----------------------------------------------------------------------
 def test_terminal_verb_against_an_independent_design_B():
-    d = run_json(["terminal", "--problem", PENDULUM, "--facets", "4"])
+    d = run_json(["terminal", "--problem", PENDULUM])
     Q, R = np.diag([1.0, 0.5]), np.array([[0.1]])
     A, B = np.array([[0.0, 1.0], [-1.0, -0.2]]), np.array([[0.0], [1.0]])  # the Jacobians at 0, by hand
     K = -np.linalg.solve(R, B.T @ sla.solve_continuous_are(A, B, Q, R))
     P = sla.solve_continuous_lyapunov((A + B @ K + 0.3 * np.eye(2)).T, -(Q + K.T @ R @ K))
     np.testing.assert_allclose(d["K"], K, rtol=1e-9)
     np.testing.assert_allclose(d["P"], P, rtol=1e-9)
-    assert (d["controller"], d["kappa"]) == ("B", 0.3) and d["polytope"]["carried"] == 4
+    assert (d["controller"], d["kappa"]) == ("B", 0.3) and d["polytope"]["carried"] == 4  # the file's [rti]
+    assert run_json(["terminal", "--problem", PENDULUM, "--facets", "6"])["polytope"]["carried"] == 6
 
 
 # -- demo, profile, loop -----------------------------------------------------------------------
@@ -150,7 +152,10 @@ def test_demo_runs_every_named_state(tmp_path):
 def test_profile_verb(tmp_path):
     d = run_json(["profile", "--problem", PENDULUM, "--out", str(tmp_path)])
     assert set(d) == PROFILE_KEYS
-    assert (d["controller"], d["config"], d["loops"], d["steps"]) == ("B", "pendulum", 2, 2 * STEPS)
+    assert (d["controller"], d["config"], d["steps"]) == ("B", "pendulum", 2 * STEPS)
+    assert [(loop["label"], loop["steps"]) for loop in d["loops"]] == [("(0.8, 0)", STEPS), ("(-0.5, 1)", STEPS)]
+    # the file's [rti] carried = 4: the controller's QP carries 4 terminal rows
+    assert (d["terminal"], d["facets"], d["terminal_rows"]) == ("polytope", 4, 4)
     for path in d["plots"].values():
         assert Path(path).read_bytes()[:8] == PNG_MAGIC
 

@@ -24,9 +24,9 @@ ROBOT_FILES = [(c, cfg) for c in "AB" for cfg in ("realtime", "paper")]
 
 @pytest.fixture(scope="session", autouse=True)
 def kernel_cache(tmp_path_factory):
-    """The spec files' kernels in a folder of this session (not the user's cache)."""
+    """The spec files' kernels in a folder of this test session (not the user's cache)."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("RTI_QIH_CACHE_DIR", str(tmp_path_factory.mktemp("problem_kernels")))
+        mp.setenv("RTI_QIH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "problem_kernels"))  # shared by both modules
         yield
 
 
@@ -116,7 +116,7 @@ def test_user_file_reaches_model_design_ocp_and_options(pendulum):
     # the bound is what limits it (the largest |K x| on the ellipsoid is sqrt(alpha K P^-1 K'))
     reach = np.sqrt(d.alpha * (K @ np.linalg.solve(P, K.T))[0, 0])
     assert reach <= 1.5 * (1 + 1e-6)
-    assert p.options == RTIOptions(presolve=True)
+    assert p.options == RTIOptions(presolve=True, carried=4)
     assert list(p.states) == ["left", "swing"]
     np.testing.assert_array_equal(p.states["swing"], [-0.5, 1.0])
     assert (p.duration, p.controller, p.config) == (2.0, "B", "pendulum")
