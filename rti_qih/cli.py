@@ -37,11 +37,11 @@ LATENCY_NOTE = (f"latency: prepare() and feedback() of every step, from their st
 NLP_LATENCY_NOTE = (f"latency: the NLP solve wall time of every step (prepare 0, feedback = total = solve), measured "
                     f"after a {WARMUP_SAMPLES}-sample warm-up closed loop in the same process")
 
-X0_HELP = ("with --problem, a state name of the file or the model's coordinates X1,...,XN; without, the robot's "
-           "state as Table 1 gives it: PHI_DEG,DPHI,R,DR (phi [deg], phi' [rad/s], r [m], r' [m/s]), "
+X0_HELP = ("initial state as Table 1 gives it: PHI_DEG,DPHI,R,DR (phi [deg], phi' [rad/s], r [m], r' [m/s]), "
            "e.g. 0,0,0.3,0; a leading minus needs the = form: --x0=-10,0,0.5,0.  Any finite phi is accepted "
            "(outside 0..270 deg violates the state bound: the RTI's soft constraints absorb it, the NLP reports "
-           "it infeasible); r must be > 0 (the arm radius)")
+           "it infeasible); r must be > 0 (the arm radius).  With --problem: a state name of the file, or the "
+           "model's coordinates X1,...,XN")
 
 
 class CliError(Exception):
