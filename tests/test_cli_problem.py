@@ -10,6 +10,7 @@ import pytest
 import scipy.linalg as sla
 
 from reference_values import LOOP_KEYS, LOOP_STATE_KEYS
+from rti_qih.horizon import shortest_feasible
 from rti_qih.problem import Problem
 from rti_qih.rti import RTIController
 from tests.conftest import run_main
@@ -169,7 +170,7 @@ def test_loop_verb():
 
 
 # -- region -------------------------------------------------------------------------------------
-REGION = ["region", "--problem", PENDULUM, "--axis", "x1:-1.5:0:1.5", "--axis", "x2:0:1:1", "--max-horizon", "0.3"]
+REGION = ["region", "--problem", PENDULUM, "--axis", "x1:-0.4:0:0.4", "--axis", "x2:0:0.5:0.5", "--max-horizon", "0.5"]
 
 
 @pytest.fixture(scope="module")
@@ -181,13 +182,18 @@ def test_region_over_two_state_axes(region_map, problem):
     d = region_map
     assert set(d) == REGION_KEYS and d["points"] == 4
     assert [(a["state"], a["index"], a["unit"], a["values"]) for a in d["axes"]] == [
-        ("x1", 0, "rad", [-1.5, 0.0]), ("x2", 1, "rad/s", [0.0, 1.0])]
-    assert d["x0"] == [0.0, 0.0] and d["max_horizon_s"] == 0.3
-    # the origin lies in the terminal region: feasible with one interval; x1 = -1.5 rad is far outside it
-    # (E/alpha > 1) and |u| <= 1.5 cannot bring it in within 0.3 s
+        ("x1", 0, "rad", [-0.4, 0.0]), ("x2", 1, "rad/s", [0.0, 0.5])]
+    assert d["x0"] == [0.0, 0.0] and d["max_horizon_s"] == 0.5
+    # every point is the file's problem at that state: its shortest horizon found point by point
+    ocps = {N: problem.with_horizon(N * DELTA) for N in range(1, 6)}
+    for i, a in enumerate(d["axes"][0]["values"]):
+        for j, b in enumerate(d["axes"][1]["values"]):
+            N = shortest_feasible(ocps.get, np.array([a, b]), range(1, 6), tol=1e-6)
+            assert d["min_horizon_s"][i][j] == (None if N is None else pytest.approx(N * DELTA)), (a, b)
+    # the origin lies in the terminal region: feasible with one interval; (-0.4, 0) lies outside it
     assert d["min_horizon_s"][1][0] == 0.1
-    E = problem.ocp.terminal.level(problem.model, np.array([-1.5, 0.0]))
-    assert E > 10 * problem.ocp.terminal.alpha and d["min_horizon_s"][0][0] is None
+    assert problem.ocp.terminal.level(problem.model, np.array([-0.4, 0.0])) > problem.ocp.terminal.alpha
+    assert d["min_horizon_s"][0][0] > 0.1
 
 
 def test_region_on_dask_and_resumed(region_map, tmp_path):
@@ -204,7 +210,7 @@ def test_region_on_dask_and_resumed(region_map, tmp_path):
     assert len(lines) == 1 + 4  # the header and one line per point
     again = run_json(REGION + ["--workers", "1", "--resume", str(log)])
     assert again["min_horizon_s"] == region_map["min_horizon_s"] and log.read_text().splitlines() == lines
-    other = REGION[:4] + ["x1:-1.5:0:0.75"] + REGION[5:]  # another grid: refused, the file untouched
+    other = REGION[:4] + ["x1:-0.4:0:0.2"] + REGION[5:]  # another grid: refused, the file untouched
     assert "holds a different grid or problem" in run_error(other + ["--workers", "1", "--resume", str(log)])
     assert log.read_text().splitlines() == lines
 
@@ -251,6 +257,16 @@ def test_c_export_of_a_problem_file(tmp_path, problem):
 ])
 def test_command_line_errors(argv, fragment):
     assert fragment in run_error(argv)
+
+
+def test_the_files_rti_options_reach_the_controller(pendulum_copy):
+    """An [rti] option of the file is the CLI controller's: a start-up SQP of one iteration."""
+    path, text = pendulum_copy
+    path.write_text(text.replace("presolve = true", "presolve = true\nstartup_max_iterations = 1"))
+    d = run_json(["closed-loop", "--problem", str(path), "--x0", "left", "--duration", "0.5"])
+    assert d["startup"]["iterations"] == 1 and d["startup"]["converged"] is False
+    full = run_json(["closed-loop", "--problem", PENDULUM, "--x0", "left", "--duration", "0.5"])
+    assert full["startup"]["iterations"] > 1 and full["startup"]["converged"] is True
 
 
 # -- bad problem files ------------------------------------------------------------------------------
