@@ -117,8 +117,8 @@ def _record(r, prepare_ns, feedback_ns):
 
 # -- the phases as one compiled call each -----------------------------------------------------
 # Called through ctypes, with the state's finiteness checked, copied into the library's buffer and
-# the input copied out by NumPy, the C feedback cost about 7.8 us more than the rti_feedback call
-# inside it (split feedback p50 19.6 against 11.8 us, A-realtime).  The entries below call the
+# the input copied out by NumPy, the C feedback cost several us more than the rti_feedback call
+# inside it (docs/benchmarks.md, The exported C controller).  The entries below call the
 # library's functions through their addresses (arguments, not constants: Numba's cache stays
 # valid), take the recorder by address (rti_phases.WorkspaceAt) and the state and output as
 # borrowed vectors, and time themselves from the caller's perf_counter_ns reading where that is the

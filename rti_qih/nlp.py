@@ -405,7 +405,7 @@ def solve_nlp(ocp: OCP, x0, *, tol: float = 1e-8, max_iter: int = 500, warm_star
 
     tol: relative optimality tolerance: SLSQP stops when an iteration changes the objective by less
     than tol max(J_start, 1e-6); the inputs are then accurate to about sqrt(tol) of their range
-    (measured: 1e-8 -> |du| <= 2e-3, 1e-10 -> |du| <= 1e-4 on the robot).  A plan is ``feasible``
+    (docs/benchmarks.md, The reference NLP).  A plan is ``feasible``
     when no constraint is violated by more than max(tol, 1e-10).  1e-8 for validation, 1e-4 like
     the paper.  max_iter: SLSQP iterations per phase.  warm_start: an initial plan u (N, nu), or a
     previous :class:`NLPResult` (clipped to U); default: the terminal law along its own rollout.

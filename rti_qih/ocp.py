@@ -43,8 +43,7 @@ class OCP:
     recovery_slack_l1: the L1 weight (capped at the exact ones) of every soft row while the RTI recovers from an infeasible
     situation (a measured state beyond a path bound by more than recovery_threshold [units of h],
     or a QP that OSQP could not solve).  An active slack's multiplier equals its weight, and ADMM
-    needs thousands of iterations to build up one of 1e4 (a state 10 deg beyond the bound: no
-    convergence in 4000); at 30 the same steps take at most about 600 (rti_qih.rti, "Recovery";
+    needs thousands of iterations to build up one of 1e4, far fewer one of 30 (docs/design.md §11;
     the measurements behind the choice of 30 are in docs/reliability.md, finding 1).
     """
 

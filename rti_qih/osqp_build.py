@@ -36,8 +36,8 @@ from codegen.kernel_cache import CACHE_ENV, default_cache_dir
 
 #: Compiler flags of the library and of the workspaces: FP contraction off keeps the results the
 #: same bit for bit as the wheel's build; built for this machine's CPU (-march=native: the cache key
-#: names the CPU) with unrolled loops, OSQP's solve time on A-realtime is about 0.87x the wheel's
-#: (-O3 alone: 1.2x, -march=native alone: 0.92x; one run, interleaved closed loops).
+#: names the CPU) with unrolled loops OSQP solves faster than the wheel's build, which -O3 alone does
+#: not (docs/benchmarks.md, Native OSQP build).
 FLAGS = ("-O3", "-fPIC", "-ffp-contract=off", "-march=native", "-funroll-loops")
 #: Edits of OSQP's sources in this build, (file, text, replacement), each applied where ``text``
 #: occurs exactly once (else BuildError).  Inputs, statuses, iterations and the info's residuals stay
@@ -52,8 +52,7 @@ FLAGS = ("-O3", "-fPIC", "-ffp-contract=off", "-march=native", "-funroll-loops")
 #:   loop ended by a successful termination check (can_check_termination and status solved: a
 #:   time-limit break keeps the previous iteration's flag but not that status), update_info computed
 #:   them for the same iterate just before.
-#: Together: OSQP's solve time 0.88x on the A-realtime Table 1 loops (alternating processes, 6 rounds;
-#: the first edit alone 0.90x).
+#: The saving in OSQP's solve time: docs/benchmarks.md, Native OSQP build.
 SOURCE_EDITS = (
     ("osqp_api.c", "if(can_check_termination || can_print || can_adapt_rho || iter == 1) {",
      "if(can_check_termination || can_print || can_adapt_rho) {"),

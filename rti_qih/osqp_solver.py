@@ -17,15 +17,16 @@ microseconds at this problem size, docs/design.md §6).  Bounds are passed alrea
 Real-time settings (each overridable):
   check_termination=3   test convergence every 3rd iteration: a shifted warm start needs about
                         8-13 iterations; the default 25 would force 25, while a test at every
-                        iteration costs as much as the iteration itself (about 1.7 us here).
+                        iteration costs as much as the iteration itself.
   eps_abs=eps_rel=1e-3  a real-time iteration is itself one SQP step: the closed-loop costs of
                         the Table 1 loops move by at most 6e-4 relative against 1e-4 (against
                         RTI-vs-exact-NMPC gaps of 0.2-1 %), and the applied inputs by at most
-                        4e-7 of the bound range; feedback p50 22 us instead of 41 us (A-realtime).
+                        4e-7 of the bound range, for about half the feedback time
+                        (docs/benchmarks.md, Design choices).
   polishing=False       polishing refactorises a reduced KKT system each solve.
   adaptive_rho=True     with the default interval; a rho update refactorises, rare when warm.
   scaling=0             the QP arrives equilibrated (qp.QPScaling, frozen); OSQP's own Ruiz
-                        pass would re-run at every matrix update (about 25 us).
+                        pass would re-run at every matrix update (docs/design.md §7).
   max_iter=4000         not capped to buy latency (docs/design.md §6); use time_limit for a budget.
 """
 from __future__ import annotations
@@ -132,8 +133,8 @@ class QPSolver:
         self._set_one("check_termination", interval)
 
     def _set_one(self, key: str, value) -> None:
-        """One setting, unchecked: the hot-path form of update_settings (0.7 us instead of 7 us
-        through the wrapper's keyword handling)."""
+        """One setting, unchecked: the hot-path form of update_settings (a tenth of its time: no
+        keyword handling in the wrapper)."""
         settings = self._problem.settings
         setattr(settings, key, value)
         self._solver.update_settings(settings)

@@ -23,8 +23,7 @@ initial-state bounds (P, A and q do not change before the feedback):
     A z = A z* + (A Z) d,   P z = P z* + (P Z) d,   A'y = A_a' y*_a + (A_a' Y) d,
 
 dense (m or n rows by nx), so that the feedback reads contiguous rows instead of the sparse P and A
-with their indices (cold, between two samples, A-realtime: about 1.1 us for the whole prediction
-and test, against 1.7 us through the sparse products).
+with their indices (faster with cold caches, between two samples: docs/benchmarks.md, Presolve).
 
 :func:`predict` (in the feedback) forms z = z* + Z d, y_a = y*_a + Y d, y = 0 off the active set,
 and the three products from the maps, and accepts the point only when it passes OSQP's own

@@ -35,7 +35,7 @@ The sparsity of P (upper triangle) and A is built once with every structural ent
 so values that happen to be zero never change the pattern; :func:`write_qp_values` writes all
 values in place through precomputed CSC positions.
 
-Scaling.  OSQP's own Ruiz equilibration re-runs at every matrix update (about 25 us here);
+Scaling.  OSQP's own Ruiz equilibration re-runs at every matrix update (docs/design.md §7);
 instead :class:`QPScaling` equilibrates once, on a representative linearisation, and the QP
 handed to OSQP (with ``scaling=0``) is  Phat = c D P D, qhat = c D q, Ahat = E A D,
 lhat = E l, uhat = E u, solution z = D zhat, y = E yhat / c.  The matrices change little
@@ -426,8 +426,8 @@ class QPScaling:
     steps (E, A_factor); E_startup, A_factor_startup are the plain Ruiz ones the start-up SQP uses.
     A larger terminal row scale is a larger effective ADMM step for the terminal multiplier: the
     first shifted step after the start-up, where that multiplier (~400 at t = 0 for A) has to
-    change, then takes 24-99 instead of 117-183 OSQP iterations (A-realtime; p50 unchanged); the
-    start-up from some states converges only with the plain scaling.
+    change, then takes far fewer OSQP iterations (docs/benchmarks.md, Design choices); the start-up
+    from some states converges only with the plain scaling.
     """
 
     MIN_SCALING, MAX_SCALING = 1e-4, 1e4

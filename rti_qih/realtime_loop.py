@@ -14,7 +14,7 @@ Per sample k (the plant is :func:`rti_qih.closed_loop.simulate`, RK4 on its own 
 
 Compute of sample k = its preparation window (run after u_{k-1} was sent) + its feedback window,
 both measured with ``time.perf_counter_ns``.  The sample **misses its deadline** when the compute
-exceeds the budget.  Applied input of a missed sample (the fallback of rti.py, docs/design.md §2): the
+exceeds the budget.  Applied input of a missed sample (the fallback of rti.py, docs/design.md §8): the
 first input of the prepared (shifted previous) plan clipped to U.  Two cases:
 
   * OSQP stopped at its time limit (or did not converge): the controller itself applied that

@@ -1,85 +1,27 @@
 """The real-time-iteration controller: one linearised sparse QP per sampling period.
 
-Per sample:
-  prepare()     before the new state is known: shift the trajectory (the appended interval
-                uses the terminal law, as in (10)), linearise all intervals (one Numba kernel),
-                write the QP values in place, scaled with the frozen scaling (one kernel),
-                update OSQP (its refactorisation happens here); with presolve=True (an
-                option; the default is docs/design.md §2's one solve per step), solve the QP at the
-                predicted state: the last measured state carried over delta
-                by the model under the applied input (the plan's first node right after a start),
-                warm-started from the shifted primal/dual solution (the appended interval's
-                terminal rows inactive, the last two nodes' costates from stationarity at the
-                shifted plan: qp.appended_stage_duals).
-  feedback(x)   embed the measured state in the initial-state rows; after a presolve, first the
-                presolve's tangential predictor (rti_qih.predictor: the presolved solution moved
-                along its active set's sensitivity to the initial state), used when it passes
-                OSQP's own termination test (a QP solution to OSQP's tolerance, 0 ADMM
-                iterations; records.predicted), else continue ADMM from the presolve's iterates
-                with a termination check at every iteration (1 iteration at the median on the
-                Table 1 loops); without a presolve warm-start from the shifted solution and solve;
-                apply the full step; returns the first input.
+Per sample (docs/design.md §8):
+  prepare()     before the new state is known: shift the trajectory (the appended interval runs
+                the terminal law, as in (10)), linearise all intervals, write the scaled QP values
+                in place, update OSQP (its refactorisation happens here); with presolve=True also
+                solve the QP at the predicted state (docs/design.md §10).
+  feedback(x)   embed the measured state in the initial-state rows, warm-start from the shifted
+                solution (after a presolve: its verified tangential predictor, else ADMM from its
+                iterates), solve, apply the full step; returns the first input.
   step(x)       both.
 
 By default each phase is one compiled call (rti_qih.rti_phases) on a workspace over this
-controller's arrays, calling OSQP's C API (rti_qih.osqp_native); the methods below are the Python
+controller's arrays, calling OSQP's C API (docs/design.md §9); the methods below are the Python
 implementation of the same phases (``compiled=False``, the fallback when OSQP's ABI check fails, and
 the start-up), with the same results bit for bit.  The controller's scalar state lives in two state
 vectors (``_fstate``, ``_istate``) shared by both.
 
-Fallback (docs/design.md §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
-infeasible, non-convex) or its solution is not finite, the applied input is the first input of
-the shifted previous plan (in a converged step of the start-up rehearsal: the plan the step was
-prepared on, the rehearsal's), clipped to U, or the terminal law clipped to U when there is no
-(finite) previous plan; the trajectory is not updated by the unusable step (a non-finite one is
-re-initialised from the measured state).  The applied input is always finite and inside U.
-
-Recovery.  The soft rows' exact-penalty weights (OCP.slack_l1, terminal_slack_l1, 1e4) make an
-active slack's multiplier 1e4, which ADMM builds up only in thousands of iterations (a state 10 deg
-beyond the bound: no convergence in 4000).  Where a slack must be active the controller therefore
-uses the recovery weights (OCP.recovery_slack_l1, 30: at most about 600 iterations on the same steps):
-  - from the feedback in which the measured state is beyond a path bound by more than
-    OCP.recovery_threshold (checked to first order one integration step after it, where the input
-    cannot prevent it); the prepared QP's slack entries are rewritten and OSQP refactorises;
-  - from the step after an unsolved QP (not after a time limit, which says nothing about the QP);
-    when that happens beyond a bound, the plan is restarted from the state (terminal law rolled out,
-    as the start-up's guess): the shifted plan does not start where the state is;
-  - after a start-up from a state beyond a bound (its homotopy stops at the recovery weights) or
-    one whose QP failed.
-Each solved step with the measured state inside the bounds multiplies the weights by 10 up to the
-exact ones (30, 300, 3000, 1e4).  Slacks are warm-started from the previous solution (shifted);
-``records.slack_l1`` is the path weight of each step's QP.
-
-Start-up: :meth:`reset` iterates the same QP path at the initial state to convergence (SQP
-with Gauss-Newton steps, an Armijo line search on the L1 merit, a homotopy on the penalty
-weights, polished QPs) from the terminal law rolled out and clipped to U, so the RTI starts on
-the optimal trajectory; its time is reported separately (``startup``).  With the fine polytope each
-solved start-up QP is polished again by rti_qih.active_set (OSQP's polish fails on the vertices of
-P_fine), so the start-up ends on the fixed point with exact duals and the first real-time QP after it
-is solved by its warm start.
-
-Start-up rehearsal.  In the first samples after a start-up the QP solutions move the most: a start
-near the edge of the feasible set has a large terminal multiplier, which falls by an order of
-magnitude within a few samples, so the shifted solution is a poor warm start (A-realtime, Table 1:
-21-75 ADMM iterations in steps 1 and 2, 6 at the median).  :meth:`reset` therefore ends by rehearsing
-the first ``rehearsal_steps`` real-time steps (default N) on the model itself: from x0, the inputs this
-controller computes carried over delta by its own integrator, each step solved as in the loop, and
-the first ``converged_steps`` (default 2) of them followed by the start-up SQP at their state to
-convergence (from the step's plan, at the exact weights).  It keeps each step's solution (plan,
-scaled duals and primal, the facets of its duals) and restores the start-up's state.  A converged
-step's plan becomes the linearisation point of that real-time step in place of the shifted plan: the
-first shifted steps' single QP is where the RTI lags the moving optimum most (cart-pendulum, controller
-B, from 162 alpha: closed loop +1.59 % above the exact NMPC's without the converged steps, +0.03 % with
-two).  Real-time step k = 1 .. rehearsal_steps after the start-up (counted in
-feedbacks) is then warm-started from the rehearsal's solution of step k, its plan taken as a deviation
-from the step's own linearisation point, instead of the shifted solution; with the fine polytope it
-carries the facets the rehearsal's solution of step k was computed with (instead of selecting them at
-the linearisation point; the solution check and its reselection follow as in any step).  Each QP is
-still the RTI's linearisation at the step's own trajectory: only ADMM's starting point (and which
-facets of P_fine are carried) differs, so solutions agree to OSQP's tolerance; a converged step's QP
-is linearised at the exact NMPC plan for the state the model predicts.  When the plant follows the
-model the warm start is that step's solution; when it does not, the warm start (and a converged
-step's linearisation point) is off by how far the state has departed from the rehearsal.
+Fallback: an unsolved or non-finite QP solution applies the shifted plan's first input or the
+terminal law, clipped to U (docs/design.md §8).
+Recovery: the soft rows run at the recovery weights while a slack must be active (docs/design.md §11).
+Start-up: :meth:`reset` runs the SQP on the QP path to convergence (docs/design.md §12).
+Start-up rehearsal: :meth:`reset` ends by rehearsing the first real-time steps on the model; they are
+warm-started from it, the first ones linearised at its converged plans (docs/design.md §12).
 """
 from __future__ import annotations
 
@@ -114,8 +56,8 @@ if TYPE_CHECKING:
 #: In the start-up SQP the curvature (1 + mu) HE of the fine polytope's rows shrinks by this factor per
 #: linearisation that still carries every facet with a nonzero dual in the last solved QP (their own
 #: geometry is flat; qp.write_qp_values), so the SQP converges onto a vertex of P_fine.  The real-time
-#: steps keep the full curvature: it makes each QP strongly convex along the boundary (A-realtime
-#: ADMM iterations p50 12 -> 9 against fading it there too; the same closed-loop costs).
+#: steps keep the full curvature: it makes each QP strongly convex along the boundary (fewer ADMM
+#: iterations than fading it there too, the same closed-loop costs; docs/benchmarks.md, Terminal sets).
 FLAT_DECAY = 0.1
 #: The start-up SQP with the fine polytope has converged once its step is below this [input units] with
 #: the active facets carried over FINE_STARTUP_SETTLED times in a row: a vertex of P_fine is the meeting
@@ -135,8 +77,8 @@ _ENTRY_CLOCK = rti_phases.ENTRY_CLOCK
 FALLBACK_SHIFTED_PLAN = "fallback_shifted_plan"
 FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 
-#: The start-up rehearsal's steps linearised at its converged plans, by default (module docstring, "Start-up
-#: rehearsal"): the first shifted steps' single QP is where the RTI lags the moving optimum most.
+#: The start-up rehearsal's steps linearised at its converged plans, by default (docs/design.md §12): the
+#: first shifted steps' single QP is where the RTI lags the moving optimum most.
 DEFAULT_CONVERGED_STEPS = 2
 #: Fixed rho values a start-up QP is retried with when OSQP (adaptive rho) does not solve it.
 STARTUP_RETRY_RHO = (1.0, 10.0)
@@ -151,7 +93,7 @@ def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws, h1, Jh1, h_min, h_max):
     Returns the largest violation of the path bounds one integration step after x with the
     planned input, to first order: h1 + Jh1[:, :nx] (x - xbar_0) with h1 (nh,), Jh1 (nh, nw) the
     path functions and their Jacobian at grid point 1 of the linearisation (a violation the input
-    cannot prevent: the module docstring, "Recovery")."""
+    cannot prevent: docs/design.md §11)."""
     nx = x.shape[0]
     for i in range(nx):
         d = x[i] - x0bar[i]
@@ -367,7 +309,7 @@ class RTIController:
     record_capacity: steps kept in :attr:`records`.
     path_rows: "critical" (one path row per interval, at its worst grid point) or "all" (a row per
     grid point); see rti_qih.qp.
-    presolve: solve the prepared QP at the predicted state in prepare() (module docstring): the
+    presolve: solve the prepared QP at the predicted state in prepare() (docs/design.md §10): the
     feedback then uses the presolve's verified tangential predictor (no ADMM iteration) or about
     one ADMM iteration, for a second solve per step; False (the default) leaves every ADMM
     iteration to the feedback.
@@ -381,7 +323,7 @@ class RTIController:
     it cannot be built or checked), "wheel" (the osqp wheel's extension); None reads the environment
     variable RTI_QIH_OSQP_BACKEND (default "native").  :attr:`osqp_backend` reports the one in use.
     rehearsal_steps: real-time steps after each start-up warm-started from the start-up rehearsal
-    (module docstring, "Start-up rehearsal"); None (default) the horizon's N, 0 none.
+    (docs/design.md §12); None (default) the horizon's N, 0 none.
     converged_steps: the first of them linearised at the rehearsal's converged plan; None (default)
     min(2, rehearsal_steps), 0 none.
     """
@@ -539,7 +481,7 @@ class RTIController:
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
         self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
         self._entries = e = _Entries()
-        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
+        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (docs/design.md §9)
             # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
             ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
             e.address = rti_phases.workspace_address(self._ws)
@@ -686,7 +628,7 @@ class RTIController:
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
-        presolve, solve the QP at the predicted state (see the module docstring)."""
+        presolve, solve the QP at the predicted state (docs/design.md §10)."""
         e = self._entries
         if e.prepare is None:
             self._prepare(self.presolve)
@@ -823,7 +765,7 @@ class RTIController:
     def _solve_at(self, x, recover: bool = False):
         """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo.
 
-        recover: adapt the L1 weights (the real-time steps; see the module docstring, "Recovery")."""
+        recover: adapt the L1 weights (the real-time steps; docs/design.md §11)."""
         self._violation = self._embed(x)
         recovering = recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery
         if recovering:
@@ -1106,7 +1048,7 @@ class RTIController:
         return it, step_norm, converged, qp_iters, retries
 
     def _rehearse(self, x0, max_iterations: int, tol: float, qp_settings: dict | None) -> None:
-        """The start-up rehearsal (module docstring): the first rehearsal_steps real-time steps after
+        """The start-up rehearsal (docs/design.md §12): the first rehearsal_steps real-time steps after
         the start-up, run on the model from x0 (the controller's integrator over delta under the inputs
         they compute) up to the first one not solved, the first converged_steps of them followed by the
         SQP at their state to convergence; each step's plan, scaled duals and primal and the facets of

@@ -50,7 +50,7 @@ N_FSTATE = 9
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
 #: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
-#: are converged plans (rti_qih.rti, "Start-up rehearsal").
+#: are converged plans (docs/design.md §12).
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
  I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED) = range(11)
 N_ISTATE = 11
@@ -221,7 +221,7 @@ def shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
 @nb.njit(cache=True)
 def rehearsed_step(istate) -> int:
     """The start-up rehearsal's entry for the preparation after a shift (istate[I_STEPS] feedbacks
-    since the start-up), or -1 when there is none (rti_qih.rti, "Start-up rehearsal")."""
+    since the start-up), or -1 when there is none (docs/design.md §12)."""
     k = istate[I_STEPS]
     return k - 1 if 1 <= k <= istate[I_REHEARSED] else -1
 
@@ -635,13 +635,14 @@ def feedback(ws):
 
 # -- the phases' entry points from Python ------------------------------------------------------
 # Unboxing a structref argument looks its ``_meminfo`` attribute up by name on every call, a type
-# argument (TypeRef) costs about 0.6 us, and an array argument is unboxed into an NRT allocation;
-# assigning the state into the workspace from Python (x_in[:] = x) costs 1-2 us when the interpreter's
-# caches are cold, as between two control steps.  The entry points therefore take a WorkspaceAt (the
+# argument (TypeRef) costs more, and an array argument is unboxed into an NRT allocation; assigning
+# the state into the workspace from Python (x_in[:] = x) is slow when the interpreter's caches are
+# cold, as between two control steps (docs/design.md §9; figures in docs/benchmarks.md, Entry points).
+# The entry points therefore take a WorkspaceAt (the
 # workspace's MemInfo address as a Python int, its type in the signature) and the state as a
 # BorrowedVector (a view of the caller's float64 array without a reference), write the input into
-# an output vector the caller allocated before the state arrived (copying u_apply from Python costs
-# about 0.3 us more), and time themselves against the caller's clock reading t0 (ENTRY_CLOCK).  The
+# an output vector the caller allocated before the state arrived (no copy of u_apply from Python),
+# and time themselves against the caller's clock reading t0 (ENTRY_CLOCK).  The
 # caller keeps the workspace alive (RTIController holds it) and checks x's type, dtype and shape
 # before the call.
 class WorkspaceAt(types.Type):
@@ -697,7 +698,7 @@ class ObjectAddress(types.Type):
     check: the caller keeps the object alive during the call.  The entry points read the state
     vector from it through NumPy's array structure (VECTOR_LAYOUT), so that the caller's Python
     code makes no NumPy call before the state reaches the compiled code (``x.dtype`` and
-    ``x.ndim`` cost about 1 us between two control steps, NumPy's code being cold then)."""
+    ``x.ndim`` are slow between two control steps, NumPy's code being cold then; docs/benchmarks.md)."""
 
     def __init__(self):
         super().__init__(name="ObjectAddress")
@@ -939,7 +940,7 @@ def feedback_at(ref, x, u, t0):
 @nb.njit(cache=True)
 def feedback_out_at(ref, x, t0):
     """:func:`feedback_at` writing the input to the output prepare_at kept (out_at[0]), which it then
-    forgets: one argument fewer to convert from Python (about 0.15 us between control steps).  t0 an
+    forgets: one argument fewer to convert from Python on every feedback.  t0 an
     integer (ENTRY_CLOCK).  Returns as feedback_at, and -3 when no output is kept (nothing done)."""
     ws = _workspace_at(ref)
     out = ws.out_at[0]

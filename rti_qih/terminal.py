@@ -20,8 +20,8 @@ computed per condition in two stages:
    onto the condition's boundary along its ray by bisection (whatever SLSQP's status: a point of
    the set bounds the level from above).
 alpha = min over conditions of min(sampled, optimised); the binding condition and its argmin
-point are returned.  Everything is deterministic (fixed seed).  Run time for the robot example:
-about 0.3 s (A) and 0.6 s (B) (scripts/bench_terminal.py), recorded in `TerminalDesign.alpha_seconds`.
+point are returned.  Everything is deterministic (fixed seed).  Its run time is recorded in
+`TerminalDesign.alpha_seconds` (the robot's: docs/benchmarks.md, scripts/bench_terminal.py).
 """
 from __future__ import annotations
 

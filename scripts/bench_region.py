@@ -2,7 +2,7 @@
 from one worker in this process to local processes on all cores and to a Dask LocalCluster of local
 worker processes.
 
-One grid of the robot example (default: controller B, realtime configuration, the README figure's
+One grid of the robot example (default: controller B, realtime configuration, the region figure's
 phi 0:270:10 x r 0.2:1.2:0.1 at rest, T_p up to 2 s: 308 points whose cost ranges from one NLP
 (inside Omega) to about 25 (a shortest horizon of 1.6 s)) is mapped by each engine:
   * ``serial``: workers=1, in this process (the baseline; its Numba kernels and terminal designs are
