@@ -8,7 +8,7 @@
 #: largest values, A exactly and B 0.2 s above.
 TABLE1_MIN_HORIZON_S = {"A": (0.9, 0.9, 1.0, 1.0), "B": (1.6, 1.6, 1.8, 1.8)}
 
-#: The documented keys of the time-budgeted loop's JSON report (README, *Real-time loop*): the
+#: The documented keys of the time-budgeted loop's JSON report (docs/user-guide.md, *The real-time loop*): the
 #: report and each initial state's entry.
 LOOP_KEYS = {"controller", "config", "terminal", "facets", "budget_s", "mode", "period_s", "delta", "N",
              "duration_s", "samples", "deadline_misses", "fallbacks", "late_solutions_replaced", "latency_us",

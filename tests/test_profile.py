@@ -15,7 +15,7 @@ from rti_qih.robot_example import robot_problem
 from rti_qih.rti import RTIController, StepRecords
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-#: The keys documented in `rti-qih profile --help` (and the README).
+#: The keys documented in `rti-qih profile --help` (and docs/user-guide.md).
 PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps",
                 "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
                 "terminal", "facets", "terminal_rows"}
