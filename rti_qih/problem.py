@@ -301,7 +301,7 @@ class _Reader:
         try:
             if "spec" in t:
                 spec = self.get(t, "model.", "spec", str)
-                spec_path = (self.path.parent / spec).expanduser()
+                spec_path = self.path.parent / Path(spec).expanduser()  # an absolute path stays itself
                 if spec_path.suffix != ".py" or not spec_path.is_file():
                     raise self.error("model.spec", "an existing .py file defining spec(), relative to the "
                                      "problem file", str(spec_path))
