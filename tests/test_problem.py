@@ -123,6 +123,14 @@ def test_user_file_reaches_model_design_ocp_and_options(pendulum):
     assert p.display.state_labels() == ["x1 [rad]", "x2 [rad/s]"] and p.display.input_labels() == ["u1 [N m]"]
 
 
+def test_spec_path_relative_to_the_file_or_absolute(tmp_path, pendulum):
+    """The same spec by an absolute path from another folder: the same OCP."""
+    text = PENDULUM.read_text().replace('spec = "damped_pendulum.py"', f'spec = "{FILES / "damped_pendulum.py"}"')
+    assert_same_ocp(Problem.load(_write(tmp_path, text)).ocp, pendulum.ocp)
+    with pytest.raises(ProblemFileError, match="model.spec: expected an existing .py file"):
+        Problem.load(_write(tmp_path, PENDULUM.read_text()))  # relative to tmp_path: not there
+
+
 def _write(folder: Path, text: str, name: str = "p.toml") -> Path:
     path = folder / name
     path.write_text(text)
