@@ -102,8 +102,8 @@ from rti_qih.options import RTIOptions, options_from
 from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
                                 F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
-                                I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STATUS,
-                                I_STEPS, N_FSTATE, N_ISTATE, NOT_A_VECTOR, rehearsed_step, rehearsed_warm_start,
+                                I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STARTUP,
+                                I_STATUS, I_STEPS, N_FSTATE, N_ISTATE, NOT_A_VECTOR, rehearsed_step, rehearsed_warm_start,
                                 shift_warm_start)
 from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
                         write_terminal_rows)
@@ -363,6 +363,7 @@ class RTIController:
     _steps = _Slot("_istate", I_STEPS, int)  # feedbacks since the last start-up
     _rehearsed = _Slot("_istate", I_REHEARSED, int)  # steps of the start-up rehearsal held
     _converged = _Slot("_istate", I_CONVERGED, int)  # of which the first are converged plans
+    _in_startup = _Slot("_istate", I_STARTUP, bool)  # the start-up SQP is running
 
     def __init__(self, ocp: OCP, options: RTIOptions | None = None, **overrides):
         if not isinstance(ocp, OCP):
@@ -421,7 +422,6 @@ class RTIController:
         self._reh_xs, self._reh_us = np.zeros((R, N + 1, nx)), np.zeros((R, N, nu))
         self._reh_y, self._reh_z = np.zeros((R, lay.m)), np.zeros((R, lay.n))
         self._reh_ids = -np.ones((R, lay.nf), dtype=np.int64)
-        self._in_startup = False
         # OSQP works in the scaled space: zhat = z / D, yhat = c y / E (qp.QPScaling)
         self.z_ws = np.zeros(lay.n)
         self.y = np.zeros(lay.m)
@@ -547,6 +547,7 @@ class RTIController:
             "slack_l2": float(o.slack_l2), "terminal_slack_l2": float(o.terminal_slack_l2),
             "recovery_threshold": float(o.recovery_threshold), "exact_weights": self._exact_weights,
             "recovery_weights": self._recovery_weights, "presolve": self.presolve,
+            "startup_flat_decay": float(self.options.startup_flat_decay),
             "xsub": lin.xsub, "Ssub": lin.Ssub, "qcost": lin.q, "g": lin.g, "H": lin.H, "hsub": lin.hsub,
             "Jhsub": lin.Jhsub, "defects": lin.defects, "h1": self._h1, "Jh1": self._Jh1,
             "xs": self.xs, "us": self.us, "dE": self.dE, "HE": self.HE, "u_apply": self.u_apply, "x_in": self._x_in,
@@ -1018,10 +1019,10 @@ class RTIController:
             target = self._recovery_weights if recovering else self._exact_weights
             self._set_weights([min(t, w * 10.0 ** (it - 1)) if homotopy else t for t, w in zip(target, start)])
             xs_old, us_old = self.xs.copy(), self.us.copy()
-            self._prepare(False)
+            self._startup_prepare()
             grad = self.q[:self.layout.n_traj].copy()
             defect_norm = float(np.abs(self.lin.defects).sum())
-            info = self._solve_at(x0)
+            info = self._startup_solve(x0)
             recovering = recovering or self._violation > o.recovery_threshold
             qp_iters += info.iterations
             if info.status_val != SOLVED:
@@ -1029,7 +1030,7 @@ class RTIController:
                 # start-up); a fixed rho then converges in ~100 iterations
                 for rho in opts.startup_retry_rho:
                     self.solver.update_settings(adaptive_rho=False, rho=rho)
-                    info = self._solve_at(x0)
+                    info = self._startup_solve(x0)
                     qp_iters += info.iterations
                     retries += 1
                     if info.status_val == SOLVED:
@@ -1050,6 +1051,34 @@ class RTIController:
         self.y *= sc.E_startup / sc.E  # the duals into the real-time scaling, yhat = c y / E
         self._E_row[:], self._A_factor[:] = sc.E, sc.A_factor
         return it, step_norm, converged, qp_iters, retries
+
+    def _startup_prepare(self) -> None:
+        """The start-up SQP's linearisation at the plan held: the compiled preparation up to OSQP
+        (rti_phases.prepare_qp), then OSQP's matrix update through the solver's Python interface
+        (on the native backend it reaches the solver of the polished solves too)."""
+        if self._ws is None:
+            self._prepare(False)
+            return
+        rti_phases.prepare_qp(self._ws)
+        self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+
+    def _startup_solve(self, x) -> SolveInfo:
+        """The start-up QP at the state x: embedded (rti_phases.startup_embed), solved with the start-up's
+        settings (polishing) and, with the fine polytope, polished again by rti_qih.active_set
+        (:meth:`_polished_solution`); its step applied, or the fallback (rti_phases.use_solution)."""
+        ws = self._ws
+        if ws is None:
+            return self._solve_at(x)
+        rti_phases.startup_embed(ws, x)
+        self.solver.update_bounds(self.l_s, self.u_s)
+        self.solver.warm_start(self.z_ws, self.y_ws)
+        info = self.solver.solve()
+        zhat, y = self._check_z, self._check_y  # not read unless solved
+        if info.status_val == SOLVED:
+            polished = self._polished_solution() if self.fine is not None else None
+            zhat, y = self.solver.solution() if polished is None else polished
+        rti_phases.use_solution(ws, x, info.status_val, zhat, y)
+        return info
 
     def _rehearse(self, x0) -> None:
         """The start-up rehearsal (module docstring): the first rehearsal_steps real-time steps after

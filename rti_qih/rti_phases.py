@@ -50,10 +50,11 @@ N_FSTATE = 9
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
 #: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
-#: are converged plans (rti_qih.rti, "Start-up rehearsal").
+#: are converged plans (rti_qih.rti, "Start-up rehearsal"), and whether the start-up SQP is running (its
+#: linearisations fade the fine polytope's curvature and relax no facet: :func:`linearise`).
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
- I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED) = range(11)
-N_ISTATE = 11
+ I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED, I_STARTUP) = range(12)
+N_ISTATE = 12
 
 
 
@@ -112,6 +113,7 @@ WORKSPACE_FIELDS = (
     "kern", "solver", "sol_x", "sol_y", "osqp_status", "osqp_iter", "osqp_time", "check_termination",
     "kind", "K", "P", "p", "h", "M", "W", "w_diag", "u_min", "u_max", "h_min", "h_max", "alpha",
     "slack_l2", "terminal_slack_l2", "recovery_threshold", "exact_weights", "recovery_weights", "presolve",
+    "startup_flat_decay",
     "xsub", "Ssub", "qcost", "g", "H", "hsub", "Jhsub", "defects", "h1", "Jh1",
     "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law", "work",
     "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
@@ -301,18 +303,24 @@ def embed(ws, x) -> float:
 
 @nb.njit(cache=True)
 def linearise(ws, rehearsed):
-    """Linearise at (xs, us) and write the QP values (as RTIController._linearise); rehearsed: the
-    start-up rehearsal's entry of this step (its facets carried), or -1."""
+    """Linearise at (xs, us) and write the QP values; rehearsed: the start-up rehearsal's entry of
+    this step (its facets carried), or -1.  In the start-up SQP (istate[I_STARTUP]) the curvature
+    (1 + mu) HE of the fine polytope's rows is faded, mu by startup_flat_decay per linearisation
+    that still carries the last QP's active facets, so that the SQP converges onto a vertex of
+    P_fine (RTIOptions.startup_flat_decay)."""
     k = ws.kern
     N = ws.us.shape[0]
     k.linearize_all_work(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost,
                          ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
+    mu = fs[F_MU]
     if ws.fine:  # directly after the terminal cost: its output and Jacobian are in ws.work
         _select_carried_facets(ws, rehearsed)
+        if ws.istate[I_STARTUP]:  # the start-up fades the curvature of facets carried again and again
+            mu *= math.pow(ws.startup_flat_decay, float(ws.istate[I_SAME_FACETS]))
     fs[F_TERM_NORM] = write_qp_values(
-        fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
+        fs[F_LEVEL], mu, fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
         ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
         ws.H_poly, ws.h_poly, ws.linearised_ellipsoid, ws.slack_l2, ws.terminal_slack_l2, ws.pos_dynA, ws.pos_dynB,
         ws.pos_path, ws.pos_path_s, ws.pos_Pblk, ws.pos_Pterm, ws.pos_Pslack, ws.pos_term, ws.pos_term_s,
@@ -325,9 +333,10 @@ def _select_carried_facets(ws, rehearsed):
     """The fine polytope's rows at the linearisation point: for a rehearsed step (entry rehearsed >=
     0) the rehearsal's facets when its step carried facets (carries_rehearsal), else away from the
     boundary the radial row of the linearisation point's direction alone (radial_row), else the K
-    nearest (select_facets); the rows after the first relaxed away from the boundary (as
-    RTIController._select_facets, its count of linearisations carrying the active facets and the
-    real-time steps' relax_far_facets).  Called directly after terminal_cost_work, whose terminal
+    nearest (select_facets); in the real-time steps (not the start-up SQP, istate[I_STARTUP], which
+    carries every row at every level) the rows after the first relaxed away from the boundary
+    (relax_far_facets); counts the linearisations carrying the last QP's active facets
+    (istate[I_SAME_FACETS]).  Called directly after terminal_cost_work, whose terminal
     output and Jacobian it takes from ws.work (into yN, JN)."""
     xN = ws.xs[ws.us.shape[0]]
     fs = ws.fstate
@@ -336,7 +345,8 @@ def _select_carried_facets(ws, rehearsed):
         ws.yN[i] = ws.work[i]
         for j in range(nx):
             ws.JN[i, j] = ws.work[nx + i * nx + j]
-    relax = relaxed(fs[F_LEVEL], ws.alpha)
+    startup = ws.istate[I_STARTUP] != 0  # the start-up SQP carries every row at every level
+    relax = not startup and relaxed(fs[F_LEVEL], ws.alpha)
     if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed]):
         rows = 1 if relax else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
         _copy(ws.facet_ids, ws.reh_ids[rehearsed])
@@ -352,7 +362,8 @@ def _select_carried_facets(ws, rehearsed):
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
-    relax_far_facets(fs[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
+    if not startup:
+        relax_far_facets(fs[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
 
 
 #: _left_cap's outcomes: the level's model puts the node inside the ellipsoid (nothing copied, the
@@ -503,11 +514,11 @@ def _fall_back(ws, x, restart):
 
 # -- the two phases -------------------------------------------------------------------------
 @nb.njit(cache=True)
-def prepare(ws):
-    """Preparation phase (as RTIController._prepare): shift, linearise, OSQP matrix update and,
-    with presolve and a plan, the solve at the predicted state and, when it is solved, the
-    feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
-    stands, after the fine polytope's reselections)."""
+def prepare_qp(ws):
+    """The preparation up to OSQP: after an applied step the shift (or a rehearsed step's plan) and
+    the warm start moved with it, else the duals held as the warm start; the linearisation and the QP
+    values (:func:`linearise`), the appended stage's costates; no presolve yet.  The start-up SQP calls
+    it and updates OSQP itself (its solver through Python: rti_qih.rti).  Returns whether it shifted."""
     ist = ws.istate
     shifted = ist[I_SHIFT_PENDING] != 0
     rehearsed = rehearsed_step(ist) if shifted else -1
@@ -530,10 +541,21 @@ def prepare(ws):
     if shifted and rehearsed < 0:
         appended_stage_duals(ws.Ax_s, ws.q_s, ws.y_ws, ws.row_term, ws.H_poly.shape[0], ws.costate_row,
                              ws.costate_col, ws.costate_diag, ws.costate_ptr, ws.costate_pos, ws.costate_src)
-    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
     ist[I_PRESOLVE_ITERATIONS] = 0
     ws.pred.n_active[0] = 0
+    return shifted
+
+
+@nb.njit(cache=True)
+def prepare(ws):
+    """Preparation phase (rti_qih.rti, "Per sample"): :func:`prepare_qp`, OSQP's matrix update and,
+    with presolve and a plan, the solve at the predicted state and, when it is solved, the
+    feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
+    stands, after the fine polytope's reselections)."""
+    ist = ws.istate
+    shifted = prepare_qp(ws)
+    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     if ws.presolve and ist[I_HAS_PLAN]:
         if shifted:
             ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
@@ -553,9 +575,32 @@ def prepare(ws):
                 predictor.setup(ws.pred, ws.sol_x, ws.sol_y, ws.Px_s, ws.Ax_s, ws.l_s, ws.u_s)
 
 
+# -- the start-up SQP's pieces (its loop, homotopy, polish, rho retries and line search: rti_qih.rti) ----
+@nb.njit(cache=True)
+def startup_embed(ws, x):
+    """The start-up QP at the state x (nx,): the initial-state rows and the primal warm start
+    (:func:`embed`), the state's path violation and the QP's path weight kept, no predictor."""
+    fs = ws.fstate
+    fs[F_VIOLATION] = embed(ws, x)
+    fs[F_SOLVED_L1] = fs[F_W_PATH]
+    ws.pred.used[0] = 0
+
+
+@nb.njit(cache=True)
+def use_solution(ws, x, status, zhat, yhat):
+    """A start-up QP's outcome at the state x (nx,): with OSQP's ``status`` SOLVED the full step from
+    its scaled solution (zhat (n,), yhat (m,): OSQP's, or its polished form), else (or when that is not
+    finite) the fallback input, without a restart (rti_qih.rti, "Fallback").  True when applied."""
+    if status == SOLVED and _apply_solution(ws, zhat, yhat):
+        ws.istate[I_STATUS] = status
+        return True
+    _fall_back(ws, x, False)
+    return False
+
+
 @nb.njit(cache=True)
 def feedback(ws):
-    """Feedback phase at the measured state ``ws.x_in`` (nx,) (as RTIController.feedback): after a
+    """Feedback phase at the measured state ``ws.x_in`` (nx,) (rti_qih.rti, "Per sample"): after a
     presolve (and no switch to the recovery weights now) the predictor's point when it passes
     OSQP's termination test (rti_qih.predictor.predict) and, with the fine polytope, its terminal
     node stays in the carried cap (check_solution, the first check of _check_terminal; its projection
