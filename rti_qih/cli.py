@@ -137,7 +137,7 @@ def _terminal_choice(args) -> tuple[str, int | None]:
 def _factory(controller: str, config: str, solver: str, terminal: str, facets: int | None, tol: float,
              duration: float, presolve: bool = False, fine_grid: bool = True):
     """(ocp, make) for the robot example: ``make()`` builds a fresh controller whose records hold
-    every step of ``duration`` [s] (an RTI's ``make(compiled=False)``: with the Python phases).  Every timed closed loop gets a fresh controller, so its result
+    every step of ``duration`` [s] (an RTI's ``make(compiled=False)``: on OSQP's Python API).  Every timed closed loop gets a fresh controller, so its result
     equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in the process.
     A duration beyond what the closed loop records (with the plant's fine grid, or streamed:
     ``fine_grid=False``) is a CliError before anything is allocated."""
@@ -711,10 +711,10 @@ def build_parser() -> argparse.ArgumentParser:
     prof = _verb(sub, _cmd_profile, "profile", help="latency profile: percentiles, per-step breakdown, histogram and time-series PNGs",
                  description="Per-phase latency over the four Table 1 closed loops (or --x0) and the "
                              "per-step breakdown (linearisation kernel, QP data update, OSQP updates, OSQP "
-                             "solve as OSQP reports it, Python overhead). JSON keys: latency_us {prepare, "
+                             "solve as OSQP reports it, the rest; timed inside the compiled phases). JSON keys: latency_us {prepare, "
                              "feedback, total} x {p50, p90, p99, max}, breakdown_us {linearisation_kernel, "
                              "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
-                             "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
+                             "osqp_solve_call, other, total} x {p50, p90, p99, max, mean}, "
                              "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
                              "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, terminal_rows, "
                              "facets.")

@@ -24,7 +24,8 @@ Two backends drive the compiled phases: the wheel's extension (:class:`NativeQPS
 :class:`EmbeddedQPSolver`, ``backend = "native"``: no interrupt handlers, this machine's
 compiler, the wheel's results bit for bit).  Their hot-path functions are registered under names
 of their own (the native ones prefixed ``rtiq_native_``), so both coexist in one process; compiled
-code calls the one a solver handle ``(address, backend)`` names (:data:`WHEEL`, :data:`NATIVE`).
+code calls the one a solver handle ``(address, backend)`` names (:data:`WHEEL`, :data:`NATIVE`; a third,
+rti_qih.osqp_solver.PYTHON, is OSQP's Python API reached through a callback, where the C API is not usable).
 The native build has an ABI check of its own (:func:`native_problem`: ``sizeof`` / ``offsetof`` of
 every structure and field of the header, compiled into the library, against the ctypes layout,
 then the same round trip).  :func:`make_solver` picks the backend: native by default, the wheel's
@@ -46,10 +47,12 @@ import llvmlite.binding as llvm
 import numba as nb
 import numpy as np
 import osqp
+from llvmlite import ir
 from numba import types
 
 from rti_qih import osqp_build
-from rti_qih.osqp_solver import REALTIME_SETTINGS, SolveInfo, check_settings
+from rti_qih.osqp_solver import (OP_SOLVE, OP_UPDATE_BOUNDS, OP_UPDATE_MATRICES, OP_WARM_START, PYTHON,
+                                  REALTIME_SETTINGS, SolveInfo, check_settings)
 
 #: OSQP's index and value types this module (and the compiled calls below) is declared for.
 OSQP_INT, OSQP_FLOAT = ctypes.c_int32, ctypes.c_double
@@ -71,7 +74,8 @@ n_update_data_vec = types.ExternalFunction(NATIVE_NAMES[0], _i(_p, _p, _p, _p))
 n_update_data_mat = types.ExternalFunction(NATIVE_NAMES[1], _i(_p, _p, _p, _i, _p, _p, _i))
 n_warm_start = types.ExternalFunction(NATIVE_NAMES[2], _i(_p, _p, _p))
 n_solve = types.ExternalFunction(NATIVE_NAMES[3], _i(_p))
-#: Backends of a solver handle (address, backend).
+#: Backends of a solver handle (address, backend); PYTHON (rti_qih.osqp_solver.QPSolver, OSQP's Python
+#: API) is the third: its address is a callback's (rti_qih.osqp_solver.CALLBACK).
 WHEEL, NATIVE = 0, 1
 #: Environment variable selecting the backend of the compiled path: "native" (default) or "wheel".
 BACKEND_ENV = "RTI_QIH_OSQP_BACKEND"
@@ -668,7 +672,23 @@ def make_solver(P, q, A, l, u, settings: dict | None = None, backend: str | None
 
 
 # -- compiled calls (also used by the compiled RTI phases) ----------------------------------
-# solver: the handle (address, backend) of a NativeQPSolver (WHEEL) or an EmbeddedQPSolver (NATIVE)
+@nb.extending.intrinsic
+def _call_python(typingctx, address, op, a, b, c, d, e):
+    """int call(int op, intp a, b, c, d, e) at ``address`` (intp): a QPSolver's callback
+    (rti_qih.osqp_solver.CALLBACK), called by address (data, not a constant: the caller stays cached)."""
+    def codegen(context, builder, sig, args):
+        intp = context.get_value_type(types.intp)
+        fnty = ir.FunctionType(ir.IntType(32), [ir.IntType(32)] + [intp] * 5)
+        target = builder.inttoptr(context.cast(builder, args[0], sig.args[0], types.intp), fnty.as_pointer())
+        values = [context.cast(builder, args[1], sig.args[1], types.int32)]
+        values += [context.cast(builder, v, t, types.intp) for v, t in zip(args[2:], sig.args[2:])]
+        return builder.call(target, values)
+
+    return types.int32(address, op, a, b, c, d, e), codegen
+
+
+# solver: the handle (address, backend) of a NativeQPSolver (WHEEL), an EmbeddedQPSolver (NATIVE) or a
+# rti_qih.osqp_solver.QPSolver (PYTHON)
 @nb.njit(cache=True)
 def update_matrices(solver, Px, Ax, q, l, u):
     """New values of q, l, u and of P, A (same pattern): OSQP re-scales and refactorises."""
@@ -677,6 +697,9 @@ def update_matrices(solver, Px, Ax, q, l, u):
         n_update_data_vec(address, q.ctypes.data, l.ctypes.data, u.ctypes.data)
         return n_update_data_mat(address, Px.ctypes.data, 0, np.int32(Px.shape[0]), Ax.ctypes.data, 0,
                                  np.int32(Ax.shape[0]))
+    if backend == PYTHON:
+        return _call_python(address, OP_UPDATE_MATRICES, Px.ctypes.data, Ax.ctypes.data, q.ctypes.data,
+                            l.ctypes.data, u.ctypes.data)
     c_update_data_vec(address, q.ctypes.data, l.ctypes.data, u.ctypes.data)
     return c_update_data_mat(address, Px.ctypes.data, 0, np.int32(Px.shape[0]), Ax.ctypes.data, 0,
                              np.int32(Ax.shape[0]))
@@ -688,6 +711,8 @@ def update_bounds(solver, l, u):
     address, backend = solver
     if backend == NATIVE:
         return n_update_data_vec(address, 0, l.ctypes.data, u.ctypes.data)
+    if backend == PYTHON:
+        return _call_python(address, OP_UPDATE_BOUNDS, l.ctypes.data, u.ctypes.data, 0, 0, 0)
     return c_update_data_vec(address, 0, l.ctypes.data, u.ctypes.data)
 
 
@@ -697,6 +722,8 @@ def warm_start(solver, x, y):
     address, backend = solver
     if backend == NATIVE:
         return n_warm_start(address, x.ctypes.data, y.ctypes.data)
+    if backend == PYTHON:
+        return _call_python(address, OP_WARM_START, x.ctypes.data, y.ctypes.data, 0, 0, 0)
     return c_warm_start(address, x.ctypes.data, y.ctypes.data)
 
 
@@ -706,4 +733,6 @@ def solve(solver):
     address, backend = solver
     if backend == NATIVE:
         return n_solve(address)
+    if backend == PYTHON:
+        return _call_python(address, OP_SOLVE, 0, 0, 0, 0, 0)
     return c_solve(address)

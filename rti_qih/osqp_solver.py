@@ -1,8 +1,12 @@
 """OSQP 1.x wrapper for the per-step update/solve of the RTI QP, over OSQP's Python API.
 
-This is the Python implementation's solver (``RTIController(compiled=False)``, and the fallback
-when OSQP's C API cannot be driven directly); the compiled phases call the same C functions
-through rti_qih.osqp_native, which also provides these methods and the same settings.
+This is the solver of ``RTIController(compiled=False)`` and the fallback when OSQP's C API cannot
+be driven directly (rti_qih.osqp_native's ABI check).  The compiled phases (rti_qih.rti_phases)
+reach it through a callback (backend :data:`PYTHON`): :attr:`QPSolver.handle` holds the address
+of a ctypes callback into :meth:`QPSolver._call`, which the compiled code calls by address with
+the operation and the data's addresses (an address is data, not a constant: the compiled code
+stays cached; rti_qih.osqp_native's compiled calls), and the solution, status, iterations and
+settings the phases read are arrays of this object, as the C backends' views are.
 
 ``setup`` runs once with representative data; each step then calls one matrix-and-vector
 update (preparation phase: re-scaling and refactorisation happen here), one vector update
@@ -30,6 +34,7 @@ Real-time settings (each overridable):
 """
 from __future__ import annotations
 
+import ctypes
 from typing import NamedTuple
 
 import numpy as np
@@ -54,6 +59,14 @@ REALTIME_SETTINGS = {
 STATUS_NAMES = {int(s): s.name.replace("OSQP_", "").lower() for s in osqp.SolverStatus}
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 TIME_LIMIT_REACHED = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
+#: The backend of a QPSolver's handle (address, backend) (rti_qih.osqp_native has WHEEL and NATIVE).
+PYTHON = 2
+#: The callback the compiled calls reach a QPSolver through: int call(int op, intp a, b, c, d, e),
+#: the operations below with the addresses of their float64 arrays (unused ones 0); 0 on success.
+CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int32, ctypes.c_int32, *([ctypes.c_ssize_t] * 5))
+#: The callback's operations: update_matrices(Px, Ax, q, l, u), update_bounds(l, u),
+#: warm_start(x, y), solve().
+OP_UPDATE_MATRICES, OP_UPDATE_BOUNDS, OP_WARM_START, OP_SOLVE = range(4)
 
 
 #: Numeric OSQP settings and the open interval / lower bound they must lie in.
@@ -108,15 +121,43 @@ class QPSolver:
         self._solver = self._problem._solver
         self.n, self.m = P.shape[0], A.shape[0]
         self.nnz_P, self.nnz_A = P.nnz, A.nnz
+        # what the compiled phases read and write (as the C backends' views of OSQP's structures): the
+        # last compiled solve's solution x (n,), y (m,), status_val, iterations (1,) int32, solve_time
+        # (1,) [s]; the settings check_termination (1,) int32 (the authority: the solver follows it
+        # before each solve), eps_abs and eps_rel (1,) (kept equal to the settings)
+        self.x, self.y = np.zeros(self.n), np.zeros(self.m)
+        self.status_val, self.iterations = np.zeros(1, dtype=np.int32), np.zeros(1, dtype=np.int32)
+        self.solve_time = np.zeros(1)
+        self.check_termination = np.array([self.settings["check_termination"]], dtype=np.int32)
+        self.eps_abs = np.array([float(self.settings["eps_abs"])])
+        self.eps_rel = np.array([float(self.settings["eps_rel"])])
+        self.error: BaseException | None = None  # an exception raised inside a callback, kept for the caller
+        self._views: dict = {}
+        self._callback = CALLBACK(self._call)  # alive as long as this solver: compiled code holds its address
+        self.handle = (ctypes.cast(self._callback, ctypes.c_void_p).value, PYTHON)
 
     def current_settings(self, keys) -> dict:
         """The values OSQP currently uses for the named settings."""
+        self._follow_check_termination()
         return {k: getattr(self._problem.settings, k) for k in keys}
 
     def update_settings(self, **settings) -> None:
         """Change settings (e.g. time_limit [s], max_iter) between solves."""
+        self._follow_check_termination()
         self._problem.update_settings(**settings)
         self.settings.update(settings)
+        self._mirror_settings()
+
+    def _mirror_settings(self) -> None:
+        """The arrays the compiled phases read (check_termination, eps_abs, eps_rel) from the settings."""
+        self.check_termination[0] = self.settings["check_termination"]
+        self.eps_abs[0], self.eps_rel[0] = self.settings["eps_abs"], self.settings["eps_rel"]
+
+    def _follow_check_termination(self) -> None:
+        """OSQP's check_termination set to the array's (the compiled feedback sets it around a solve)."""
+        interval = int(self.check_termination[0])
+        if interval != self.settings["check_termination"]:
+            self._set_one("check_termination", interval)
 
     def update_matrices(self, Px: np.ndarray, Ax: np.ndarray, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:
         """New values of P, A (same pattern) and of q, l, u: OSQP re-scales and refactorises."""
@@ -138,6 +179,8 @@ class QPSolver:
         setattr(settings, key, value)
         self._solver.update_settings(settings)
         self.settings[key] = value
+        if key == "check_termination":
+            self.check_termination[0] = value
 
     @property
     def rho(self) -> float:
@@ -158,6 +201,7 @@ class QPSolver:
 
     def solve(self) -> SolveInfo:
         """Run ADMM from the warm start; the solution is read with :meth:`solution`."""
+        self._follow_check_termination()
         self._solver.solve()
         info = self._solver.info
         return SolveInfo(info.status_val, info.iter, info.solve_time)
@@ -166,3 +210,37 @@ class QPSolver:
         """(x (n,), y (m,)) of the last solve (copies)."""
         sol = self._solver.solution
         return sol.x, sol.y
+
+    def _vector(self, address: int, count: int) -> np.ndarray:
+        """The float64 array of ``count`` entries at ``address`` (the compiled caller's, alive during the call)."""
+        view = self._views.get((address, count))
+        if view is None:
+            view = self._views[address, count] = np.ctypeslib.as_array((ctypes.c_double * count).from_address(address))
+        return view
+
+    def _call(self, op: int, a: int, b: int, c: int, d: int, e: int) -> int:
+        """The callback of :attr:`handle` (:data:`CALLBACK`): one operation of the compiled phases on
+        the arrays at the given addresses; after a solve its solution, status, iterations and time
+        in the arrays the phases read.  An exception is kept in :attr:`error` (a ctypes callback
+        cannot raise into its caller), the status then OSQP's "unsolved"; returns -1."""
+        try:
+            n, m = self.n, self.m
+            if op == OP_SOLVE:
+                info = self.solve()
+                x, y = self.solution()
+                self.x[:], self.y[:] = x, y
+                self.status_val[0], self.iterations[0], self.solve_time[0] = info
+            elif op == OP_WARM_START:
+                self.warm_start(self._vector(a, n), self._vector(b, m))
+            elif op == OP_UPDATE_BOUNDS:
+                self.update_bounds(self._vector(a, m), self._vector(b, m))
+            elif op == OP_UPDATE_MATRICES:
+                self.update_matrices(self._vector(a, self.nnz_P), self._vector(b, self.nnz_A), self._vector(c, n),
+                                     self._vector(d, m), self._vector(e, m))
+            else:
+                raise ValueError(f"op: expected one of 0-3, got {op}")
+            return 0
+        except BaseException as exc:  # kept for the caller: nothing may propagate through C
+            self.error = exc
+            self.status_val[0] = int(osqp.SolverStatus.OSQP_UNSOLVED)
+            return -1

@@ -2,7 +2,7 @@
 
 The QP OSQP solves is the scaled one of rti_qih.qp (min 1/2 z'Pz + q'z, l <= Az <= u; P upper
 triangular CSC, A CSC); between the preparation's presolve at the predicted state and the feedback
-only the bounds of the nx initial-state rows change (l = u there, rti.py ``_embed_state``).
+only the bounds of the nx initial-state rows change (l = u there, rti_phases.embed).
 
 :func:`setup` (in the preparation, after a solved presolve (z*, y*)) takes the active set: every
 equality row, and each inequality row whose dual exceeds ACTIVE_DUAL_TOL in magnitude, at the bound
@@ -48,7 +48,7 @@ fails is discarded (the feedback continues ADMM from the presolve's iterates, as
 predictor).
 
 All work arrays live in a :class:`Predictor` structref (no allocation per step); the compiled
-phases (rti_qih.rti_phases), the Python path (rti_qih.rti) call these kernels, and the C export
+phases (rti_qih.rti_phases) call these kernels, and the C export
 (codegen/templates/c/rti.c) repeats their operations in the same order (bit-identical results).
 """
 from __future__ import annotations

@@ -2,36 +2,33 @@
 active constraints, and the histogram / time-series plots.
 
 Two passes over the same closed loops (fresh controller per loop, after a warm-up loop that
-excludes Numba compilation):
+excludes Numba compilation), both on the compiled phases users run:
 
   timed pass         unmodified controller: prepare / feedback / total per step (``latency_us``).
-  instrumented pass  the pieces of each step timed by wrapping them on the controller instance
-                     (``time.perf_counter_ns`` around each call): ``breakdown_us``.  This pass
-                     runs the Python implementation of the phases (over the same OSQP solver):
-                     the compiled phases (the default, rti_qih.rti_phases) have no separate
-                     pieces to wrap, so its totals are those of the Python implementation.
+  instrumented pass  the same controller with the phases timing their pieces from inside
+                     (RTIController.time_pieces: C clock reads around the model's kernel, the QP write
+                     and OSQP's calls, rti_qih.rti_phases P_*): ``breakdown_us``.
 
 Breakdown pieces (per step, us; each with p50 / p90 / p99 / max and mean; the means add up to
 ``total``):
 
-  linearisation_kernel     IntervalLinearisation.evaluate (RK4 + sensitivities + cost, one kernel)
-  qp_data_update           the rest of writing the QP values (terminal cost, write_qp_values) and
-                           scaling them (scale_qp_values)
-  osqp_update_matrices     OSQP's update of P, A, q, l, u (prepare: its refactorisation)
+  linearisation_kernel     the model's linearisation kernel (RK4 + sensitivities + cost, one kernel)
+  qp_data_update           the rest of writing the QP values (terminal cost, the fine polytope's facet
+                           selection, write_qp_values with its scaling)
+  osqp_update_matrices     OSQP's updates of P, A, q, l, u (prepare: its refactorisation; a switch to
+                           the recovery weights or a reselection of facets adds one)
   osqp_update_bounds       OSQP's updates of l, u and the warm starts (the prepare's presolve and
                            the feedback)
   osqp_solve               the solve time as OSQP reports it (``info.solve_time``), summed over
-                           the step's solves (presolve and feedback)
-  osqp_solve_call          wall time of the solve calls minus OSQP's own solve time (the extension
-                           call and reading its info)
-  python_overhead          total minus all the above minus the instrumentation's own cost: the
-                           controller's Python code and its small kernels (shift, state embedding,
-                           full step, records)
-  total                    prepare + feedback of the instrumented step, instrumentation removed
+                           the step's solves (presolve, feedback, reselections)
+  osqp_solve_call          wall time of the solve calls minus OSQP's own solve time
+  other                    total minus all the above minus the instrumentation's own cost: the rest of
+                           the compiled phases (shift, state embedding, predictor, full step, record)
+                           and the Python call into them
+  total                    prepare + feedback of the instrumented step as recorded, instrumentation removed
 
-The instrumentation's cost is calibrated by wrapping a no-op the same way (``instrumentation_us``
-per step, removed from python_overhead and total); the instrumented pass's totals therefore differ
-from the timed pass's by the Python implementation's extra cost and noise only.  Active constraints
+The instrumentation's cost is the step's clock reads times the cost of one read, measured in a
+compiled loop (``instrumentation_us`` per step, removed from other and total).  Active constraints
 per step (:func:`active_names`): input at a bound (within 1e-3 of its range), path bound touched on
 the plant's fine grid during the sample (within 1e-3 of its range; no such flags when nh = 0),
 terminal row active (predicted terminal level E(x_N) >= alpha
@@ -39,7 +36,6 @@ terminal row active (predicted terminal level E(x_N) >= alpha
 """
 from __future__ import annotations
 
-import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,18 +46,17 @@ from matplotlib.figure import Figure
 from rti_qih.closed_loop import ClosedLoopResult, simulate
 from rti_qih.latency import PERCENTILE_KEYS, percentiles_us, phase_latency_us
 from rti_qih.ocp import OCP
+from rti_qih import rti_phases
 from rti_qih.rti import RTIController
 
 #: Breakdown pieces in order (see the module docstring).
 PIECES = ("linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds", "osqp_solve",
-          "osqp_solve_call", "python_overhead", "total")
+          "osqp_solve_call", "other", "total")
 #: Keys of :meth:`Profile.to_json`.
 JSON_KEYS = ("latency_us", "breakdown_us", "osqp_iterations", "status_counts", "active_constraint_steps", "steps",
              "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note")
 #: Relative tolerance of the active-constraint flags.
 ACTIVE_TOL = 1e-3
-#: Indices of the raw timers.
-_EVAL, _WRITE, _UPDM, _UPDB, _WARM, _SOLVE = range(6)
 
 
 def active_names(model) -> tuple[str, ...]:
@@ -122,113 +117,39 @@ class Profile:
             "controller": self.controller, "config": self.config, "N": o.N, "M": o.M, "delta": o.delta,
             "plots": plots or {},
             "note": "latency_us: timed pass, unmodified controller; breakdown_us: instrumented pass (pieces timed "
-                    "by wrapping), instrumentation cost removed; both after a warm-up closed loop",
+                    "inside the compiled phases), instrumentation cost removed; both after a warm-up closed loop",
         }
 
 
-class _Timers:
-    """Wraps the pieces of one controller's step on the instance; accumulates ns per step.
-
-    clock: the timer read around each wrapped call [ns] (time.perf_counter_ns; a test injects a fake one)."""
-
-    def __init__(self, ctrl: RTIController, clock=time.perf_counter_ns):
-        self.acc = [0] * 6
-        self.calls = [0] * 6
-        self.solve_own = [0.0]  # [ns], OSQP's own solve times of the step's solves
-        acc, calls, own = self.acc, self.calls, self.solve_own
-        solver, lin = ctrl.solver, ctrl.lin
-        if ctrl.compiled:  # the compiled phases (rti_qih.rti_phases) run every piece inside one call
-            raise ValueError("ctrl: expected a controller with the Python phases (compiled=False), whose pieces "
-                             "are separate calls")
-
-        def wrap(fn, idx):
-            def timed(*a):
-                t = clock()
-                r = fn(*a)
-                acc[idx] += clock() - t
-                calls[idx] += 1
-                if idx == _SOLVE:
-                    own[0] += r.solve_time_s * 1e9
-                return r
-            return timed
-
-        lin.evaluate = wrap(lin.evaluate, _EVAL)
-        ctrl._linearise = wrap(ctrl._linearise, _WRITE)
-        solver.update_matrices = wrap(solver.update_matrices, _UPDM)
-        solver.update_bounds = wrap(solver.update_bounds, _UPDB)
-        solver.warm_start = wrap(solver.warm_start, _WARM)
-        solver.solve = wrap(solver.solve, _SOLVE)
-
-    def clear(self) -> None:
-        for i in range(6):
-            self.acc[i] = 0
-            self.calls[i] = 0
-        self.solve_own[0] = 0.0
-
-
-def _wrapper_cost_ns(samples: int = 20000) -> tuple[float, float]:
-    """(extra wall time a wrapped call costs, the part of it inside the wrapper's own window) [ns],
-    medians of a no-op wrapped as :class:`_Timers` does."""
-    acc, clock = [0], time.perf_counter_ns
-
-    def noop():
-        return None
-
-    def timed():
-        t = clock()
-        r = noop()
-        acc[0] += clock() - t
-        return r
-
-    def median_ns(fn):
-        out = np.empty(samples)
-        for i in range(samples):
-            a = clock()
-            fn()
-            out[i] = clock() - a
-        return float(np.median(out))
-
-    median_ns(timed)
-    plain, wrapped = median_ns(noop), median_ns(timed)
-    acc[0] = 0
-    for _ in range(samples):
-        timed()
-    inside = acc[0] / samples - plain
-    return max(wrapped - plain, 0.0), max(inside, 0.0)
-
-
 class _Instrumented:
-    """Controller protocol for simulate(): steps the wrapped controller, stores the breakdown per step.
+    """Controller protocol for simulate(): steps a controller whose phases time their pieces
+    (RTIController.time_pieces), stores the breakdown per step (K rows of PIECES) [ns].
 
-    wrap_total, wrap_inside: :func:`_wrapper_cost_ns` [ns]; clock: the pieces' timer (:class:`_Timers`)."""
+    read_ns: the cost of one clock read [ns] (rti_phases.clock_read_ns), removed per read taken."""
 
-    def __init__(self, ctrl: RTIController, K: int, wrap_total: float, wrap_inside: float,
-                 clock=time.perf_counter_ns):
-        self.ctrl, self.timers = ctrl, _Timers(ctrl, clock)
+    def __init__(self, ctrl: RTIController, K: int, read_ns: float):
+        self.ctrl, self.pieces = ctrl, ctrl.time_pieces(True)
         self.rows = np.zeros((K, len(PIECES)))
+        self.reads = np.zeros(K)
         self.k = 0
-        self.wrap_total, self.wrap_inside = wrap_total, wrap_inside
+        self.read_ns = read_ns
 
     def reset(self, x0):
         self.k = 0
         return self.ctrl.reset(x0)
 
     def step(self, x):
-        self.timers.clear()
+        p = self.pieces
+        p[:] = 0
         u = self.ctrl.step(x)
-        a, n, rec = self.timers.acc, self.timers.calls, self.ctrl.records
+        rec = self.ctrl.records
         i = (rec.count - 1) % rec.capacity
-        total = float(rec.prepare_ns[i] + rec.feedback_ns[i])
-        own = self.timers.solve_own[0]
-        wt, wi = self.wrap_total, self.wrap_inside
-        lin = a[_EVAL] - n[_EVAL] * wi
-        data = a[_WRITE] - n[_WRITE] * (wi + wt) - lin  # _linearise holds the wrapped evaluate
-        updm = a[_UPDM] - n[_UPDM] * wi
-        updb = a[_UPDB] + a[_WARM] - (n[_UPDB] + n[_WARM]) * wi
-        call = a[_SOLVE] - n[_SOLVE] * wi - own
-        total -= sum(n) * wt
-        python = total - (lin + data + updm + updb + own + call)
-        self.rows[self.k] = (lin, data, updm, updb, own, call, python, total)
+        reads = float(p[rti_phases.P_CLOCK_READS])
+        total = float(rec.prepare_ns[i] + rec.feedback_ns[i]) - reads * self.read_ns
+        timed = [float(p[j]) for j in (rti_phases.P_LINEARISE, rti_phases.P_QP_DATA, rti_phases.P_UPDATE_MATRICES,
+                                        rti_phases.P_UPDATE_BOUNDS, rti_phases.P_SOLVE_OWN, rti_phases.P_SOLVE_CALL)]
+        self.rows[self.k] = (*timed, total - sum(timed), total)
+        self.reads[self.k] = reads
         self.k += 1
         return u
 
@@ -255,28 +176,27 @@ def profile_closed_loops(ocp: OCP, make, states, labels=None, duration: float = 
                          config: str = "realtime") -> Profile:
     """Profile closed loops of ``duration`` [s] from each state of ``states`` (n, nx).
 
-    make(compiled=None): a fresh RTIController of ``ocp`` (records holding a whole loop); the
-    instrumented passes call ``make(compiled=False)``, the Python phases, whose pieces are separate
-    calls (bit-identical to the compiled ones).  The first state's loop runs once untimed first
-    (warm-up)."""
+    make(): a fresh RTIController of ``ocp`` (records holding a whole loop), for the timed and the
+    instrumented passes alike.  The first state's loop runs once untimed first (warm-up)."""
     states = np.atleast_2d(np.asarray(states, dtype=float))
     labels = labels or [f"x0[{i}]" for i in range(len(states))]
     K = int(round(duration / ocp.delta))
     simulate(make(), ocp, states[0], duration)  # warm-up
-    warm = _Instrumented(make(compiled=False), K, 0.0, 0.0)
-    simulate(warm, ocp, states[0], min(duration, 5 * ocp.delta))
-    wrap_total, wrap_inside = _wrapper_cost_ns()
-    loops = []
+    warm = make()
+    simulate(_Instrumented(warm, K, 0.0), ocp, states[0], min(duration, 5 * ocp.delta))
+    read_ns = rti_phases.clock_read_ns()
+    loops, reads = [], []
     for label, x0 in zip(labels, states):
         ctrl = make()
         res = simulate(ctrl, ocp, x0, duration)
         rec = ctrl.records
         active = _active_flags(ctrl, ocp, res)
-        inst = _Instrumented(make(compiled=False), K, wrap_total, wrap_inside)
+        inst = _Instrumented(make(), K, read_ns)
         simulate(inst, ocp, x0, duration)
+        reads.append(inst.reads)
         loops.append(LoopProfile(label, res, rec.view("prepare_ns").copy(), rec.view("feedback_ns").copy(),
                                  rec.view("iterations").copy(), rec.status_names(), active, inst.rows))
-    return Profile(controller, config, ocp, loops, 7 * wrap_total)
+    return Profile(controller, config, ocp, loops, float(np.mean(np.concatenate(reads))) * read_ns)
 
 
 # -- plots -----------------------------------------------------------------------------------

@@ -21,11 +21,11 @@ Per sample:
                 apply the full step; returns the first input.
   step(x)       both.
 
-By default each phase is one compiled call (rti_qih.rti_phases) on a workspace over this
-controller's arrays, calling OSQP's C API (rti_qih.osqp_native); the methods below are the Python
-implementation of the same phases (``compiled=False``, the fallback when OSQP's ABI check fails, and
-the start-up), with the same results bit for bit.  The controller's scalar state lives in two state
-vectors (``_fstate``, ``_istate``) shared by both.
+Each phase is one compiled call (rti_qih.rti_phases) on a workspace over this controller's
+arrays, calling OSQP's C API (rti_qih.osqp_native) or, with ``compiled=False`` and where OSQP's ABI
+check fails, OSQP's Python API through a callback (rti_qih.osqp_solver); the start-up SQP below runs
+on pieces of the same compiled phases.  The controller's scalar state lives in two state vectors
+(``_fstate``, ``_istate``) shared with them.
 
 Fallback (docs/design.md §2): when OSQP does not report ``solved`` (iteration or time limit, inaccurate,
 infeasible, non-convex) or its solution is not finite, the applied input is the first input of
@@ -93,20 +93,16 @@ import numba as nb
 import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
-from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehearsal, carry_facets, check_solution,
-                                   enforced_facets, facet_multiplier, fine_polytope, inside_by_model, radial_row,
-                                   relax_far_facets, relaxed, select_facets)
+from rti_qih.fine_polytope import FinePolytope, fine_polytope
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
 from rti_qih.options import RTIOptions, options_from
-from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, TIME_LIMIT_REACHED, QPSolver, SolveInfo
+from rti_qih.osqp_solver import SOLVED, STATUS_NAMES, QPSolver, SolveInfo
 from rti_qih.rti_phases import (F_LEVEL, F_MU, F_PROJECTION, F_SLACK, F_SOLVED_L1, F_TERM_NORM, F_VIOLATION,
-                                F_W_PATH, F_W_TERM, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS, I_PRESOLVED,
-                                I_CONVERGED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STARTUP,
-                                I_STATUS, I_STEPS, N_FSTATE, N_ISTATE, NOT_A_VECTOR, rehearsed_step, rehearsed_warm_start,
-                                shift_warm_start)
-from rti_qih.qp import (OSQP_INFTY, QPLayout, QPScaling, appended_stage_duals, write_qp_values, write_slack_weights,
-                        write_terminal_rows)
+                                F_W_PATH, F_W_TERM, I_CONVERGED, I_HAS_PLAN, I_PREPARE_NS, I_PRESOLVE_ITERATIONS,
+                                I_PRESOLVED, I_REHEARSED, I_RESELECTIONS, I_SAME_FACETS, I_SHIFT_PENDING, I_STARTUP,
+                                I_PROFILE, I_STATUS, I_STEPS, N_FSTATE, N_ISTATE, N_PIECES, NOT_A_VECTOR)
+from rti_qih.qp import OSQP_INFTY, QPLayout, QPScaling
 from rti_qih.validation import as_finite_array, positive_int
 
 if TYPE_CHECKING:
@@ -127,61 +123,6 @@ FALLBACK_TERMINAL_LAW = "fallback_terminal_law"
 #: (module docstring, "Start-up rehearsal"): the first shifted steps' single QP is where the RTI lags the
 #: moving optimum most.
 DEFAULT_CONVERGED_STEPS = 2
-
-
-@nb.njit(cache=True)
-def _embed_state(x, x0bar, E_x0, D_x0, l_s, u_s, z_ws, h1, Jh1, h_min, h_max):
-    """Initial-state rows dx_0 = x - xbar_0 (scaled bounds l_s = u_s) and the primal warm start.
-
-    Returns the largest violation of the path bounds one integration step after x with the
-    planned input, to first order: h1 + Jh1[:, :nx] (x - xbar_0) with h1 (nh,), Jh1 (nh, nw) the
-    path functions and their Jacobian at grid point 1 of the linearisation (a violation the input
-    cannot prevent: the module docstring, "Recovery")."""
-    nx = x.shape[0]
-    for i in range(nx):
-        d = x[i] - x0bar[i]
-        l_s[i] = d * E_x0[i]
-        u_s[i] = l_s[i]
-        z_ws[i] = d / D_x0[i]
-    violation = 0.0
-    for i in range(h1.shape[0]):
-        v = h1[i]
-        for j in range(nx):
-            v += Jh1[i, j] * (x[j] - x0bar[j])
-        violation = max(violation, v - h_max[i], h_min[i] - v)
-    return violation
-
-
-@nb.njit(cache=True)
-def _apply_step(zhat, D, xs, us, u_min, u_max, u_apply, inv_path_l1, inv_term_l1, z_ws):
-    """Full step: xs, us += D zhat (unscaled); u_apply = us[0] clipped to U; the slacks of zhat
-    into the primal warm start z_ws (absolute values, unlike the trajectory deviations).
-
-    Returns (largest slack in constraint units, largest move of the input into U); the slack
-    variables are the path slacks (weight 1/inv_path_l1) then the terminal one."""
-    N, nx, nu = us.shape[0], xs.shape[1], us.shape[1]
-    nw = nx + nu
-    for k in range(N):
-        for i in range(nx):
-            xs[k, i] += zhat[k * nw + i] * D[k * nw + i]
-        for j in range(nu):
-            us[k, j] += zhat[k * nw + nx + j] * D[k * nw + nx + j]
-    c0 = N * nw
-    for i in range(nx):
-        xs[N, i] += zhat[c0 + i] * D[c0 + i]
-    slack = 0.0
-    for s in range(c0 + nx, zhat.shape[0] - 1):
-        slack = max(slack, zhat[s] * D[s] * inv_path_l1)
-        z_ws[s] = zhat[s]
-    last = zhat.shape[0] - 1
-    z_ws[last] = zhat[last]
-    slack = max(slack, zhat[last] * D[last] * inv_term_l1)
-    projection = 0.0
-    for j in range(nu):
-        v = min(max(us[0, j], u_min[j]), u_max[j])
-        projection = max(projection, abs(v - us[0, j]))
-        u_apply[j] = v
-    return slack, projection
 
 
 class StepRecords:
@@ -309,9 +250,9 @@ def _terminal_set(ocp: OCP, options: RTIOptions):
 
 
 class _Entries:
-    """The compiled phases' entry points (rti_qih.rti_phases, "entry points"; None on the Python path)
-    with the workspace's address and the output the next feedback writes into (allocated by prepare(),
-    before the state arrives; None when there is none).  One small object, so that the per-step
+    """The compiled phases' entry points (rti_qih.rti_phases, "entry points"; feedback_out and step None
+    where they do not apply) with the workspace's address and the output the next feedback writes into
+    (allocated by prepare(), before the state arrives; None when there is none).  One small object, so that the per-step
     Python work reads one cache line instead of five entries of the controller's attribute
     dictionary, which is cold between two samples."""
 
@@ -321,6 +262,31 @@ class _Entries:
         self.address, self.prepare, self.feedback, self.feedback_out, self.step = 0, None, None, None, None
         self.u, self.clock = None, False
         self.raw = False  # the entries take the state as an ObjectAddress and check it themselves
+
+
+class _NoSolver:
+    """The solver fields of a workspace made before the solver (RTIController._workspace): arrays of
+    the types a solver's views have, a handle no phase calls."""
+
+    def __init__(self, n: int, m: int):
+        self.handle = (0, osqp_native.WHEEL)
+        self.x, self.y = np.zeros(n), np.zeros(m)
+        self.status_val, self.iterations = np.zeros(1, dtype=np.int32), np.zeros(1, dtype=np.int32)
+        self.solve_time, self.eps_abs, self.eps_rel = np.zeros(1), np.zeros(1), np.zeros(1)
+        self.check_termination = np.zeros(1, dtype=np.int32)
+
+
+def _raising(entry, solver: QPSolver):
+    """The compiled entry ``entry`` raising, after its call, the exception the QPSolver's callback kept
+    (rti_qih.osqp_solver.QPSolver._call: nothing can propagate through the compiled code)."""
+    def call(*args):
+        code = entry(*args)
+        if solver.error is not None:
+            error, solver.error = solver.error, None
+            raise error
+        return code
+
+    return call
 
 
 class _Slot:
@@ -416,7 +382,7 @@ class RTIController:
         self._sel_x, self._sel_y, self._sel_ids = np.zeros(nx), np.zeros(nx), np.zeros(lay.nf, dtype=np.int64)
         self._top_id, self._top_H, self._top_h = np.zeros(1, dtype=np.int64), np.zeros((1, nx)), np.zeros(1)
         self._check_work = np.zeros(nx + 3)
-        self._check_z, self._check_y = np.zeros(lay.n), np.zeros(lay.m)  # the solution checked (compiled path)
+        self._check_z, self._check_y = np.zeros(lay.n), np.zeros(lay.m)  # the solution checked
         # the start-up rehearsal's solution of each rehearsed step: plan, scaled duals and primal (slacks), facets
         R = self.rehearsal_steps
         self._reh_xs, self._reh_us = np.zeros((R, N + 1, nx)), np.zeros((R, N, nu))
@@ -433,6 +399,7 @@ class RTIController:
         self.records = StepRecords(opts.record_capacity, nx)
         self.startup: StartupReport | None = None
         self._fstate, self._istate = np.zeros(N_FSTATE), np.zeros(N_ISTATE, dtype=np.int64)
+        self._pieces = np.zeros(N_PIECES, dtype=np.int64)  # the phases' pieces timed [ns] (time_pieces)
         self._exact_weights = np.array([ocp.slack_l1, ocp.terminal_slack_l1], dtype=float)
         self._recovery_weights = np.minimum(ocp.recovery_slack_l1, self._exact_weights)
         self._weights = self._fstate[F_W_PATH:F_W_TERM + 1]  # L1 weights in use (start-up homotopy, recovery)
@@ -445,15 +412,8 @@ class RTIController:
         # scaling factors: identity for the first (representative) linearisation, then frozen
         self._P_factor, self._A_factor = np.ones_like(self.Px), np.ones_like(self.Ax)
         self._q_factor, self._E_row = np.ones(lay.n), np.ones(lay.m)
-        lin, o = self.lin, ocp
-        self._write_args = (lin.Ssub, lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, self.us, self.xs[o.N], self.dE,
-                            self.HE, o.terminal.alpha, lay.grid, lay.critical_path_rows, o.u_min, o.u_max, o.h_min,
-                            o.h_max, self.H_poly, self.h_poly, lay.linearised_ellipsoid, o.slack_l2,
-                            o.terminal_slack_l2, lay.pos_dynA,
-                            lay.pos_dynB, lay.pos_path, lay.pos_path_s, lay.pos_Pblk, lay.pos_Pterm, lay.pos_Pslack,
-                            lay.pos_term, lay.pos_term_s, lay.row_dyn, lay.row_in, lay.row_path, lay.row_term,
-                            lay.col_s0, self.Px, self.Ax, self.q, self.l, self.u, self._P_factor, self._A_factor,
-                            self._q_factor, self._E_row, self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
+        kern = self._kernels()
+        self._ws = self._workspace(kern, None)  # for the linearisations that set the scaling (no solver yet)
         self._linearise()
         if lay.linearised_ellipsoid or lay.fine_polytope:  # a unit normal represents the (normalised) rows
             self.Ax[lay.pos_term] = 1.0 / math.sqrt(nx)
@@ -473,60 +433,58 @@ class RTIController:
         if problem is not None:
             warnings.warn(f"rti_qih: OSQP's C API not usable ({problem}); using OSQP's Python API (slower)",
                           RuntimeWarning, stacklevel=2)
-        if compiled is False or problem is not None:
+        if compiled is False or problem is not None:  # OSQP's Python API, which the phases reach by a callback
             self.solver = QPSolver(P, self.q_s, A, self.l_s, self.u_s, settings)
-            eps = (np.zeros(1), np.zeros(1))  # OSQP's tolerances, copied from its settings by _prepare
         else:
             self.solver = osqp_native.make_solver(P, self.q_s, A, self.l_s, self.u_s, settings, opts.osqp_backend)
-            eps = (self.solver.eps_abs, self.solver.eps_rel)  # views of its live settings
-        # the presolve's tangential predictor (rti_qih.predictor): its arrays, and the struct over them
-        # (which borrows the arrays: rti_phases.new_struct)
-        self._pred_arrays = predictor.predictor_values(lay, *eps)
+        # the presolve's tangential predictor (rti_qih.predictor): its arrays (OSQP's tolerances: the
+        # solver's (1,) arrays), and the struct over them (which borrows the arrays: rti_phases.new_struct)
+        self._pred_arrays = predictor.predictor_values(lay, self.solver.eps_abs, self.solver.eps_rel)
         self._pred = rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS, self._pred_arrays)
-        self._ws = None if isinstance(self.solver, QPSolver) else self._workspace()
+        self._ws = self._workspace(kern, self.solver)
+        # the phases' compiled entry points: no dispatch on every call (about 0.5 us) and the workspace by
+        # address, x borrowed, timed inside (rti_phases, "entry points")
         self._entries = e = _Entries()
-        if self._ws is not None:  # the phases' compiled entry points: no dispatch on every call (about 0.5 us)
-            # and the workspace by address, x borrowed, timed inside (rti_phases, "entry points")
-            ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
-            e.address = rti_phases.workspace_address(self._ws)
-            e.clock = _ENTRY_CLOCK  # the compiled entry points time themselves
-            t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
-            vector = rti_phases.BorrowedVector()
-            # the state: any object by address, checked inside, where NumPy's layout is confirmed
-            e.raw = rti_phases.vector_abi() is not None
-            state = rti_phases.ObjectAddress() if e.raw else vector
-            e.prepare = rti_phases.prepare_at.compile((ref, vector, t0_type))
-            e.feedback = rti_phases.feedback_at.compile((ref, state, vector, t0_type))
-            if _ENTRY_CLOCK:  # feedback()'s fast path: the output prepare() handed over
-                e.feedback_out = rti_phases.feedback_out_at.compile((ref, state, nb.types.int64))
-            own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
-            if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
-                e.step = rti_phases.step_at.compile((ref, state, vector, t0_type))
+        ref = rti_phases.WorkspaceAt(nb.typeof(self._ws))
+        e.address = rti_phases.workspace_address(self._ws)
+        e.clock = _ENTRY_CLOCK  # the compiled entry points time themselves
+        t0_type = nb.types.int64 if _ENTRY_CLOCK else nb.types.none
+        vector = rti_phases.BorrowedVector()
+        # the state: any object by address, checked inside, where NumPy's layout is confirmed
+        e.raw = rti_phases.vector_abi() is not None
+        state = rti_phases.ObjectAddress() if e.raw else vector
+        e.prepare = rti_phases.prepare_at.compile((ref, vector, t0_type))
+        e.feedback = rti_phases.feedback_at.compile((ref, state, vector, t0_type))
+        if _ENTRY_CLOCK:  # feedback()'s fast path: the output prepare() handed over
+            e.feedback_out = rti_phases.feedback_out_at.compile((ref, state, nb.types.int64))
+        own_phases = type(self).prepare is RTIController.prepare and type(self).feedback is RTIController.feedback
+        if own_phases and _ENTRY_CLOCK:  # step() as one call (a subclass's phases are called)
+            e.step = rti_phases.step_at.compile((ref, state, vector, t0_type))
+        if isinstance(self.solver, QPSolver):  # an exception inside its callback is raised after the call
+            for name in ("prepare", "feedback", "feedback_out", "step"):
+                if getattr(e, name) is not None:
+                    setattr(e, name, _raising(getattr(e, name), self.solver))
         self._feedback_ns = self.records.feedback_ns  # the feedback's own record slot (no attribute chain)
 
     @property
     def osqp_backend(self) -> str:
         """Which OSQP runs the QPs: "native" (OSQP's embedded sources built on this machine,
         rti_qih.osqp_build), "wheel" (the osqp wheel's extension, through its C API) or "python"
-        (OSQP's Python API: the Python implementation)."""
+        (OSQP's Python API, reached from the compiled phases through a callback)."""
         return self.solver.backend
 
     @property
     def compiled(self) -> bool:
-        """True when each phase runs as one compiled call over OSQP's C API (rti_qih.rti_phases)."""
-        return self._ws is not None
+        """True when the compiled phases (rti_qih.rti_phases) call OSQP's C API (False: OSQP's Python API,
+        through a callback)."""
+        return not isinstance(self.solver, QPSolver)
 
-    def _workspace(self):
-        """The compiled phases' workspace over this controller's arrays and state vectors."""
-        o, lay, lin, sc, m, s, rec = self.ocp, self.layout, self.lin, self.scaling, self.model, self.solver, self.records
+    def _kernels(self):
+        """The model's kernels as the compiled phases call them (rti_phases.make_kernels), with the
+        scratch array they share (``self._work``)."""
+        o, lin, m = self.ocp, self.lin, self.model
         kind, h, M = int(self.kind), float(o.h), int(o.M)
-        work = np.zeros(m.kernels.WORK)
-        if self.fine is not None:
-            geometry, igeometry = self.fine.geometry, self.fine.igeometry
-        else:  # never read: empty arrays of the same (read-only) types
-            geometry, igeometry = np.zeros(0), np.zeros(0, dtype=np.int64)
-            geometry.setflags(write=False)
-            igeometry.setflags(write=False)
+        self._work = work = np.zeros(m.kernels.WORK)
         arg_types = {
             "linearize_all_work": (self.xs, self.us, m.p, h, M, kind, lin.W, lin.w_diag, lin.xsub, lin.Ssub, lin.q,
                                    lin.g, lin.H, lin.hsub, lin.Jhsub, lin.defects, work),
@@ -538,7 +496,29 @@ class RTIController:
             "terminal_law_work": (kind, self.xs[0], self.K, m.p, self.u_law, work),
         }
         arg_types = {name: tuple(nb.typeof(a) for a in args) for name, args in arg_types.items()}
-        kern = rti_phases.make_kernels(m.kernels, arg_types)
+        return rti_phases.make_kernels(m.kernels, arg_types)
+
+    def _workspace(self, kern, s):
+        """The compiled phases' workspace over this controller's arrays and state vectors, its kernels
+        ``kern`` and the solver ``s``; with s None (before the solver and the scaling exist) a workspace for
+        :meth:`_linearise` only, the solver's and the scaling's fields placeholders of the same types."""
+        o, lay, lin, m, rec = self.ocp, self.layout, self.lin, self.model, self.records
+        kind, h, M, work = int(self.kind), float(o.h), int(o.M), self._work
+        if s is None:
+            nx = m.nx
+            s = _NoSolver(lay.n, lay.m)
+            D, c, E_x0, D_x0, ratio, pred = np.ones(lay.n), 1.0, np.ones(nx), np.ones(nx), np.ones(lay.m), \
+                rti_phases.new_struct(predictor.PredictorType, predictor.FIELDS,
+                                      predictor.predictor_values(lay, s.eps_abs, s.eps_rel))
+        else:
+            sc = self.scaling
+            D, c, E_x0, D_x0, ratio, pred = sc.D, float(sc.c), self.E_x0, self.D_x0, self.dual_shift_ratio, self._pred
+        if self.fine is not None:
+            geometry, igeometry = self.fine.geometry, self.fine.igeometry
+        else:  # never read: empty arrays of the same (read-only) types
+            geometry, igeometry = np.zeros(0), np.zeros(0, dtype=np.int64)
+            geometry.setflags(write=False)
+            igeometry.setflags(write=False)
         values = {
             "kern": kern, "solver": s.handle, "sol_x": s.x, "sol_y": s.y, "osqp_status": s.status_val,
             "osqp_iter": s.iterations, "osqp_time": s.solve_time, "check_termination": s.check_termination,
@@ -565,8 +545,8 @@ class RTIController:
             "Px": self.Px, "Ax": self.Ax, "q": self.q, "l": self.l, "u": self.u, "P_factor": self._P_factor,
             "A_factor": self._A_factor, "q_factor": self._q_factor, "E_row": self._E_row, "Px_s": self.Px_s,
             "Ax_s": self.Ax_s, "q_s": self.q_s, "l_s": self.l_s, "u_s": self.u_s, "H_poly": self.H_poly,
-            "h_poly": self.h_poly, "D": sc.D, "c": float(sc.c), "E_x0": self.E_x0, "D_x0": self.D_x0,
-            "dual_shift_ratio": self.dual_shift_ratio, "z_ws": self.z_ws, "y": self.y, "y_ws": self.y_ws,
+            "h_poly": self.h_poly, "D": D, "c": c, "E_x0": E_x0, "D_x0": D_x0,
+            "dual_shift_ratio": ratio, "z_ws": self.z_ws, "y": self.y, "y_ws": self.y_ws,
             "fstate": self._fstate, "istate": self._istate, "fine": self.fine is not None,
             "geometry": geometry, "igeometry": igeometry, "facet_ids": self.facet_ids,
             "y_facet_ids": self._y_facet_ids, "yN": self._yN, "JN": self._JN, "sel_work": self._sel_work,
@@ -578,66 +558,24 @@ class RTIController:
             "rec_osqp_status": rec.osqp_status, "rec_iterations": rec.iterations,
             "rec_osqp_solve_ns": rec.osqp_solve_ns, "rec_slack": rec.slack, "rec_plan_xN": rec.plan_xN,
             "rec_projection": rec.projection, "rec_slack_l1": rec.slack_l1,
-            "rec_presolve_iterations": rec.presolve_iterations, "pred": self._pred, "rec_predicted": rec.predicted,
+            "rec_presolve_iterations": rec.presolve_iterations, "pred": pred, "rec_predicted": rec.predicted,
             "reh_xs": self._reh_xs, "reh_us": self._reh_us, "reh_y": self._reh_y, "reh_z": self._reh_z,
             "reh_ids": self._reh_ids,
-            "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64),
+            "clock": np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64), "pieces": self._pieces,
         }
         self._ws_values = values  # the workspace borrows these arrays (rti_phases.new_struct)
         return rti_phases.make_workspace(values)
 
     # -- phases --------------------------------------------------------------------------
-    def _linearise(self, rehearsed: int = -1) -> None:
-        """Linearise at (xs, us) and write all QP values (unscaled and scaled for OSQP) except
-        the initial-state rows; rehearsed: the start-up rehearsal's entry of this step, or -1."""
-        o, lay, lin = self.ocp, self.layout, self.lin
-        lin.evaluate(self.xs, self.us, o.h)
-        self._last_level = self.model.kernels.terminal_cost(self.kind, self.xs[o.N], self.P, self.model.p,
-                                                            self.dE, self.HE)
-        mu = self._mu
-        if self.fine is not None:
-            if self._select_facets(rehearsed) == 0:
-                self._same_facets += 1
-            else:
-                self._same_facets = 0
-            if self._in_startup:
-                mu *= self.options.startup_flat_decay ** self._same_facets
-            else:  # away from the boundary only the radial row (the first) is enforced
-                relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,
-                                 self.layout.row_term)
-        self._term_norm = write_qp_values(self._last_level, mu, self._weights[0], self._weights[1],
-                                          *self._write_args)
-
-    def _select_facets(self, rehearsed: int = -1) -> int:
-        """The fine polytope's rows at the linearisation point (H_poly, h_poly and the terminal rows'
-        dual warm start): for a rehearsed step (entry rehearsed >= 0) the rehearsal's facets when its
-        step carried facets (carry_facets, carries_rehearsal), else in a real-time step away from the
-        boundary the radial row of the linearisation point's direction alone
-        (rti_qih.fine_polytope.radial_row), else the K nearest (select_facets); returns how many
-        facets with a nonzero dual in the QP of the duals y_ws are no longer carried."""
-        fp, xN = self.fine, self.xs[self.ocp.N]
-        self.model.kernels.terminal_output_jac(self.kind, xN, self.model.p, self._yN, self._JN)
-        alpha, row_term = self.ocp.terminal.alpha, self.layout.row_term
-        relax = not self._in_startup and relaxed(self._last_level, alpha)
-        if rehearsed >= 0 and carries_rehearsal(self._reh_ids[rehearsed]):
-            rows = 1 if relax else len(self.h_poly)  # the relaxed rows are not rebuilt
-            self.facet_ids[:] = self._reh_ids[rehearsed]
-            return carry_facets(self.facet_ids, self._yN, self._JN, xN, fp.geometry, fp.igeometry,
-                                self._reh_ids[rehearsed], self.H_poly[:rows], self.h_poly[:rows], self.y_ws,
-                                row_term, self._sel_work, self._sel_iwork)
-        if relax:
-            return radial_row(self._last_level, self.dE, xN, alpha, fp.offset, self._y_facet_ids, self.facet_ids,
-                              self.H_poly[:1], self.h_poly[:1], self.y_ws, row_term)
-        return select_facets(self._yN, self._JN, xN, fp.geometry, fp.igeometry, self._y_facet_ids, self.facet_ids,
-                             self.H_poly, self.h_poly, self.y_ws, row_term, self._sel_work, self._sel_iwork)
+    def _linearise(self) -> None:
+        """Linearise at (xs, us) and write all QP values (unscaled and scaled for OSQP) except the
+        initial-state rows (rti_phases.linearise: what the constructor's scaling is computed from)."""
+        rti_phases.linearise(self._ws, -1)
 
     def prepare(self) -> None:
         """Preparation phase: shift (after an applied step), linearise, update OSQP and, with
         presolve, solve the QP at the predicted state (see the module docstring)."""
         e = self._entries
-        if e.prepare is None:
-            self._prepare(self.presolve)
-            return
         if e.u is None:  # the next feedback's output, kept alive here until that feedback
             e.u = np.empty(self._u_shape)
         if e.clock:  # timed inside the call
@@ -646,58 +584,6 @@ class RTIController:
             t0 = _now_ns()
             e.prepare(e.address, e.u, None)
             self._istate[I_PREPARE_NS] = _now_ns() - t0
-
-    def _prepare(self, presolve: bool) -> None:
-        t0 = time.perf_counter_ns()
-        o = self.ocp
-        shifted = self._shift_pending
-        rehearsed = rehearsed_step(self._istate) if shifted else -1
-        if self._shift_pending:
-            if 0 <= rehearsed < self._converged:  # the rehearsal's converged plan is this step's linearisation point
-                self.xs[:], self.us[:] = self._reh_xs[rehearsed], self._reh_us[rehearsed]
-            else:
-                self.model.kernels.shift_trajectory(self.kind, self.xs, self.us, self.K, self.model.p, o.h, o.M,
-                                                    o.u_min, o.u_max)
-            if rehearsed >= 0:
-                rehearsed_warm_start(self._reh_xs[rehearsed], self._reh_us[rehearsed], self._reh_y[rehearsed],
-                                     self._reh_z[rehearsed], self.xs, self.us, self.scaling.D, self.layout.col_s0,
-                                     self.y_ws, self.z_ws)
-            else:
-                shift_warm_start(self.y, self.layout.dual_shift, self.dual_shift_ratio, self.y_ws, self.z_ws,
-                                 self.layout.col_s0)
-            self._shift_pending = False
-        else:
-            self.y_ws[:] = self.y
-        self._linearise(rehearsed)
-        if shifted and rehearsed < 0:
-            lay = self.layout
-            appended_stage_duals(self.Ax_s, self.q_s, self.y_ws, lay.row_term, lay.nf, lay.costate_row,
-                                 lay.costate_col, lay.costate_diag, lay.costate_ptr, lay.costate_pos, lay.costate_src)
-        self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
-        self._presolved = False
-        self._presolve_iterations = 0
-        pa = self._pred_arrays
-        pa["n_active"][0] = 0
-        if presolve and self._has_plan:
-            if shifted:  # the state the applied input leads to, by the model over delta
-                self.model.kernels.rk4_simulate(self._x_last, self.u_apply, self.model.p, o.h, o.M, self._x_pred)
-            else:  # the plan starts at the state it was computed for
-                self._x_pred[:] = self.xs[0]
-            if math.isfinite(self._x_pred.sum()):
-                if self._embed(self._x_pred) > o.recovery_threshold and not self._at_recovery:
-                    self._enter_recovery()
-                self.solver.update_bounds(self.l_s, self.u_s)
-                self.solver.warm_start(self.z_ws, self.y_ws)
-                info = self.solver.solve()
-                if self.fine is not None and info.status_val == SOLVED:  # the cap follows the predicted state
-                    info = self._check_terminal(info)[0]
-                self._presolve_iterations = info.iterations
-                self._presolved = info.status_val == SOLVED
-                if self._presolved:  # the tangential predictor of the feedback
-                    pa["eps_abs"][0], pa["eps_rel"][0] = self.solver.settings["eps_abs"], self.solver.settings["eps_rel"]
-                    zhat, y = self.solver.solution()
-                    predictor.setup(self._pred, zhat, y, self.Px_s, self.Ax_s, self.l_s, self.u_s)
-        self._prepare_ns = time.perf_counter_ns() - t0
 
     def feedback(self, x) -> np.ndarray:
         """Feedback phase at the measured state x (nx,): solve the prepared QP, return u (nu,).
@@ -715,22 +601,10 @@ class RTIController:
             if e.feedback_out(e.address, x, t0) == 0:  # into u, timed and recorded inside
                 return u
             e.u = u  # x rejected, nothing done: the checked path raises the error naming it
-        if e.feedback is not None:
-            return self._compiled_call(e.feedback, x, t0)
-        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.shape == self._x_shape
-                and math.isfinite(x.sum())):
-            x = as_finite_array(x, "x", self._x_shape)  # the slow path names what is wrong
-        info = self._solve_at(x, recover=True)
-        if self.presolve:  # the next prediction starts here
-            self._x_last[:] = x
-        self._shift_pending = True
-        self._steps += 1
-        elapsed = time.perf_counter_ns() - t0
-        self._record(info, elapsed)
-        return self.u_apply.copy()
+        return self._compiled_call(e.feedback, x, t0)
 
     def step(self, x) -> np.ndarray:
-        """prepare() then feedback(x); on the compiled path one compiled call (rti_phases.step_at), its
+        """prepare() then feedback(x); with the C clock one compiled call (rti_phases.step_at), its
         record's feedback time the call's less the preparation's."""
         t0 = _now_ns()
         e = self._entries
@@ -762,44 +636,6 @@ class RTIController:
             self._feedback_ns[(rec.count_array[0] - 1) % rec.capacity] = _now_ns() - t0
         return u
 
-    def _embed(self, x) -> float:
-        o = self.ocp
-        return _embed_state(x, self.xs[0], self.E_x0, self.D_x0, self.l_s, self.u_s, self.z_ws, self._h1, self._Jh1,
-                            o.h_min, o.h_max)
-
-    def _solve_at(self, x, recover: bool = False):
-        """Embed x, solve, update the trajectory or fall back; sets ``u_apply``; returns SolveInfo.
-
-        recover: adapt the L1 weights (the real-time steps; see the module docstring, "Recovery")."""
-        self._violation = self._embed(x)
-        recovering = recover and self._violation > self.ocp.recovery_threshold and not self._at_recovery
-        if recovering:
-            self._enter_recovery()  # now: the prepared QP would need a slack at weight 1e4
-        self._solved_l1 = self._weights[0]
-        pa = self._pred_arrays
-        pa["used"][0] = 0
-        if recover and self._presolved and not recovering and self._predicted_solution():
-            return self._finish_solve(SolveInfo(SOLVED, 0, 0.0), x, recover,
-                                      (self._check_z, self._check_y) if self.fine is not None else (pa["z"], pa["y"]))
-        self.solver.update_bounds(self.l_s, self.u_s)
-        if recover and self._presolved:  # continue ADMM from the presolve's iterates
-            interval = self.solver.settings["check_termination"]
-            if interval > 1:  # near its solution: a check at every iteration ends it soonest
-                self.solver.set_check_termination(1)
-                info = self.solver.solve()
-                self.solver.set_check_termination(interval)
-            else:
-                info = self.solver.solve()
-        else:
-            self.solver.warm_start(self.z_ws, self.y_ws)
-            info = self.solver.solve()
-        solution = None
-        if recover and self.fine is not None and info.status_val == SOLVED:
-            info, solution = self._check_terminal(info)
-        elif self._in_startup and self.fine is not None and info.status_val == SOLVED:
-            solution = self._polished_solution()
-        return self._finish_solve(info, x, recover, solution)
-
     def _polished_solution(self):
         """The start-up QP's exact solution (zhat, y) from OSQP's (rti_qih.active_set.polish), or None
         (OSQP's is used): on a vertex of P_fine OSQP's own polish fails, and an ADMM-accurate step
@@ -809,166 +645,15 @@ class RTIController:
         zhat, y = self.solver.solution()
         return active_set.polish(P, self.q_s, A, self.l_s, self.u_s, zhat, y)
 
-    def _predicted_solution(self) -> bool:
-        """The presolve's tangential predictor at the embedded state (rti_qih.predictor.predict): True
-        when it passed OSQP's termination test (and, with the fine polytope, its terminal node stays in
-        the carried cap, check_solution's first check of _check_terminal, the node projected into
-        _check_z); sets the predictor's ``used`` flag."""
-        pa = self._pred_arrays
-        if not predictor.predict(self._pred, self.q_s, self.l_s, self.u_s):
-            return False
-        if self.fine is not None:
-            self._check_z[:] = pa["z"]
-            self._check_y[:] = pa["y"]
-            if self._left_cap(self._check_z):
-                return False  # it left the carried cap: the ADMM continuation reselects
-        pa["used"][0] = 1
-        return True
-
-    def _finish_solve(self, info, x, recover: bool, solution):
-        """_solve_at's end: apply the solution (or fall back), adapt the L1 weights; returns info."""
-        solved = self._use_solution(info, x, recover, solution)
-        if recover:
-            if solved:
-                if not self._at_exact and self._violation <= self.ocp.recovery_threshold:
-                    self._set_weights([min(10.0 * w, e) for w, e in zip(self._weights, self._exact_weights)])
-            elif info.status_val != TIME_LIMIT_REACHED:
-                self._set_weights(self._recovery_weights)
-        return info
-
-    def _left_cap(self, zhat) -> bool:
-        """The terminal node of the scaled solution zhat (n,) against P_fine (check_solution over the
-        enforced carried facets, unless the level's model puts it inside the ellipsoid: inside_by_model):
-        True when it left the carried cap, else the node within ADMM's tolerance outside P_fine is
-        projected in zhat."""
-        lay, fp, N = self.layout, self.fine, self.ocp.N
-        c0 = N * lay.nw
-        if inside_by_model(self._last_level, self.dE, self.HE, self.ocp.terminal.alpha, zhat, self.scaling.D, c0):
-            return False
-        return check_solution(zhat, self.scaling.D, c0, self.xs[N], self._yN, self._JN, fp.geometry,
-                              fp.igeometry, self.facet_ids[:enforced_facets(self.h_poly)], self._sel_x, self._sel_y,
-                              self._top_H, self._top_h, self._top_id, self._check_work, self._sel_iwork)
-
-    def _check_terminal(self, info):
-        """The solution's terminal node against P_fine (rti_qih.fine_polytope.check_solution): while
-        it has left the cap of the carried facets (its most violated facet not carried, E / alpha >
-        1 + PROJECTION_LEVEL_TOL), carry the K facets nearest to it instead and solve again from the
-        solution, duals carried over by facet (at most MAX_RESELECTIONS times per QP); a node within
-        ADMM's tolerance outside P_fine is projected onto it.  Returns (SolveInfo of the last solve with
-        the iterations and solve times summed, its solution (zhat, y) with the projected node)."""
-        lay, fp, N = self.layout, self.fine, self.ocp.N
-        iterations, solve_time = info.iterations, info.solve_time_s
-        for attempt in range(MAX_RESELECTIONS + 1):
-            zhat, y = self.solver.solution()
-            if not self._left_cap(zhat) or attempt == MAX_RESELECTIONS:
-                break
-            self._sel_ids[:] = self.facet_ids
-            select_facets(self._sel_y, self._JN, self._sel_x, fp.geometry, fp.igeometry, self._sel_ids, self.facet_ids,
-                          self.H_poly, self.h_poly, y, lay.row_term, self._sel_work, self._sel_iwork)
-            write_terminal_rows(self.H_poly, self.h_poly, self.xs[N], lay.pos_term, lay.row_term, self.Ax, self.u,
-                                self._A_factor, self._E_row, self.Ax_s, self.u_s)
-            self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
-            self.solver.warm_start(zhat, y)
-            info = self.solver.solve()
-            iterations += info.iterations
-            solve_time += info.solve_time_s
-            self._reselections += 1
-            if info.status_val != SOLVED:
-                break
-        return SolveInfo(info.status_val, iterations, solve_time), (zhat, y)
-
-    def _enter_recovery(self) -> None:
-        """Switch the prepared QP to the recovery weights: its slack entries, then OSQP's
-        matrix update (a refactorisation)."""
-        self._set_weights(self._recovery_weights)
-        o, lay = self.ocp, self.layout
-        write_slack_weights(self._weights[0], self._weights[1], o.slack_l2, o.terminal_slack_l2, lay.pos_path_s,
-                            lay.pos_term_s, lay.pos_Pslack, self.Ax, self.Px, self._A_factor, self._P_factor,
-                            self.Ax_s, self.Px_s)
-        self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
-
     def _set_weights(self, weights) -> None:
-        """L1 weights for the next QP writes; the warm start of the slacks (shat = l1 s) follows."""
-        lay = self.layout
-        self.z_ws[lay.col_s0:lay.col_sT] *= weights[0] / self._weights[0]
-        self.z_ws[lay.col_sT] *= weights[1] / self._weights[1]
-        self._weights[:] = weights
+        """L1 weights (path, terminal) for the next QP writes; the warm start of the slacks follows
+        (rti_phases.set_weights)."""
+        rti_phases.set_weights(self._ws, float(weights[0]), float(weights[1]))
 
     @property
     def _at_exact(self) -> bool:
         w, v = self._weights, self._exact_weights  # (path, terminal) L1 weights, compared without temporaries
         return bool(w[0] == v[0] and w[1] == v[1])
-
-    @property
-    def _at_recovery(self) -> bool:
-        w, v = self._weights, self._recovery_weights  # (path, terminal) L1 weights, compared without temporaries
-        return bool(w[0] == v[0] and w[1] == v[1])
-
-    def _use_solution(self, info, x, recover: bool, solution=None) -> bool:
-        """Apply a solved QP's step, else the fallback (sets ``u_apply``); True when solved.
-        solution: (zhat, y) to use instead of the solver's (the terminal node projected, _check_terminal).
-
-        recover: a failure at a state beyond a path bound restarts the plan from x (the shifted
-        plan does not start where the state is: its linearisation is what failed)."""
-        lay, sc = self.layout, self.scaling
-        if info.status_val == SOLVED:
-            zhat, y = self.solver.solution() if solution is None else solution
-            if math.isfinite(zhat.sum()):  # a NaN in the data (a diverged plan) can come back "solved"
-                self.y[:] = y
-                self._y_facet_ids[:] = self.facet_ids
-                if lay.linearised_ellipsoid:  # multiplier of E <= alpha (the row is normalised by |dE|)
-                    self._mu = max(float(y[lay.row_term]) * self._E_row[lay.row_term] / sc.c, 0.0) / self._term_norm
-                elif self.fine is not None:  # the carried facets' multipliers summed (unit normals, like the row)
-                    self._mu = facet_multiplier(y, self._E_row, lay.row_term, lay.nf, sc.c) / self._term_norm
-                self._slack, self._projection = _apply_step(zhat, sc.D, self.xs, self.us, self.ocp.u_min,
-                                                            self.ocp.u_max, self.u_apply, 1.0 / self._weights[0],
-                                                            1.0 / self._weights[1], self.z_ws)
-                self._has_plan = True
-                self._status = info.status_val
-                return True
-        self._slack = float("nan")
-        self._projection = 0.0
-        restart = recover and self._violation > self.ocp.recovery_threshold
-        if self._has_plan and not restart and np.all(np.isfinite(self.us[0])):
-            np.clip(self.us[0], self.ocp.u_min, self.ocp.u_max, out=self.u_apply)
-            self._status = -1
-        else:
-            self._terminal_law_fallback(x, restart)
-            self._status = -2
-        return False
-
-    def _terminal_law_fallback(self, x, restart: bool) -> None:
-        """u_apply = the terminal law at x clipped to U (0 projected onto U if that is not finite).
-        With restart, or when the plan is not finite (a diverged prediction), the plan is
-        re-initialised with the terminal law rolled out from x (the start-up's initial guess)."""
-        o = self.ocp
-        if restart or not (np.all(np.isfinite(self.xs)) and np.all(np.isfinite(self.us))):
-            self._start_plan(x)
-        u = self.ocp.terminal.law(self.model, x)
-        if not np.all(np.isfinite(u)):
-            u = np.zeros(self.model.nu)
-        np.clip(u, o.u_min, o.u_max, out=self.u_apply)
-
-    def _start_plan(self, x) -> None:
-        """The start-up's initial guess at x: the terminal law rolled out and clipped to U, the
-        duals of unused slacks (in the scaling in use), a zero primal warm start, no plan yet."""
-        o = self.ocp
-        self.model.kernels.rollout_terminal_law(self.kind, x, self.K, self.model.p, o.h, o.M, o.u_min, o.u_max,
-                                                self.xs, self.us)
-        self._reset_duals()
-        self.z_ws[:] = 0.0
-        self._has_plan = False
-
-    def _reset_duals(self) -> None:
-        """Duals consistent with unused slacks and no active row (OSQP's convention
-        P z + q + A'y = 0 with q = 1 on the scaled slacks), in the scaling in use."""
-        self.y[:] = 0.0
-        self.y[self.layout.row_slack:] = -self.scaling.c / self._E_row[self.layout.row_slack:]
-
-    def _record(self, info, feedback_ns: int) -> None:
-        self.records.append(self._prepare_ns, feedback_ns, self._status, info.status_val, info.iterations,
-                            int(info.solve_time_s * 1e9), self._slack, self._projection, self.xs[-1],
-                            self._solved_l1, self._presolve_iterations, int(self._pred_arrays["used"][0]))
 
     # -- start-up ------------------------------------------------------------------------
     def reset(self, x0) -> StartupReport:
@@ -978,7 +663,7 @@ class RTIController:
         converged steps with the same SQP options).  Clears the records."""
         x0 = as_finite_array(x0, "x0", (self.model.nx,))
         t0 = time.perf_counter()
-        self._start_plan(x0)
+        rti_phases.start_plan(self._ws, x0)  # the terminal law rolled out, clipped to U: the initial guess
         self._mu = 0.0
         self._shift_pending = False
         self._steps, self._rehearsed, self._converged = 0, 0, 0
@@ -1056,9 +741,6 @@ class RTIController:
         """The start-up SQP's linearisation at the plan held: the compiled preparation up to OSQP
         (rti_phases.prepare_qp), then OSQP's matrix update through the solver's Python interface
         (on the native backend it reaches the solver of the polished solves too)."""
-        if self._ws is None:
-            self._prepare(False)
-            return
         rti_phases.prepare_qp(self._ws)
         self.solver.update_matrices(self.Px_s, self.Ax_s, self.q_s, self.l_s, self.u_s)
 
@@ -1067,8 +749,6 @@ class RTIController:
         settings (polishing) and, with the fine polytope, polished again by rti_qih.active_set
         (:meth:`_polished_solution`); its step applied, or the fallback (rti_phases.use_solution)."""
         ws = self._ws
-        if ws is None:
-            return self._solve_at(x)
         rti_phases.startup_embed(ws, x)
         self.solver.update_bounds(self.l_s, self.u_s)
         self.solver.warm_start(self.z_ws, self.y_ws)
@@ -1185,6 +865,13 @@ class RTIController:
                 "converged": int(self._converged),
                 "rehearsal": {"xs": self._reh_xs.copy(), "us": self._reh_us.copy(), "y": self._reh_y.copy(),
                               "z": self._reh_z.copy(), "facet_ids": self._reh_ids.copy()}}
+
+    def time_pieces(self, on: bool = True) -> np.ndarray:
+        """Whether the compiled phases time their pieces (rti_phases.P_*: the linearisation kernel, the QP
+        write, OSQP's updates and solves; a few C clock reads each, for rti_qih.profiling's breakdown).
+        Returns the (rti_phases.N_PIECES,) int64 array they add to [ns] (the caller clears it)."""
+        self._istate[I_PROFILE] = 1 if on else 0
+        return self._pieces
 
     @property
     def recovery_weights(self) -> list[float]:

@@ -1,18 +1,21 @@
-"""The RTI phases as single compiled calls on a workspace (rti_qih.rti, the compiled path).
+"""The RTI phases as single compiled calls on a workspace: the one implementation of the
+controller's algorithm in the package (rti_qih.rti drives it; the C export repeats it).
 
-:func:`prepare` and :func:`feedback` are the compiled forms of ``RTIController._prepare`` and
-``RTIController._solve_at(x, recover=True)`` plus the record of the step: shift, linearisation,
-QP value write, OSQP matrix update, presolve with its tangential predictor (rti_qih.predictor),
-state embedding, the predictor's verified use, warm start, ADMM, solution read,
-fallback, penalty-weight adaptation and the record all run without returning to Python; with the
-fine polytope also its facet selection, the solution check with its reselections and second solves,
-the projection of the terminal node and the facets' multiplier (rti_qih.fine_polytope's kernels).  OSQP is
-called through its C API (rti_qih.osqp_native); the model's kernels through first-class function
+:func:`prepare` and :func:`feedback` are the two phases (rti_qih.rti, "Per sample") plus the record
+of the step: shift, linearisation, QP value write, OSQP matrix update, presolve with its tangential
+predictor (rti_qih.predictor), state embedding, the predictor's verified use, warm start, ADMM,
+solution read, fallback, penalty-weight adaptation and the record all run without returning to
+Python; with the fine polytope also its facet selection, the solution check with its reselections
+and second solves, the projection of the terminal node and the facets' multiplier
+(rti_qih.fine_polytope's kernels).  The start-up SQP (rti_qih.rti) calls pieces of them:
+:func:`prepare_qp`, :func:`startup_embed`, :func:`use_solution`, :func:`set_weights`,
+:func:`start_plan`.  OSQP is called through its C API (rti_qih.osqp_native), or its Python API
+through a callback (rti_qih.osqp_solver.QPSolver); the model's kernels through first-class function
 values held in the workspace (typed by signature, so the phases are cached once for every model).
 
-The workspace is a Numba structref holding the controller's own arrays (the same memory the
-Python path and the start-up use) and two state vectors: ``fstate`` (float64, the F_* indices)
-and ``istate`` (int64, the I_* indices), the scalar state of the controller.
+The workspace is a Numba structref holding the controller's own arrays (the memory rti_qih.rti's
+start-up reads and writes too) and two state vectors: ``fstate`` (float64, the F_* indices) and
+``istate`` (int64, the I_* indices), the scalar state of the controller.
 """
 from __future__ import annotations
 
@@ -50,11 +53,18 @@ N_FSTATE = 9
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
 #: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
-#: are converged plans (rti_qih.rti, "Start-up rehearsal"), and whether the start-up SQP is running (its
-#: linearisations fade the fine polytope's curvature and relax no facet: :func:`linearise`).
+#: are converged plans (rti_qih.rti, "Start-up rehearsal"), whether the start-up SQP is running (its
+#: linearisations fade the fine polytope's curvature and relax no facet: :func:`linearise`) and whether
+#: the phases time their pieces (P_*).
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
- I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED, I_STARTUP) = range(12)
-N_ISTATE = 12
+ I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED, I_STARTUP, I_PROFILE) = range(13)
+N_ISTATE = 13
+#: The pieces the phases time while istate[I_PROFILE] is set (rti_qih.profiling's breakdown), summed [ns] into
+#: the workspace's ``pieces`` until the caller clears it: the model's linearisation kernel, the rest of the QP
+#: write (terminal cost, facet selection, write_qp_values), OSQP's matrix updates, its bound updates and warm
+#: starts, its solves as OSQP times them and the rest of the solve calls; then the clock reads taken (a count).
+P_LINEARISE, P_QP_DATA, P_UPDATE_MATRICES, P_UPDATE_BOUNDS, P_SOLVE_OWN, P_SOLVE_CALL, P_CLOCK_READS = range(7)
+N_PIECES = 7
 
 
 
@@ -129,7 +139,7 @@ WORKSPACE_FIELDS = (
     "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
     "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock", "out_at",
-    "vector_abi",
+    "vector_abi", "pieces",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -264,7 +274,7 @@ def _at(ws, weights) -> bool:
 
 @nb.njit(cache=True)
 def set_weights(ws, w_path, w_term):
-    """L1 weights for the next QP writes; the slack warm start (shat = l1 s) follows (as _set_weights)."""
+    """L1 weights (path, terminal) for the next QP writes; the slack warm start (shat = l1 s) follows."""
     fs = ws.fstate
     r = w_path / fs[F_W_PATH]
     for c in range(ws.col_s0, ws.col_sT):
@@ -279,13 +289,15 @@ def enter_recovery(ws):
     set_weights(ws, ws.recovery_weights[0], ws.recovery_weights[1])
     write_slack_weights(ws.fstate[F_W_PATH], ws.fstate[F_W_TERM], ws.slack_l2, ws.terminal_slack_l2, ws.pos_path_s,
                         ws.pos_term_s, ws.pos_Pslack, ws.Ax, ws.Px, ws.A_factor, ws.P_factor, ws.Ax_s, ws.Px_s)
-    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _update_matrices(ws)
 
 
 @nb.njit(cache=True)
 def embed(ws, x) -> float:
     """Initial-state rows and primal warm start at x; returns the first-order path violation
-    one integration step after x (as rti._embed_state)."""
+    one integration step after x to first order, h1 + Jh1[:, :nx] (x - xbar_0) with h1, Jh1 the path
+    functions and their Jacobian at grid point 1 of the linearisation (a violation the input cannot
+    prevent: rti_qih.rti, "Recovery")."""
     nx = x.shape[0]
     for i in range(nx):
         d = x[i] - ws.xs[0, i]
@@ -310,8 +322,10 @@ def linearise(ws, rehearsed):
     P_fine (RTIOptions.startup_flat_decay)."""
     k = ws.kern
     N = ws.us.shape[0]
+    t = _tic(ws)
     k.linearize_all_work(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost,
                          ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
+    t = _toc(ws, P_LINEARISE, t)
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
     mu = fs[F_MU]
@@ -326,6 +340,7 @@ def linearise(ws, rehearsed):
         ws.pos_path, ws.pos_path_s, ws.pos_Pblk, ws.pos_Pterm, ws.pos_Pslack, ws.pos_term, ws.pos_term_s,
         ws.row_dyn, ws.row_in, ws.row_path, ws.row_term, ws.col_s0, ws.Px, ws.Ax, ws.q, ws.l, ws.u, ws.P_factor,
         ws.A_factor, ws.q_factor, ws.E_row, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _toc(ws, P_QP_DATA, t)
 
 
 @nb.njit(cache=True)
@@ -404,7 +419,8 @@ def _checked_solution(ws, outcome, z, y):
 @nb.njit(cache=True)
 def _check_terminal(ws):
     """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
-    carried cap (as RTIController._check_terminal).  OSQP's status of the last solve is left in
+    carried cap (at most MAX_RESELECTIONS times: the K facets nearest to the node carried instead, the
+    duals carried over by facet, solved again from the solution).  OSQP's status of the last solve is left in
     ws.osqp_status; returns (iterations, solve time [s]) summed and the last _left_cap outcome: the
     solution to use is (sol_x, sol_y) after MODEL_INSIDE, else (chk_z, chk_y)."""
     xN = ws.xs[ws.us.shape[0]]
@@ -418,9 +434,9 @@ def _check_terminal(ws):
                       ws.h_poly, ws.chk_y, ws.row_term, ws.sel_work, ws.sel_iwork)
         write_terminal_rows(ws.H_poly, ws.h_poly, xN, ws.pos_term, ws.row_term, ws.Ax, ws.u, ws.A_factor, ws.E_row,
                             ws.Ax_s, ws.u_s)
-        native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
-        native.warm_start(ws.solver, ws.chk_z, ws.chk_y)
-        native.solve(ws.solver)
+        _update_matrices(ws)
+        _warm_start(ws, ws.chk_z, ws.chk_y)
+        _solve(ws)
         iterations += ws.osqp_iter[0]
         solve_time += ws.osqp_time[0]
         ws.istate[I_RESELECTIONS] += 1
@@ -429,16 +445,75 @@ def _check_terminal(ws):
     return iterations, solve_time, outcome
 
 
+# -- OSQP's calls, each piece timed while istate[I_PROFILE] is set (P_*) ------------------------
+@nb.njit(cache=True, inline="always")
+def _tic(ws) -> int:
+    """The C clock [ns] while the phases time their pieces, else 0 (no clock read)."""
+    if ws.istate[I_PROFILE]:
+        ws.pieces[P_CLOCK_READS] += 1
+        return _clock_ns(ws.clock)
+    return 0
+
+
+@nb.njit(cache=True, inline="always")
+def _toc(ws, piece, t) -> int:
+    """While the phases time their pieces: the time since t (from _tic or _toc) added to ``piece``;
+    returns the clock read (the next piece's start), else 0."""
+    if ws.istate[I_PROFILE]:
+        now = _clock_ns(ws.clock)
+        ws.pieces[P_CLOCK_READS] += 1
+        ws.pieces[piece] += now - t
+        return now
+    return 0
+
+
+@nb.njit(cache=True)
+def _update_matrices(ws):
+    """OSQP's update of P, A, q, l, u from the scaled QP (its refactorisation)."""
+    t = _tic(ws)
+    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _toc(ws, P_UPDATE_MATRICES, t)
+
+
+@nb.njit(cache=True)
+def _update_bounds(ws):
+    """OSQP's update of l, u from the scaled QP."""
+    t = _tic(ws)
+    native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+    _toc(ws, P_UPDATE_BOUNDS, t)
+
+
+@nb.njit(cache=True)
+def _warm_start(ws, z, y):
+    """OSQP's warm start from (z (n,), y (m,)) (timed with the bound updates)."""
+    t = _tic(ws)
+    native.warm_start(ws.solver, z, y)
+    _toc(ws, P_UPDATE_BOUNDS, t)
+
+
+@nb.njit(cache=True)
+def _solve(ws):
+    """ADMM from OSQP's warm start; timed as OSQP's own solve time and the rest of the call."""
+    t = _tic(ws)
+    native.solve(ws.solver)
+    if ws.istate[I_PROFILE]:
+        wall = _clock_ns(ws.clock) - t
+        ws.pieces[P_CLOCK_READS] += 1
+        own = int(ws.osqp_time[0] * 1e9)
+        ws.pieces[P_SOLVE_OWN] += own
+        ws.pieces[P_SOLVE_CALL] += wall - own
+
+
 @nb.njit(cache=True)
 def _solve_warm(ws):
-    native.warm_start(ws.solver, ws.z_ws, ws.y_ws)
-    native.solve(ws.solver)
+    _warm_start(ws, ws.z_ws, ws.y_ws)
+    _solve(ws)
 
 
 @nb.njit(cache=True)
 def start_plan(ws, x):
     """The terminal law rolled out from x and clipped to U, duals of unused slacks, zero primal
-    warm start, no plan (as RTIController._start_plan)."""
+    warm start, no plan: the start-up's initial guess at x (nx,)."""
     ws.kern.rollout_terminal_law_work(ws.kind, x, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.xs, ws.us,
                                       ws.work)
     ws.y[:] = 0.0
@@ -450,8 +525,9 @@ def start_plan(ws, x):
 
 @nb.njit(cache=True)
 def _apply_solution(ws, zhat, yhat):
-    """A solved QP's full step from its scaled solution (zhat (n,), yhat (m,)) (as rti._apply_step);
-    False when the solution is not finite."""
+    """A solved QP's full step from its scaled solution (zhat (n,), yhat (m,)): xs, us += D zhat, the
+    duals and their facets kept, the terminal multiplier, the slacks into the primal warm start, the
+    first input clipped to U into u_apply; False (nothing done) when the solution is not finite."""
     fs = ws.fstate
     if not _finite_sum(zhat):
         return False
@@ -493,7 +569,9 @@ def _apply_solution(ws, zhat, yhat):
 
 @nb.njit(cache=True)
 def _fall_back(ws, x, restart):
-    """The fallback input (as RTIController._use_solution's unsolved branch)."""
+    """The fallback input (rti_qih.rti, "Fallback"): the shifted plan's first input clipped to U, or
+    (with restart, no plan or a plan that is not finite) the terminal law at x clipped to U, the plan
+    restarted from x when asked or not finite."""
     ws.fstate[F_SLACK] = math.nan
     ws.fstate[F_PROJECTION] = 0.0
     nu = ws.us.shape[1]
@@ -555,7 +633,7 @@ def prepare(ws):
     stands, after the fine polytope's reselections)."""
     ist = ws.istate
     shifted = prepare_qp(ws)
-    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _update_matrices(ws)
     if ws.presolve and ist[I_HAS_PLAN]:
         if shifted:
             ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
@@ -564,7 +642,7 @@ def prepare(ws):
         if _finite_sum(ws.x_pred):
             if embed(ws, ws.x_pred) > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
                 enter_recovery(ws)
-            native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+            _update_bounds(ws)
             _solve_warm(ws)
             iterations = ws.osqp_iter[0]
             if ws.fine and ws.osqp_status[0] == SOLVED:  # the cap follows the predicted state
@@ -629,15 +707,15 @@ def feedback(ws):
         z, y = _checked_solution(ws, outcome, pr.z, pr.y)
         solved = _apply_solution(ws, z, y)
     else:
-        native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+        _update_bounds(ws)
         if ist[I_PRESOLVED]:
             interval = ws.check_termination[0]
             if interval > 1:
                 ws.check_termination[0] = 1
-                native.solve(ws.solver)
+                _solve(ws)
                 ws.check_termination[0] = interval
             else:
-                native.solve(ws.solver)
+                _solve(ws)
         else:
             _solve_warm(ws)
         status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
@@ -1027,3 +1105,17 @@ def step_at(ref, x, u, t0):
     ws.out_at[0] = 0
     ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
     return 0
+
+
+def clock_read_ns(reads: int = 20000) -> float:
+    """The cost of one read of the C clock the phases time their pieces with [ns], over ``reads``
+    reads in a row (rti_qih.profiling removes it per read taken)."""
+    return _clock_reads(np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64), reads)
+
+
+@nb.njit(cache=True)
+def _clock_reads(clock, reads):
+    t0 = _clock_ns(clock)
+    for _ in range(reads):
+        _clock_ns(clock)
+    return (_clock_ns(clock) - t0) / (reads + 1)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import HalfspaceIntersection
 
+from rti_qih import rti_phases
 from rti_qih import terminal as T
 from rti_qih.closed_loop import simulate
 from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope, carries_rehearsal, check_solution,
@@ -19,7 +20,7 @@ from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, FinePolytope,
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController, ShootingProblem, solve_nlp
 from rti_qih.ocp import make_ocp
-from rti_qih.osqp_solver import SOLVED, SolveInfo
+from rti_qih.osqp_solver import SOLVED
 from rti_qih.robot_example import robot_problem, terminal_design
 from rti_qih.rti import RTIController
 
@@ -242,10 +243,10 @@ def test_far_from_the_boundary_only_the_radial_row_is_enforced_and_an_escape_is_
     c0 = ocp.N * lay.nw
     zhat, y = np.zeros(lay.n), np.zeros(lay.m)
     zhat[c0:c0 + 4] = np.linalg.solve(ctrl._JN, np.linalg.solve(fp.S, w) - ctrl._yN) / ctrl.scaling.D[c0:c0 + 4]
-    solution, calls = ctrl.solver.solution, []
-    ctrl.solver.solution = lambda: (zhat, y) if not calls.append(1) and len(calls) == 1 else solution()
+    ctrl.solver.x[:], ctrl.solver.y[:] = zhat, y  # the solution the compiled check reads first
+    ctrl.solver.status_val[0] = SOLVED
     before = ctrl._reselections
-    ctrl._check_terminal(SolveInfo(SOLVED, 3, 0.0))
+    rti_phases._check_terminal(ctrl._ws)
     assert ctrl._reselections > before
     assert ctrl.facet_ids[0] == escaped and np.all(ctrl.h_poly < 1e30)  # selected at the node: all enforced
     np.testing.assert_array_equal(ctrl.xs[-1], xbar)

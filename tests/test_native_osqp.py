@@ -1,5 +1,6 @@
 """The compiled RTI phases over OSQP's C API (rti_qih.rti_phases, rti_qih.osqp_native) against the
-Python implementation over OSQP's Python API; the native build (rti_qih.osqp_build) against the
+readable reference of the phases (tests/oracle_rti.py) over OSQP's Python API, and against the same
+compiled phases over OSQP's Python API (rti_qih.osqp_solver's callback backend); the native build (rti_qih.osqp_build) against the
 wheel's extension; the ABI checks, the build's cache and the fallbacks; no per-step allocation."""
 import os
 import subprocess
@@ -21,6 +22,7 @@ from rti_qih.robot_example import robot_problem, terminal_polytope
 from rti_qih.rti import RTIController
 from rti_qih import terminal as T
 from tests.conftest import plant_after
+from tests.oracle_rti import OracleController
 
 STATES = robot_arm_cart.table1_states()
 RECORDS = ("status", "osqp_status", "iterations", "slack", "projection", "plan_xN", "slack_l1", "presolve_iterations",
@@ -33,16 +35,17 @@ built = pytest.mark.skipif(osqp_native.native_problem() is not None,
 
 
 def _lockstep(ocp, x0s, steps, presolve=False, events=None, split=False, polytope=None, other=None,
-              rehearsal_steps=None):
-    """Both implementations, fed the same state each step (the plant driven by the compiled one's input),
-    from a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs
-    are the same bit for bit; returns the two controllers (records of the last start).  other: the
-    second controller's options (default compiled=False, the Python implementation); the first is the
-    default compiled controller; rehearsal_steps: both controllers' (None: the default)."""
+              rehearsal_steps=None, reference=OracleController):
+    """Two controllers fed the same state each step (the plant driven by the compiled one's input), from
+    a start-up at each x0; events(k, ctrl, x) -> x runs before step k on both.  Asserts the inputs are the
+    same bit for bit; returns the two controllers (records of the last start).  The first is the default
+    compiled controller; the second a ``reference`` (default the oracle, tests/oracle_rti.py) with the
+    options ``other`` (default compiled=False: OSQP's Python API); rehearsal_steps: both controllers'
+    (None: the default)."""
     c = RTIController(ocp, terminal=polytope, presolve=presolve, compiled=True, rehearsal_steps=rehearsal_steps)
-    p = RTIController(ocp, terminal=polytope, presolve=presolve, rehearsal_steps=rehearsal_steps,
-                      **(other or {"compiled": False}))
-    assert c.compiled and p.compiled == (other is not None)
+    p = reference(ocp, terminal=polytope, presolve=presolve, rehearsal_steps=rehearsal_steps,
+                  **(other or {"compiled": False}))
+    assert c.compiled and p.compiled == (other is not None and other.get("compiled", True))
     for x0 in x0s:
         x = np.array(x0, dtype=float)
         rc, rp = c.reset(x), p.reset(x)
@@ -100,6 +103,41 @@ def test_fine_polytope_loops_identical(controller, config, states, steps, presol
     assert c._reselections > 0 or controller != "A" or rehearsal != 0
     assert c._rehearsed == (c.ocp.N if rehearsal is None else 0)
     assert not presolve or 0.5 < c.records.view("predicted").mean() < 1.0
+
+
+@native
+@pytest.mark.parametrize("presolve", [False, True])
+def test_python_api_runs_the_compiled_phases(presolve):
+    """compiled=False (and the fallback when the ABI check fails) runs the same compiled phases, OSQP
+    reached through its Python API by a callback (rti_qih.osqp_solver.QPSolver): against the native
+    backend, the fine polytope's Table 1 loops without the rehearsal (reselections within steps,
+    presolve's predictor and ADMM continuation with its termination-check switch) bit for bit."""
+    c, p = _lockstep(robot_problem("A", "realtime"), STATES, 30, presolve=presolve, split=presolve,
+                     polytope="polytope", rehearsal_steps=0, reference=RTIController)
+    assert (c.osqp_backend, p.osqp_backend) == ("native", "python") and p._entries.prepare is not None
+    assert p._reselections > 0
+    assert p.solver.settings["check_termination"] == p.solver.check_termination[0]
+
+
+@native
+def test_an_error_inside_the_python_api_callback_is_raised_after_the_call():
+    """An exception in OSQP's Python API, met inside the compiled phases' callback, is raised by the
+    controller's call (not lost in C), and the controller stays usable."""
+    ctrl = RTIController(robot_problem("A", "realtime"), compiled=False)
+    ctrl.reset(STATES[0])
+    update_bounds = ctrl.solver.update_bounds
+
+    def fail(l, u):
+        raise ArithmeticError("simulated failure in update_bounds")
+
+    ctrl.solver.update_bounds = fail
+    ctrl.prepare()
+    with pytest.raises(ArithmeticError, match="simulated failure"):
+        ctrl.feedback(STATES[0])
+    ctrl.solver.update_bounds = update_bounds
+    ctrl.prepare()
+    ctrl.feedback(STATES[0])
+    assert ctrl.records.status_names()[-1] == "solved"
 
 
 def test_default_controller_is_compiled():
@@ -522,7 +560,7 @@ def test_native_build_identical_to_the_wheel(presolve):
     """A-realtime's four Table 1 loops on the native build and on the wheel's extension (both
     compiled): the same inputs, statuses, ADMM and presolve iterations, plans and rho, bit for bit."""
     c, p = _lockstep(robot_problem("A", "realtime"), STATES, 25, presolve=presolve, split=presolve,
-                     other={"osqp_backend": "wheel"})
+                     other={"osqp_backend": "wheel"}, reference=RTIController)
     assert (c.osqp_backend, p.osqp_backend) == ("native", "wheel")
     assert np.all(c.records.view("status") == 1)
 

@@ -3,12 +3,11 @@ consistency, active-constraint flags and the PNGs.  No timing assertions."""
 import contextlib
 import io
 import json
-import types
 
 import numpy as np
 import pytest
 
-from rti_qih import cli
+from rti_qih import cli, rti_phases
 from rti_qih.models import robot_arm_cart
 from rti_qih.profiling import PIECES, _Instrumented, histogram_figure, profile_closed_loops, timeseries_figure
 from rti_qih.robot_example import robot_problem
@@ -20,7 +19,7 @@ PROFILE_KEYS = {"latency_us", "breakdown_us", "osqp_iterations", "status_counts"
                 "steps", "loops", "instrumentation_us", "controller", "config", "N", "M", "delta", "plots", "note",
                 "terminal", "facets", "terminal_rows"}
 BREAKDOWN_KEYS = {"linearisation_kernel", "qp_data_update", "osqp_update_matrices", "osqp_update_bounds",
-                  "osqp_solve", "osqp_solve_call", "python_overhead", "total"}
+                  "osqp_solve", "osqp_solve_call", "other", "total"}
 STAT_KEYS = {"p50", "p90", "p99", "max"}
 ACTIVE_KEYS = {"input_u1", "input_u2", "path_1", "terminal", "fallback"}
 
@@ -58,100 +57,78 @@ def test_profile_json_has_every_documented_key(profile_json):
     assert hist.read_bytes()[:8] == PNG_MAGIC and ts.read_bytes()[:8] == PNG_MAGIC
 
 
-class _FakeClock:
-    """A clock [ns] that advances only when told to, and by ``read_cost`` at each read (the
-    instrumentation's own cost: inside a wrapper's window once, outside once more)."""
-
-    def __init__(self, read_cost):
-        self.t, self.read_cost = 0, read_cost
-
-    def __call__(self):
-        t = self.t
-        self.t += self.read_cost
-        return t
-
-
-#: Known durations of the pieces of one fake step [ns].
-DUR = {"evaluate": 1000, "write": 200, "update_matrices": 300, "update_bounds": 50, "warm_start": 20,
-       "solve": 400, "osqp_own": 250, "python": 77}
+#: Known pieces of one fake step [ns] (rti_phases.P_* order) and its clock reads.
+PIECE_NS = {"linearisation_kernel": 1000, "qp_data_update": 200, "osqp_update_matrices": 300,
+            "osqp_update_bounds": 70, "osqp_solve": 250, "osqp_solve_call": 150}
+READS, OTHER_NS = 11, 77
 
 
 class _FakeController:
-    """The parts of an RTIController the instrumentation wraps, each advancing the fake clock by
-    its known duration; step() runs them as the controller does (linearise holding evaluate,
-    OSQP's updates, a solve) and records its own total in the controller's records."""
+    """The parts of an RTIController the instrumented pass reads: time_pieces() and the records; each
+    step() writes known pieces, clock reads and a recorded total (the pieces, the rest, the reads)."""
 
-    compiled = False  # the pieces are separate calls, as in the Python phases
-
-    def __init__(self, clock, solves):
-        self.clock, self.solves = clock, solves
+    def __init__(self, read_ns):
+        self.read_ns = read_ns
         self.records = StepRecords(4, 1)
-        c = clock
+        self.pieces = np.zeros(rti_phases.N_PIECES, dtype=np.int64)
 
-        class Lin:
-            def evaluate(self):
-                c.t += DUR["evaluate"]
-
-        class Solver:
-            def update_matrices(self):
-                c.t += DUR["update_matrices"]
-
-            def update_bounds(self):
-                c.t += DUR["update_bounds"]
-
-            def warm_start(self):
-                c.t += DUR["warm_start"]
-
-            def solve(self):
-                c.t += DUR["solve"]
-                return types.SimpleNamespace(solve_time_s=DUR["osqp_own"] * 1e-9)
-
-        self.lin, self.solver = Lin(), Solver()
-
-    def _linearise(self):
-        self.clock.t += DUR["write"]
-        self.lin.evaluate()
+    def time_pieces(self, on=True):
+        return self.pieces
 
     def step(self, x):
-        t0 = self.clock.t
-        self._linearise()
-        self.solver.update_matrices()
-        for _ in range(self.solves):
-            self.solver.update_bounds()
-            self.solver.warm_start()
-            self.solver.solve()
-        self.clock.t += DUR["python"]
-        self.records.append(self.clock.t - t0, 0, 1, 1, 1, 0, 0.0, 0.0, np.zeros(1), 1.0, 0)
+        order = (rti_phases.P_LINEARISE, rti_phases.P_QP_DATA, rti_phases.P_UPDATE_MATRICES,
+                 rti_phases.P_UPDATE_BOUNDS, rti_phases.P_SOLVE_OWN, rti_phases.P_SOLVE_CALL)
+        for j, ns in zip(order, PIECE_NS.values()):
+            self.pieces[j] += ns
+        self.pieces[rti_phases.P_CLOCK_READS] += READS
+        total = sum(PIECE_NS.values()) + OTHER_NS + READS * self.read_ns
+        self.records.append(total - 100, 100, 1, 1, 1, 0, 0.0, 0.0, np.zeros(1), 1.0, 0)
         return np.zeros(1)
 
 
-@pytest.mark.parametrize("read_cost, solves", [(0, 1), (7, 1), (7, 2)])
-def test_breakdown_is_exact_with_a_fake_clock(read_cost, solves):
-    """The breakdown of a step whose pieces take known times on an injected clock, with a known
-    cost per clock read (wrapper cost 2 reads per call, 1 of them inside the wrapper's window) and
-    one or two solves per step (the presolve's): every piece exactly, nothing double-counted (the
-    linearisation kernel runs inside the QP data update), the instrumentation removed."""
-    clock = _FakeClock(read_cost)
-    ctrl = _FakeController(clock, solves)
-    inst = _Instrumented(ctrl, 2, wrap_total=2 * read_cost, wrap_inside=read_cost, clock=clock)
+@pytest.mark.parametrize("read_ns", [0, 7])
+def test_breakdown_is_exact_from_the_pieces(read_ns):
+    """The breakdown of steps whose pieces, clock reads and recorded totals are known: every piece
+    exactly, the rest as "other", the clock reads' cost removed from the total (the pieces are cleared
+    before each step: two steps give the same row)."""
+    inst = _Instrumented(_FakeController(read_ns), 2, read_ns)
     for k in range(2):
         inst.step(None)
-    expected = {"linearisation_kernel": DUR["evaluate"], "qp_data_update": DUR["write"],
-                "osqp_update_matrices": DUR["update_matrices"],
-                "osqp_update_bounds": solves * (DUR["update_bounds"] + DUR["warm_start"]),
-                "osqp_solve": solves * DUR["osqp_own"], "osqp_solve_call": solves * (DUR["solve"] - DUR["osqp_own"]),
-                "python_overhead": DUR["python"]}
+    expected = {**PIECE_NS, "other": OTHER_NS}
     expected["total"] = sum(expected.values())
     for row in inst.rows:
-        assert dict(zip(PIECES, row)) == pytest.approx(expected, rel=0, abs=1e-9)  # OSQP reports seconds
+        assert dict(zip(PIECES, row)) == pytest.approx(expected, rel=0, abs=1e-9)
+
+
+def test_the_compiled_phases_time_their_pieces():
+    """With time_pieces on, a step of the compiled phases (ellipsoid terminal row, no presolve: one
+    linearisation, one matrix update, one bound update, warm start and solve) times each piece and takes
+    11 clock reads; the pieces add up to less than the recorded step; with it off nothing is timed."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, terminal="ellipsoid", record_capacity=10)
+    ctrl.reset(robot_arm_cart.table1_states()[0])
+    pieces = ctrl.time_pieces(True)
+    x = np.array(robot_arm_cart.table1_states()[0])
+    for _ in range(3):
+        pieces[:] = 0
+        ctrl.step(x)
+        assert pieces[rti_phases.P_CLOCK_READS] == 11
+        assert np.all(pieces[:rti_phases.P_SOLVE_CALL + 1] > 0)
+        rec = ctrl.records
+        i = (rec.count - 1) % rec.capacity
+        assert pieces[:rti_phases.P_CLOCK_READS].sum() < rec.prepare_ns[i] + rec.feedback_ns[i]
+    ctrl.time_pieces(False)
+    pieces[:] = 0
+    ctrl.step(x)
+    assert np.all(pieces == 0)
 
 
 def test_active_flags_and_figures():
     ocp = robot_problem("A", "realtime")
     states = robot_arm_cart.table1_states()[:2]  # both start on the state bound |x1| = 135 deg
 
-    def make(compiled=None):
-        return RTIController(ocp, record_capacity=100, compiled=compiled)
+    def make():
+        return RTIController(ocp, record_capacity=100)
 
     prof = profile_closed_loops(ocp, make, states, ["a", "b"], duration=1.0)
     for lp in prof.loops:
@@ -169,11 +146,3 @@ def test_cli_profile_errors_exit_2(argv):
     code, out, err = run_cli("profile", "--duration", "0.4", *argv)
     assert code == 2
     assert err.startswith("rti-qih: error:") and err.count("\n") == 1
-
-
-def test_instrumentation_refuses_the_compiled_phases():
-    """The pieces can be timed one by one only where they are separate calls (the Python phases)."""
-    ctrl = RTIController(robot_problem("A", "realtime"), record_capacity=10)
-    assert ctrl.compiled
-    with pytest.raises(ValueError, match="ctrl: expected a controller with the Python phases"):
-        _Instrumented(ctrl, 2, 0.0, 0.0)

@@ -87,7 +87,7 @@ def test_sqp_at_a_fixed_state_converges_and_is_a_fixed_point():
         report = ctrl.reset(x0)
         xs0, us0 = ctrl.plan
         ctrl.prepare()
-        ctrl._solve_at(x0)
+        ctrl.feedback(x0)  # one more QP at the same state (the SQP's next iteration)
         xs1, us1 = ctrl.plan
         return report, xs0, us0, max(np.abs(us1 - us0).max(), np.abs(xs1 - xs0).max())
 
