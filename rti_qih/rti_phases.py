@@ -1,7 +1,7 @@
 """The RTI phases as single compiled calls on a workspace: the one implementation of the
 controller's algorithm in the package (rti_qih.rti drives it; the C export repeats it).
 
-:func:`prepare` and :func:`feedback` are the two phases (rti_qih.rti, "Per sample") plus the record
+:func:`prepare` and :func:`feedback` are the two phases (docs/design.md §8) plus the record
 of the step: shift, linearisation, QP value write, OSQP matrix update, presolve with its tangential
 predictor (rti_qih.predictor), state embedding, the predictor's verified use, warm start, ADMM,
 solution read, fallback, penalty-weight adaptation and the record all run without returning to
@@ -53,9 +53,9 @@ N_FSTATE = 9
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
 #: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
-#: are converged plans (rti_qih.rti, "Start-up rehearsal"), whether the start-up SQP is running (its
-#: linearisations fade the fine polytope's curvature and relax no facet: :func:`linearise`) and whether
-#: the phases time their pieces (P_*).
+#: are converged plans (docs/design.md §12), whether the start-up SQP is running (its linearisations fade
+#: the fine polytope's curvature and relax no facet: :func:`linearise`) and whether the phases time their
+#: pieces (P_*).
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
  I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED, I_STARTUP, I_PROFILE) = range(13)
 N_ISTATE = 13
@@ -233,7 +233,7 @@ def shift_warm_start(y, src, ratio, y_ws, z_ws, col_s0):
 @nb.njit(cache=True)
 def rehearsed_step(istate) -> int:
     """The start-up rehearsal's entry for the preparation after a shift (istate[I_STEPS] feedbacks
-    since the start-up), or -1 when there is none (rti_qih.rti, "Start-up rehearsal")."""
+    since the start-up), or -1 when there is none (docs/design.md §12)."""
     k = istate[I_STEPS]
     return k - 1 if 1 <= k <= istate[I_REHEARSED] else -1
 
@@ -297,7 +297,7 @@ def embed(ws, x) -> float:
     """Initial-state rows and primal warm start at x; returns the first-order path violation
     one integration step after x to first order, h1 + Jh1[:, :nx] (x - xbar_0) with h1, Jh1 the path
     functions and their Jacobian at grid point 1 of the linearisation (a violation the input cannot
-    prevent: rti_qih.rti, "Recovery")."""
+    prevent: docs/design.md §11)."""
     nx = x.shape[0]
     for i in range(nx):
         d = x[i] - ws.xs[0, i]
@@ -569,7 +569,7 @@ def _apply_solution(ws, zhat, yhat):
 
 @nb.njit(cache=True)
 def _fall_back(ws, x, restart):
-    """The fallback input (rti_qih.rti, "Fallback"): the shifted plan's first input clipped to U, or
+    """The fallback input (docs/design.md §8): the shifted plan's first input clipped to U, or
     (with restart, no plan or a plan that is not finite) the terminal law at x clipped to U, the plan
     restarted from x when asked or not finite."""
     ws.fstate[F_SLACK] = math.nan
@@ -627,7 +627,7 @@ def prepare_qp(ws):
 
 @nb.njit(cache=True)
 def prepare(ws):
-    """Preparation phase (rti_qih.rti, "Per sample"): :func:`prepare_qp`, OSQP's matrix update and,
+    """Preparation phase (docs/design.md §8): :func:`prepare_qp`, OSQP's matrix update and,
     with presolve and a plan, the solve at the predicted state and, when it is solved, the
     feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
     stands, after the fine polytope's reselections)."""
@@ -668,7 +668,7 @@ def startup_embed(ws, x):
 def use_solution(ws, x, status, zhat, yhat):
     """A start-up QP's outcome at the state x (nx,): with OSQP's ``status`` SOLVED the full step from
     its scaled solution (zhat (n,), yhat (m,): OSQP's, or its polished form), else (or when that is not
-    finite) the fallback input, without a restart (rti_qih.rti, "Fallback").  True when applied."""
+    finite) the fallback input, without a restart (docs/design.md §8).  True when applied."""
     if status == SOLVED and _apply_solution(ws, zhat, yhat):
         ws.istate[I_STATUS] = status
         return True
@@ -678,7 +678,7 @@ def use_solution(ws, x, status, zhat, yhat):
 
 @nb.njit(cache=True)
 def feedback(ws):
-    """Feedback phase at the measured state ``ws.x_in`` (nx,) (rti_qih.rti, "Per sample"): after a
+    """Feedback phase at the measured state ``ws.x_in`` (nx,) (docs/design.md §8): after a
     presolve (and no switch to the recovery weights now) the predictor's point when it passes
     OSQP's termination test (rti_qih.predictor.predict) and, with the fine polytope, its terminal
     node stays in the carried cap (check_solution, the first check of _check_terminal; its projection
@@ -758,13 +758,14 @@ def feedback(ws):
 
 # -- the phases' entry points from Python ------------------------------------------------------
 # Unboxing a structref argument looks its ``_meminfo`` attribute up by name on every call, a type
-# argument (TypeRef) costs about 0.6 us, and an array argument is unboxed into an NRT allocation;
-# assigning the state into the workspace from Python (x_in[:] = x) costs 1-2 us when the interpreter's
-# caches are cold, as between two control steps.  The entry points therefore take a WorkspaceAt (the
+# argument (TypeRef) costs more, and an array argument is unboxed into an NRT allocation; assigning
+# the state into the workspace from Python (x_in[:] = x) is slow when the interpreter's caches are
+# cold, as between two control steps (docs/design.md §9; figures in docs/benchmarks.md, Entry points).
+# The entry points therefore take a WorkspaceAt (the
 # workspace's MemInfo address as a Python int, its type in the signature) and the state as a
 # BorrowedVector (a view of the caller's float64 array without a reference), write the input into
-# an output vector the caller allocated before the state arrived (copying u_apply from Python costs
-# about 0.3 us more), and time themselves against the caller's clock reading t0 (ENTRY_CLOCK).  The
+# an output vector the caller allocated before the state arrived (no copy of u_apply from Python),
+# and time themselves against the caller's clock reading t0 (ENTRY_CLOCK).  The
 # caller keeps the workspace alive (RTIController holds it) and checks x's type, dtype and shape
 # before the call.
 class WorkspaceAt(types.Type):
@@ -820,7 +821,7 @@ class ObjectAddress(types.Type):
     check: the caller keeps the object alive during the call.  The entry points read the state
     vector from it through NumPy's array structure (VECTOR_LAYOUT), so that the caller's Python
     code makes no NumPy call before the state reaches the compiled code (``x.dtype`` and
-    ``x.ndim`` cost about 1 us between two control steps, NumPy's code being cold then)."""
+    ``x.ndim`` are slow between two control steps, NumPy's code being cold then; docs/benchmarks.md)."""
 
     def __init__(self):
         super().__init__(name="ObjectAddress")
@@ -1062,7 +1063,7 @@ def feedback_at(ref, x, u, t0):
 @nb.njit(cache=True)
 def feedback_out_at(ref, x, t0):
     """:func:`feedback_at` writing the input to the output prepare_at kept (out_at[0]), which it then
-    forgets: one argument fewer to convert from Python (about 0.15 us between control steps).  t0 an
+    forgets: one argument fewer to convert from Python on every feedback.  t0 an
     integer (ENTRY_CLOCK).  Returns as feedback_at, and -3 when no output is kept (nothing done)."""
     ws = _workspace_at(ref)
     out = ws.out_at[0]

@@ -117,3 +117,14 @@ def test_the_controller_obeys_its_options(ocp):
     one.reset(x0)
     one.step(x0)
     assert one.records.view("iterations")[0] <= 1
+
+
+def test_every_field_is_in_the_user_guide_table():
+    """docs/user-guide.md lists each field of RTIOptions in its options table, and no field that is gone."""
+    import re
+    from pathlib import Path
+    text = (Path(__file__).resolve().parent.parent / "docs" / "user-guide.md").read_text()
+    table = text[text.index("| option | default | meaning |"):]
+    table = table[:table.index("\n\n")]
+    documented = re.findall(r"^\| `(\w+)` \|", table, re.M)
+    assert documented == [f.name for f in dataclasses.fields(RTIOptions)]
