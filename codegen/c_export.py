@@ -228,12 +228,12 @@ def data_source(controller: "RTIController") -> tuple[str, str]:
         "RTI_REHEARSAL": controller.rehearsal_steps, "RTI_REHEARSAL_CAP": max(controller.rehearsal_steps, 1),
     }
     fine = controller.fine
-    if fine is not None:  # the selection's constants (rti_qih.fine_polytope, rti_qih.rti)
-        from rti_qih import fine_polytope as fp_mod, rti as rti_mod
+    if fine is not None:  # the selection's constants (rti_qih.fine_polytope)
+        from rti_qih import fine_polytope as fp_mod
 
         defines.update({"RTI_FINE_CELLS": fine.cells, "RTI_FINE_REACH": fine.reach,
                         "RTI_FINE_PROJECTION_STEPS": fp_mod.PROJECTION_STEPS,
-                        "RTI_FINE_MAX_RESELECTIONS": rti_mod.MAX_RESELECTIONS})
+                        "RTI_FINE_MAX_RESELECTIONS": fp_mod.MAX_RESELECTIONS})
     scalars = {"rti_h": ocp.h, "rti_delta": ocp.delta, "rti_alpha": ocp.terminal.alpha,
                "rti_slack_l1": ocp.slack_l1, "rti_slack_l2": ocp.slack_l2,
                "rti_terminal_slack_l1": ocp.terminal_slack_l1, "rti_terminal_slack_l2": ocp.terminal_slack_l2,
