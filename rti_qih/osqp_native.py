@@ -285,6 +285,25 @@ def abi_problem(header: str | None = None) -> str | None:
     return problem
 
 
+#: The check itself, for link_symbols (whatever a caller substitutes for abi_problem, e.g. a test's simulation).
+_abi_check = abi_problem
+#: The address the C names get where OSQP's C API is not usable: no C-API solver can exist in the process
+#: then (NativeQPSolver and EmbeddedQPSolver refuse), so it is never called.
+_STUB = ctypes.CFUNCTYPE(OSQP_INT)(lambda: -1)
+
+
+def link_symbols() -> None:
+    """Make every C name the compiled calls declare resolvable before compiled code that holds them is
+    linked (a controller on OSQP's Python API links them too: the backends are branches of the same
+    calls).  Where OSQP's C API is usable they are its functions (the check registers them, and the
+    native build's, once per process); where not, a stub that is never called."""
+    if _abi_check() is None:
+        return
+    for name in (*_HOT_PATH, *NATIVE_NAMES):
+        if llvm.address_of_symbol(name) is None:
+            llvm.add_symbol(name, ctypes.cast(_STUB, ctypes.c_void_p).value)
+
+
 # -- the native build (rti_qih.osqp_build) ------------------------------------------------------
 _NATIVE: osqp_build.Library | None = None
 _NATIVE_PROBLEM: str | None = None

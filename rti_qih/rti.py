@@ -276,6 +276,7 @@ class RTIController:
         if not isinstance(ocp, OCP):
             raise TypeError(f"ocp: expected an rti_qih.ocp.OCP (make_ocp), got {type(ocp).__name__}")
         self.options = opts = options_from(options, overrides)
+        osqp_native.link_symbols()  # before any compiled phase is linked, whichever backend runs
         polytope = _terminal_set(ocp, opts)
         self.rehearsal_steps = ocp.N if opts.rehearsal_steps is None else opts.rehearsal_steps
         if opts.converged_steps is None:

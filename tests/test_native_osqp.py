@@ -450,6 +450,23 @@ def test_abi_mismatch_falls_back_to_the_python_api_with_a_warning(monkeypatch):
         RTIController(ocp, compiled=True)
 
 
+def test_abi_mismatch_in_a_fresh_process_links_and_runs_the_phases():
+    """Where OSQP's C API is not usable from the start of a process (none of its names registered), the
+    compiled phases still link (osqp_native.link_symbols: a stub for the C names, never called) and run
+    on OSQP's Python API."""
+    code = ("from rti_qih import osqp_native as n\n"
+            "n.abi_problem = n._abi_check = lambda header=None: 'simulated mismatch'\n"
+            "import warnings\nimport numpy as np\nfrom rti_qih.rti import RTIController\n"
+            "from rti_qih.robot_example import robot_problem\nfrom rti_qih.models import robot_arm_cart\n"
+            "warnings.simplefilter('ignore')\n"
+            "c = RTIController(robot_problem('A', 'realtime'))\n"
+            "x = np.array(robot_arm_cart.table1_states()[0])\nc.reset(x)\nc.step(x)\n"
+            "print(c.osqp_backend, ','.join(c.records.status_names()))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["python", "solved"]
+
+
 # -- allocation ---------------------------------------------------------------------------------
 @native
 @pytest.mark.parametrize("terminal, presolve", [("ellipsoid", False), ("polytope", False), ("polytope", True)])
