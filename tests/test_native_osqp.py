@@ -734,7 +734,7 @@ def test_backend_selection(monkeypatch):
         monkeypatch.setenv(osqp_native.BACKEND_ENV, "wheel")
         assert RTIController(ocp, terminal="ellipsoid").osqp_backend == "wheel"
     assert RTIController(ocp, terminal="ellipsoid", compiled=False).osqp_backend == "python"
-    with pytest.raises(ValueError, match="osqp_backend: expected one of"):
+    with pytest.raises(ValueError, match="osqp_backend: expected None or one of"):
         RTIController(ocp, osqp_backend="cuda")
     monkeypatch.setenv(osqp_native.BACKEND_ENV, "fast")
     with pytest.raises(ValueError, match="RTI_QIH_OSQP_BACKEND: expected one of"):
@@ -748,7 +748,7 @@ def test_an_explicit_native_request_warns_when_the_environment_turned_the_build_
     code = ("import warnings; from rti_qih.robot_example import robot_problem; from rti_qih.rti import RTIController\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"
-            "    c = RTIController(robot_problem('A', 'realtime'), 'ellipsoid', osqp_backend='native')\n"
+            "    c = RTIController(robot_problem('A', 'realtime'), terminal='ellipsoid', osqp_backend='native')\n"
             "print(c.osqp_backend, sum('native OSQP build not usable' in str(x.message) for x in w))\n")
     env = {**os.environ, osqp_native.BACKEND_ENV: "wheel"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
