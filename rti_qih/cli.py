@@ -215,7 +215,7 @@ def _terminal_choice(args, problem) -> tuple[str, int | None]:
 def _factory(problem, solver: str, terminal: str, facets: int | None, tol: float, duration: float,
              presolve: bool = False, fine_grid: bool = True):
     """(ocp, make) of a problem: ``make()`` builds a fresh controller whose records hold every step
-    of ``duration`` [s] (an RTI's ``make(compiled=False)``: with the Python phases), with the
+    of ``duration`` [s] (an RTI's ``make(compiled=False)``: on OSQP's Python API), with the
     problem file's RTI options, the terminal set and facets carried per QP of :func:`_terminal_choice`
     and presolve when the file or --presolve asks for it.  Every timed closed loop gets a fresh
     controller, so its result equals ``simulate(make(), ocp, x0, duration)`` whatever ran before in
@@ -890,10 +890,10 @@ def build_parser() -> argparse.ArgumentParser:
     prof = _verb(sub, _cmd_profile, "profile", help="latency profile: percentiles, per-step breakdown, histogram and time-series PNGs",
                  description="Per-phase latency over the four Table 1 closed loops (or --x0) and the "
                              "per-step breakdown (linearisation kernel, QP data update, OSQP updates, OSQP "
-                             "solve as OSQP reports it, Python overhead). JSON keys: latency_us {prepare, "
+                             "solve as OSQP reports it, the rest; timed inside the compiled phases). JSON keys: latency_us {prepare, "
                              "feedback, total} x {p50, p90, p99, max}, breakdown_us {linearisation_kernel, "
                              "qp_data_update, osqp_update_matrices, osqp_update_bounds, osqp_solve, "
-                             "osqp_solve_call, python_overhead, total} x {p50, p90, p99, max, mean}, "
+                             "osqp_solve_call, other, total} x {p50, p90, p99, max, mean}, "
                              "osqp_iterations, status_counts, active_constraint_steps, steps, loops, "
                              "instrumentation_us, controller, config, N, M, delta, plots, note, terminal, terminal_rows, "
                              "facets.")

@@ -1,18 +1,21 @@
-"""The RTI phases as single compiled calls on a workspace (rti_qih.rti, the compiled path).
+"""The RTI phases as single compiled calls on a workspace: the one implementation of the
+controller's algorithm in the package (rti_qih.rti drives it; the C export repeats it).
 
-:func:`prepare` and :func:`feedback` are the compiled forms of ``RTIController._prepare`` and
-``RTIController._solve_at(x, recover=True)`` plus the record of the step: shift, linearisation,
-QP value write, OSQP matrix update, presolve with its tangential predictor (rti_qih.predictor),
-state embedding, the predictor's verified use, warm start, ADMM, solution read,
-fallback, penalty-weight adaptation and the record all run without returning to Python; with the
-fine polytope also its facet selection, the solution check with its reselections and second solves,
-the projection of the terminal node and the facets' multiplier (rti_qih.fine_polytope's kernels).  OSQP is
-called through its C API (rti_qih.osqp_native); the model's kernels through first-class function
+:func:`prepare` and :func:`feedback` are the two phases (docs/design.md §8) plus the record
+of the step: shift, linearisation, QP value write, OSQP matrix update, presolve with its tangential
+predictor (rti_qih.predictor), state embedding, the predictor's verified use, warm start, ADMM,
+solution read, fallback, penalty-weight adaptation and the record all run without returning to
+Python; with the fine polytope also its facet selection, the solution check with its reselections
+and second solves, the projection of the terminal node and the facets' multiplier
+(rti_qih.fine_polytope's kernels).  The start-up SQP (rti_qih.rti) calls pieces of them:
+:func:`prepare_qp`, :func:`startup_embed`, :func:`use_solution`, :func:`set_weights`,
+:func:`start_plan`.  OSQP is called through its C API (rti_qih.osqp_native), or its Python API
+through a callback (rti_qih.osqp_solver.QPSolver); the model's kernels through first-class function
 values held in the workspace (typed by signature, so the phases are cached once for every model).
 
-The workspace is a Numba structref holding the controller's own arrays (the same memory the
-Python path and the start-up use) and two state vectors: ``fstate`` (float64, the F_* indices)
-and ``istate`` (int64, the I_* indices), the scalar state of the controller.
+The workspace is a Numba structref holding the controller's own arrays (the memory rti_qih.rti's
+start-up reads and writes too) and two state vectors: ``fstate`` (float64, the F_* indices) and
+``istate`` (int64, the I_* indices), the scalar state of the controller.
 """
 from __future__ import annotations
 
@@ -50,10 +53,18 @@ N_FSTATE = 9
 #: the step's status (OSQP's, or -1 / -2 fallback), the last preparation time [ns], consecutive
 #: linearisations carrying the fine polytope's active facets, its within-step reselections (cumulative),
 #: feedbacks since the last start-up, the start-up rehearsal's steps held and how many of them (the first)
-#: are converged plans (docs/design.md §12).
+#: are converged plans (docs/design.md §12), whether the start-up SQP is running (its linearisations fade
+#: the fine polytope's curvature and relax no facet: :func:`linearise`) and whether the phases time their
+#: pieces (P_*).
 (I_HAS_PLAN, I_SHIFT_PENDING, I_PRESOLVED, I_PRESOLVE_ITERATIONS, I_STATUS, I_PREPARE_NS, I_SAME_FACETS,
- I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED) = range(11)
-N_ISTATE = 11
+ I_RESELECTIONS, I_STEPS, I_REHEARSED, I_CONVERGED, I_STARTUP, I_PROFILE) = range(13)
+N_ISTATE = 13
+#: The pieces the phases time while istate[I_PROFILE] is set (rti_qih.profiling's breakdown), summed [ns] into
+#: the workspace's ``pieces`` until the caller clears it: the model's linearisation kernel, the rest of the QP
+#: write (terminal cost, facet selection, write_qp_values), OSQP's matrix updates, its bound updates and warm
+#: starts, its solves as OSQP times them and the rest of the solve calls; then the clock reads taken (a count).
+P_LINEARISE, P_QP_DATA, P_UPDATE_MATRICES, P_UPDATE_BOUNDS, P_SOLVE_OWN, P_SOLVE_CALL, P_CLOCK_READS = range(7)
+N_PIECES = 7
 
 
 
@@ -112,6 +123,7 @@ WORKSPACE_FIELDS = (
     "kern", "solver", "sol_x", "sol_y", "osqp_status", "osqp_iter", "osqp_time", "check_termination",
     "kind", "K", "P", "p", "h", "M", "W", "w_diag", "u_min", "u_max", "h_min", "h_max", "alpha",
     "slack_l2", "terminal_slack_l2", "recovery_threshold", "exact_weights", "recovery_weights", "presolve",
+    "startup_flat_decay",
     "xsub", "Ssub", "qcost", "g", "H", "hsub", "Jhsub", "defects", "h1", "Jh1",
     "xs", "us", "dE", "HE", "u_apply", "x_in", "x_last", "x_pred", "u_law", "work",
     "grid", "critical", "linearised_ellipsoid", "pos_dynA", "pos_dynB", "pos_path", "pos_path_s", "pos_Pblk",
@@ -127,7 +139,7 @@ WORKSPACE_FIELDS = (
     "rec_osqp_solve_ns",
     "rec_slack", "rec_plan_xN", "rec_projection", "rec_slack_l1", "rec_presolve_iterations",
     "pred", "rec_predicted", "reh_xs", "reh_us", "reh_y", "reh_z", "reh_ids", "clock", "out_at",
-    "vector_abi",
+    "vector_abi", "pieces",
 )
 
 structref.define_boxing(WorkspaceType, Workspace)
@@ -262,7 +274,7 @@ def _at(ws, weights) -> bool:
 
 @nb.njit(cache=True)
 def set_weights(ws, w_path, w_term):
-    """L1 weights for the next QP writes; the slack warm start (shat = l1 s) follows (as _set_weights)."""
+    """L1 weights (path, terminal) for the next QP writes; the slack warm start (shat = l1 s) follows."""
     fs = ws.fstate
     r = w_path / fs[F_W_PATH]
     for c in range(ws.col_s0, ws.col_sT):
@@ -277,13 +289,15 @@ def enter_recovery(ws):
     set_weights(ws, ws.recovery_weights[0], ws.recovery_weights[1])
     write_slack_weights(ws.fstate[F_W_PATH], ws.fstate[F_W_TERM], ws.slack_l2, ws.terminal_slack_l2, ws.pos_path_s,
                         ws.pos_term_s, ws.pos_Pslack, ws.Ax, ws.Px, ws.A_factor, ws.P_factor, ws.Ax_s, ws.Px_s)
-    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _update_matrices(ws)
 
 
 @nb.njit(cache=True)
 def embed(ws, x) -> float:
     """Initial-state rows and primal warm start at x; returns the first-order path violation
-    one integration step after x (as rti._embed_state)."""
+    one integration step after x to first order, h1 + Jh1[:, :nx] (x - xbar_0) with h1, Jh1 the path
+    functions and their Jacobian at grid point 1 of the linearisation (a violation the input cannot
+    prevent: docs/design.md §11)."""
     nx = x.shape[0]
     for i in range(nx):
         d = x[i] - ws.xs[0, i]
@@ -301,23 +315,32 @@ def embed(ws, x) -> float:
 
 @nb.njit(cache=True)
 def linearise(ws, rehearsed):
-    """Linearise at (xs, us) and write the QP values (as RTIController._linearise); rehearsed: the
-    start-up rehearsal's entry of this step (its facets carried), or -1."""
+    """Linearise at (xs, us) and write the QP values; rehearsed: the start-up rehearsal's entry of
+    this step (its facets carried), or -1.  In the start-up SQP (istate[I_STARTUP]) the curvature
+    (1 + mu) HE of the fine polytope's rows is faded, mu by startup_flat_decay per linearisation
+    that still carries the last QP's active facets, so that the SQP converges onto a vertex of
+    P_fine (RTIOptions.startup_flat_decay)."""
     k = ws.kern
     N = ws.us.shape[0]
+    t = _tic(ws)
     k.linearize_all_work(ws.xs, ws.us, ws.p, ws.h, ws.M, ws.kind, ws.W, ws.w_diag, ws.xsub, ws.Ssub, ws.qcost,
                          ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects, ws.work)
+    t = _toc(ws, P_LINEARISE, t)
     fs = ws.fstate
     fs[F_LEVEL] = k.terminal_cost_work(ws.kind, ws.xs[N], ws.P, ws.p, ws.dE, ws.HE, ws.work)
+    mu = fs[F_MU]
     if ws.fine:  # directly after the terminal cost: its output and Jacobian are in ws.work
         _select_carried_facets(ws, rehearsed)
+        if ws.istate[I_STARTUP]:  # the start-up fades the curvature of facets carried again and again
+            mu *= math.pow(ws.startup_flat_decay, float(ws.istate[I_SAME_FACETS]))
     fs[F_TERM_NORM] = write_qp_values(
-        fs[F_LEVEL], fs[F_MU], fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
+        fs[F_LEVEL], mu, fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
         ws.us, ws.xs[N], ws.dE, ws.HE, ws.alpha, ws.grid, ws.critical, ws.u_min, ws.u_max, ws.h_min, ws.h_max,
         ws.H_poly, ws.h_poly, ws.linearised_ellipsoid, ws.slack_l2, ws.terminal_slack_l2, ws.pos_dynA, ws.pos_dynB,
         ws.pos_path, ws.pos_path_s, ws.pos_Pblk, ws.pos_Pterm, ws.pos_Pslack, ws.pos_term, ws.pos_term_s,
         ws.row_dyn, ws.row_in, ws.row_path, ws.row_term, ws.col_s0, ws.Px, ws.Ax, ws.q, ws.l, ws.u, ws.P_factor,
         ws.A_factor, ws.q_factor, ws.E_row, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _toc(ws, P_QP_DATA, t)
 
 
 @nb.njit(cache=True)
@@ -325,9 +348,10 @@ def _select_carried_facets(ws, rehearsed):
     """The fine polytope's rows at the linearisation point: for a rehearsed step (entry rehearsed >=
     0) the rehearsal's facets when its step carried facets (carries_rehearsal), else away from the
     boundary the radial row of the linearisation point's direction alone (radial_row), else the K
-    nearest (select_facets); the rows after the first relaxed away from the boundary (as
-    RTIController._select_facets, its count of linearisations carrying the active facets and the
-    real-time steps' relax_far_facets).  Called directly after terminal_cost_work, whose terminal
+    nearest (select_facets); in the real-time steps (not the start-up SQP, istate[I_STARTUP], which
+    carries every row at every level) the rows after the first relaxed away from the boundary
+    (relax_far_facets); counts the linearisations carrying the last QP's active facets
+    (istate[I_SAME_FACETS]).  Called directly after terminal_cost_work, whose terminal
     output and Jacobian it takes from ws.work (into yN, JN)."""
     xN = ws.xs[ws.us.shape[0]]
     fs = ws.fstate
@@ -336,7 +360,8 @@ def _select_carried_facets(ws, rehearsed):
         ws.yN[i] = ws.work[i]
         for j in range(nx):
             ws.JN[i, j] = ws.work[nx + i * nx + j]
-    relax = relaxed(fs[F_LEVEL], ws.alpha)
+    startup = ws.istate[I_STARTUP] != 0  # the start-up SQP carries every row at every level
+    relax = not startup and relaxed(fs[F_LEVEL], ws.alpha)
     if rehearsed >= 0 and carries_rehearsal(ws.reh_ids[rehearsed]):
         rows = 1 if relax else ws.h_poly.shape[0]  # the relaxed rows are not rebuilt
         _copy(ws.facet_ids, ws.reh_ids[rehearsed])
@@ -352,7 +377,8 @@ def _select_carried_facets(ws, rehearsed):
         ws.istate[I_SAME_FACETS] += 1
     else:
         ws.istate[I_SAME_FACETS] = 0
-    relax_far_facets(fs[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
+    if not startup:
+        relax_far_facets(fs[F_LEVEL], ws.alpha, ws.H_poly, ws.h_poly, ws.y_ws, ws.row_term)
 
 
 #: _left_cap's outcomes: the level's model puts the node inside the ellipsoid (nothing copied, the
@@ -393,7 +419,8 @@ def _checked_solution(ws, outcome, z, y):
 @nb.njit(cache=True)
 def _check_terminal(ws):
     """The solved QP's terminal node against P_fine, reselecting and re-solving while it left the
-    carried cap (as RTIController._check_terminal).  OSQP's status of the last solve is left in
+    carried cap (at most MAX_RESELECTIONS times: the K facets nearest to the node carried instead, the
+    duals carried over by facet, solved again from the solution).  OSQP's status of the last solve is left in
     ws.osqp_status; returns (iterations, solve time [s]) summed and the last _left_cap outcome: the
     solution to use is (sol_x, sol_y) after MODEL_INSIDE, else (chk_z, chk_y)."""
     xN = ws.xs[ws.us.shape[0]]
@@ -407,9 +434,9 @@ def _check_terminal(ws):
                       ws.h_poly, ws.chk_y, ws.row_term, ws.sel_work, ws.sel_iwork)
         write_terminal_rows(ws.H_poly, ws.h_poly, xN, ws.pos_term, ws.row_term, ws.Ax, ws.u, ws.A_factor, ws.E_row,
                             ws.Ax_s, ws.u_s)
-        native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
-        native.warm_start(ws.solver, ws.chk_z, ws.chk_y)
-        native.solve(ws.solver)
+        _update_matrices(ws)
+        _warm_start(ws, ws.chk_z, ws.chk_y)
+        _solve(ws)
         iterations += ws.osqp_iter[0]
         solve_time += ws.osqp_time[0]
         ws.istate[I_RESELECTIONS] += 1
@@ -418,16 +445,75 @@ def _check_terminal(ws):
     return iterations, solve_time, outcome
 
 
+# -- OSQP's calls, each piece timed while istate[I_PROFILE] is set (P_*) ------------------------
+@nb.njit(cache=True, inline="always")
+def _tic(ws) -> int:
+    """The C clock [ns] while the phases time their pieces, else 0 (no clock read)."""
+    if ws.istate[I_PROFILE]:
+        ws.pieces[P_CLOCK_READS] += 1
+        return _clock_ns(ws.clock)
+    return 0
+
+
+@nb.njit(cache=True, inline="always")
+def _toc(ws, piece, t) -> int:
+    """While the phases time their pieces: the time since t (from _tic or _toc) added to ``piece``;
+    returns the clock read (the next piece's start), else 0."""
+    if ws.istate[I_PROFILE]:
+        now = _clock_ns(ws.clock)
+        ws.pieces[P_CLOCK_READS] += 1
+        ws.pieces[piece] += now - t
+        return now
+    return 0
+
+
+@nb.njit(cache=True)
+def _update_matrices(ws):
+    """OSQP's update of P, A, q, l, u from the scaled QP (its refactorisation)."""
+    t = _tic(ws)
+    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
+    _toc(ws, P_UPDATE_MATRICES, t)
+
+
+@nb.njit(cache=True)
+def _update_bounds(ws):
+    """OSQP's update of l, u from the scaled QP."""
+    t = _tic(ws)
+    native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+    _toc(ws, P_UPDATE_BOUNDS, t)
+
+
+@nb.njit(cache=True)
+def _warm_start(ws, z, y):
+    """OSQP's warm start from (z (n,), y (m,)) (timed with the bound updates)."""
+    t = _tic(ws)
+    native.warm_start(ws.solver, z, y)
+    _toc(ws, P_UPDATE_BOUNDS, t)
+
+
+@nb.njit(cache=True)
+def _solve(ws):
+    """ADMM from OSQP's warm start; timed as OSQP's own solve time and the rest of the call."""
+    t = _tic(ws)
+    native.solve(ws.solver)
+    if ws.istate[I_PROFILE]:
+        wall = _clock_ns(ws.clock) - t
+        ws.pieces[P_CLOCK_READS] += 1
+        own = int(ws.osqp_time[0] * 1e9)
+        ws.pieces[P_SOLVE_OWN] += own
+        ws.pieces[P_SOLVE_CALL] += wall - own
+
+
 @nb.njit(cache=True)
 def _solve_warm(ws):
-    native.warm_start(ws.solver, ws.z_ws, ws.y_ws)
-    native.solve(ws.solver)
+    _warm_start(ws, ws.z_ws, ws.y_ws)
+    _solve(ws)
 
 
 @nb.njit(cache=True)
 def start_plan(ws, x):
     """The terminal law rolled out from x and clipped to U, duals of unused slacks, zero primal
-    warm start, no plan (as RTIController._start_plan)."""
+    warm start, no plan: the start-up's initial guess at x (nx,)."""
     ws.kern.rollout_terminal_law_work(ws.kind, x, ws.K, ws.p, ws.h, ws.M, ws.u_min, ws.u_max, ws.xs, ws.us,
                                       ws.work)
     ws.y[:] = 0.0
@@ -439,8 +525,9 @@ def start_plan(ws, x):
 
 @nb.njit(cache=True)
 def _apply_solution(ws, zhat, yhat):
-    """A solved QP's full step from its scaled solution (zhat (n,), yhat (m,)) (as rti._apply_step);
-    False when the solution is not finite."""
+    """A solved QP's full step from its scaled solution (zhat (n,), yhat (m,)): xs, us += D zhat, the
+    duals and their facets kept, the terminal multiplier, the slacks into the primal warm start, the
+    first input clipped to U into u_apply; False (nothing done) when the solution is not finite."""
     fs = ws.fstate
     if not _finite_sum(zhat):
         return False
@@ -482,7 +569,9 @@ def _apply_solution(ws, zhat, yhat):
 
 @nb.njit(cache=True)
 def _fall_back(ws, x, restart):
-    """The fallback input (as RTIController._use_solution's unsolved branch)."""
+    """The fallback input (docs/design.md §8): the shifted plan's first input clipped to U, or
+    (with restart, no plan or a plan that is not finite) the terminal law at x clipped to U, the plan
+    restarted from x when asked or not finite."""
     ws.fstate[F_SLACK] = math.nan
     ws.fstate[F_PROJECTION] = 0.0
     nu = ws.us.shape[1]
@@ -503,11 +592,11 @@ def _fall_back(ws, x, restart):
 
 # -- the two phases -------------------------------------------------------------------------
 @nb.njit(cache=True)
-def prepare(ws):
-    """Preparation phase (as RTIController._prepare): shift, linearise, OSQP matrix update and,
-    with presolve and a plan, the solve at the predicted state and, when it is solved, the
-    feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
-    stands, after the fine polytope's reselections)."""
+def prepare_qp(ws):
+    """The preparation up to OSQP: after an applied step the shift (or a rehearsed step's plan) and
+    the warm start moved with it, else the duals held as the warm start; the linearisation and the QP
+    values (:func:`linearise`), the appended stage's costates; no presolve yet.  The start-up SQP calls
+    it and updates OSQP itself (its solver through Python: rti_qih.rti).  Returns whether it shifted."""
     ist = ws.istate
     shifted = ist[I_SHIFT_PENDING] != 0
     rehearsed = rehearsed_step(ist) if shifted else -1
@@ -530,10 +619,21 @@ def prepare(ws):
     if shifted and rehearsed < 0:
         appended_stage_duals(ws.Ax_s, ws.q_s, ws.y_ws, ws.row_term, ws.H_poly.shape[0], ws.costate_row,
                              ws.costate_col, ws.costate_diag, ws.costate_ptr, ws.costate_pos, ws.costate_src)
-    native.update_matrices(ws.solver, ws.Px_s, ws.Ax_s, ws.q_s, ws.l_s, ws.u_s)
     ist[I_PRESOLVED] = 0
     ist[I_PRESOLVE_ITERATIONS] = 0
     ws.pred.n_active[0] = 0
+    return shifted
+
+
+@nb.njit(cache=True)
+def prepare(ws):
+    """Preparation phase (docs/design.md §8): :func:`prepare_qp`, OSQP's matrix update and,
+    with presolve and a plan, the solve at the predicted state and, when it is solved, the
+    feedback's tangential predictor (rti_qih.predictor.setup on OSQP's solution of the QP as it
+    stands, after the fine polytope's reselections)."""
+    ist = ws.istate
+    shifted = prepare_qp(ws)
+    _update_matrices(ws)
     if ws.presolve and ist[I_HAS_PLAN]:
         if shifted:
             ws.kern.rk4_simulate_work(ws.x_last, ws.u_apply, ws.p, ws.h, ws.M, ws.x_pred, ws.work)
@@ -542,7 +642,7 @@ def prepare(ws):
         if _finite_sum(ws.x_pred):
             if embed(ws, ws.x_pred) > ws.recovery_threshold and not _at(ws, ws.recovery_weights):
                 enter_recovery(ws)
-            native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+            _update_bounds(ws)
             _solve_warm(ws)
             iterations = ws.osqp_iter[0]
             if ws.fine and ws.osqp_status[0] == SOLVED:  # the cap follows the predicted state
@@ -553,9 +653,32 @@ def prepare(ws):
                 predictor.setup(ws.pred, ws.sol_x, ws.sol_y, ws.Px_s, ws.Ax_s, ws.l_s, ws.u_s)
 
 
+# -- the start-up SQP's pieces (its loop, homotopy, polish, rho retries and line search: rti_qih.rti) ----
+@nb.njit(cache=True)
+def startup_embed(ws, x):
+    """The start-up QP at the state x (nx,): the initial-state rows and the primal warm start
+    (:func:`embed`), the state's path violation and the QP's path weight kept, no predictor."""
+    fs = ws.fstate
+    fs[F_VIOLATION] = embed(ws, x)
+    fs[F_SOLVED_L1] = fs[F_W_PATH]
+    ws.pred.used[0] = 0
+
+
+@nb.njit(cache=True)
+def use_solution(ws, x, status, zhat, yhat):
+    """A start-up QP's outcome at the state x (nx,): with OSQP's ``status`` SOLVED the full step from
+    its scaled solution (zhat (n,), yhat (m,): OSQP's, or its polished form), else (or when that is not
+    finite) the fallback input, without a restart (docs/design.md §8).  True when applied."""
+    if status == SOLVED and _apply_solution(ws, zhat, yhat):
+        ws.istate[I_STATUS] = status
+        return True
+    _fall_back(ws, x, False)
+    return False
+
+
 @nb.njit(cache=True)
 def feedback(ws):
-    """Feedback phase at the measured state ``ws.x_in`` (nx,) (as RTIController.feedback): after a
+    """Feedback phase at the measured state ``ws.x_in`` (nx,) (docs/design.md §8): after a
     presolve (and no switch to the recovery weights now) the predictor's point when it passes
     OSQP's termination test (rti_qih.predictor.predict) and, with the fine polytope, its terminal
     node stays in the carried cap (check_solution, the first check of _check_terminal; its projection
@@ -584,15 +707,15 @@ def feedback(ws):
         z, y = _checked_solution(ws, outcome, pr.z, pr.y)
         solved = _apply_solution(ws, z, y)
     else:
-        native.update_bounds(ws.solver, ws.l_s, ws.u_s)
+        _update_bounds(ws)
         if ist[I_PRESOLVED]:
             interval = ws.check_termination[0]
             if interval > 1:
                 ws.check_termination[0] = 1
-                native.solve(ws.solver)
+                _solve(ws)
                 ws.check_termination[0] = interval
             else:
-                native.solve(ws.solver)
+                _solve(ws)
         else:
             _solve_warm(ws)
         status, iterations, solve_time = ws.osqp_status[0], ws.osqp_iter[0], ws.osqp_time[0]
@@ -983,3 +1106,17 @@ def step_at(ref, x, u, t0):
     ws.out_at[0] = 0
     ws.rec_feedback_ns[i] = _clock_ns(ws.clock) - t0 - (t_fed - t_prepare)
     return 0
+
+
+def clock_read_ns(reads: int = 20000) -> float:
+    """The cost of one read of the C clock the phases time their pieces with [ns], over ``reads``
+    reads in a row (rti_qih.profiling removes it per read taken)."""
+    return _clock_reads(np.array([getattr(time, "CLOCK_MONOTONIC", 0), 0, 0], dtype=np.int64), reads)
+
+
+@nb.njit(cache=True)
+def _clock_reads(clock, reads):
+    t0 = _clock_ns(clock)
+    for _ in range(reads):
+        _clock_ns(clock)
+    return (_clock_ns(clock) - t0) / (reads + 1)

@@ -20,8 +20,8 @@ of the percentiles over the steps of each step's median over the rounds (the rou
 steps, so a sample the machine preempted in one round drops out: the controller's own tail).  The
 ellipsoid and the polytope run the compiled phases (the default); with ``--carried 4,8,16`` the compiled polytope runs
 once per facet count (the trade-off table of docs/polytope.md).  ``polytope_8_python`` is the default
-polytope on the Python implementation of the phases (``compiled=False``), run in its own lockstep
-rounds beside the compiled default polytope, with its ratio to it.
+polytope on OSQP's Python API (``compiled=False``: the same compiled phases, the solver reached through
+a Python callback), run in its own lockstep rounds beside the compiled default polytope, with its ratio to it.
 
 Prints one JSON object.  Usage:
     python scripts/bench_terminal_set.py [--configs A-realtime,A-paper,B-paper] [--repeats 3] [--carried 8]
