@@ -27,7 +27,7 @@ def walkthrough() -> list[tuple[str, str]]:
 
 def test_walkthrough_has_every_step():
     kinds = [k.split()[0] for k, _ in walkthrough()]
-    assert kinds == ["file", "python", "python", "shell", "shell"]
+    assert kinds == ["file", "file", "shell", "python", "python", "shell", "shell"]
 
 
 @pytest.mark.skipif(shutil.which("make") is None or shutil.which("gcc") is None, reason="needs make and gcc")
@@ -50,9 +50,13 @@ def test_walkthrough_runs_as_printed(tmp_path):
                 run([sys.executable, "-c", "\n".join(session)])
                 session = []
             run(["bash", "-c", f"set -e\n{body}"])
-    python_out, bench_out = outputs[0], outputs[1]
+    python_out, bench_out = outputs[1], outputs[2]
     printed = re.search(r"It prints `(alpha = [^`]+)` and `(cost [^`]+)`", (ROOT / "README.md").read_text())
     assert printed and python_out.splitlines() == [printed.group(1), printed.group(2)]
+    # the problem file's closed loop from the command line is the Python session's closed loop
+    cli = json.loads((tmp_path / "run.json").read_text())
+    assert set(cli["qp_status_counts"]) == {"solved"} and cli["max_input_violation"] == 0.0
+    assert f"cost {cli['cost']:.4f}" == printed.group(2).split(",")[0]
     run_c = json.loads(bench_out.splitlines()[-1])
     assert set(run_c["status"]) == {1} and np.linalg.norm(run_c["final_state"]) < 0.02
     assert (tmp_path / "pendulum_cli" / "librti.a").is_file()
