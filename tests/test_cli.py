@@ -471,6 +471,26 @@ def test_rti_options_on_every_verb(tmp_path, extra):
         assert prof["osqp_iterations"]["max"] <= 3
 
 
+def test_demo_margins_of_every_state_from_its_own_closed_loop(tmp_path, monkeypatch):
+    """demo's margins of each Table 1 state against the same closed loop run here (a fresh
+    controller of the demo's problem and terminal set, simulate over the same 2 s): the paper's
+    bounds |T1| <= 20 Nm, |T2| <= 10 N and |x1| <= 135 deg minus the loop's largest |T1|, |T2|
+    (sampled inputs) and |x1| (the plant's fine grid), each margin against its own bound."""
+    from rti_qih.robot_example import terminal_set
+
+    monkeypatch.chdir(tmp_path)
+    d = run_json(["demo", "--duration", "2", "--no-plot"])
+    ocp = robot_problem("A", "realtime")
+    for e, phys in zip(d["states"], robot_arm_cart.TABLE1_STATES, strict=True):
+        res = simulate(RTIController(ocp, terminal_set("A", "polytope")), ocp, robot_arm_cart.to_deviation(phys), 2.0)
+        T1, T2 = np.abs(res.u).max(axis=0)
+        x1_deg = math.degrees(np.abs(res.x_fine[:, 0]).max())
+        assert (e["max_abs_T1"], e["max_abs_T2"]) == pytest.approx((T1, T2), rel=0, abs=1e-9), phys
+        assert e["T1_margin"] == pytest.approx(20.0 - T1, rel=0, abs=1e-9), phys
+        assert e["T2_margin"] == pytest.approx(10.0 - T2, rel=0, abs=1e-9), phys
+        assert e["x1_margin_deg"] == pytest.approx(135.0 - x1_deg, rel=0, abs=1e-9), phys
+
+
 def test_demo_no_plot_writes_nothing(tmp_path, monkeypatch):
     """demo --no-plot --json: plot null, no PNG in the working directory, the keys exactly."""
     monkeypatch.chdir(tmp_path)

@@ -2,13 +2,18 @@
 checkout, so nothing is imported from the source tree), run the README's export command from a
 temporary folder, ``make`` it and run the built benchmark; then the same for a user's spec file.
 
-The venv reuses the installed dependencies (``--system-site-packages``, ``--no-deps``); the wheel
+The venv reuses the running environment's installed dependencies: a ``.pth`` file in its
+site-packages lists the running interpreter's site directories (its venv's or the system's, and the
+user site of a ``pip install --user``), which Python appends to ``sys.path`` after the venv's own
+site-packages, so the wheel's copy of the project comes first; the ``.pth`` files in those
+directories are not processed, so an editable install of the checkout stays invisible.  The wheel
 is built with pip's build isolation (setuptools from the package index or pip's cache).  About
 40 s, most of it Numba compiling the robot's kernels in the new site-packages."""
 import json
 import os
 import re
 import shutil
+import site
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +31,15 @@ def readme_export_command() -> str:
              if re.match(r"\s+python -m codegen\.c_export .*&& make -C OUT$", ln)]
     assert len(lines) == 1, "README: expected one indented `python -m codegen.c_export ... && make -C OUT` line"
     return lines[0]
+
+
+def running_site_dirs() -> list[str]:
+    """The site directories of the running interpreter (where its packages are installed), without
+    the checkout: its (venv's or system) site-packages, then the user site when it is enabled."""
+    dirs = list(site.getsitepackages())
+    if site.ENABLE_USER_SITE:
+        dirs.append(site.getusersitepackages())
+    return [d for d in dict.fromkeys(dirs) if Path(d).is_dir() and Path(d).resolve() != ROOT]
 
 
 def _run(cmd, cwd, env, timeout=600):
@@ -47,8 +61,10 @@ def test_wheel_install_exports_builds_and_runs(tmp_path):
     _run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q", "-w", str(tmp_path / "dist")], tmp_path, env)
     wheel = next((tmp_path / "dist").glob("rti_qih-*.whl"))
     venv = tmp_path / "venv"
-    _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], tmp_path, env)
+    _run([sys.executable, "-m", "venv", str(venv)], tmp_path, env)
     python = venv / "bin" / "python"
+    venv_site = _run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], tmp_path, env).strip()
+    (Path(venv_site) / "running_environment.pth").write_text("\n".join(running_site_dirs()) + "\n")
     # --force-reinstall: where the project is already installed (CI's editable install), pip would
     # otherwise keep that one; the venv gets its own copy, the outside one is left alone
     _run([str(python), "-m", "pip", "install", "-q", "--no-deps", "--force-reinstall", str(wheel)], tmp_path, env)

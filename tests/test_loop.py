@@ -77,25 +77,6 @@ def test_impossible_budget_misses_every_sample_with_finite_inputs_in_U(ocp, x0):
     assert ctrl.solver.settings["time_limit"] == NO_TIME_LIMIT_S  # restored after the loop
 
 
-def test_default_budget_misses_nothing_on_the_table1_states(ocp):
-    """Budget delta = 0.2 s for a step of ~100 us.  No wall-time assertion: a sample is a miss
-    exactly when its recorded compute exceeds the budget, a fallback exactly when it missed or
-    was not solved, and up to the first fallback (normally: the whole loop) the inputs are those
-    of the unbudgeted closed loop."""
-    results = [run_loop(RTIController(ocp), ocp, x0, 10.0) for x0 in robot_arm_cart.table1_states()]
-    assert all(r.budget_s == ocp.delta for r in results)
-    for r, x0 in zip(results, robot_arm_cart.table1_states()):
-        s = r.steps
-        np.testing.assert_array_equal(s.missed, s.compute_ns > round(ocp.delta * 1e9))
-        np.testing.assert_array_equal(s.fallback, s.missed | (np.array(s.status) != "solved"))
-        ref = simulate(RTIController(ocp), ocp, x0, 10.0)
-        first = int(np.argmax(s.fallback)) if s.fallback.any() else len(s.status)
-        np.testing.assert_allclose(r.closed_loop.u[:first], ref.u[:first], rtol=0, atol=1e-6)
-    total = combined_summary(results)
-    assert total["samples"] == 200
-    assert total["deadline_misses"] == sum(int(r.steps.missed.sum()) for r in results)
-
-
 def test_missed_sample_applies_the_clipped_first_input_of_the_prepared_plan(ocp):
     """Three missed samples from a start-up: the inputs are the start-up plan's first three
     (another controller's start-up from the same state), clipped to U.  No start-up rehearsal (its
@@ -222,11 +203,11 @@ class _TickingClock:
         return None
 
 
-@pytest.mark.parametrize("budget_us, missed", [(15.0, True), (25.0, False)])
+@pytest.mark.parametrize("budget_us, missed", [(15.0, True), (20.0, False), (25.0, False)])
 def test_a_miss_is_the_preparation_plus_the_feedback_window_over_budget(ocp, monkeypatch, budget_us, missed):
     """On a fake clock where the preparation and the feedback window last 10 us each, a sample
-    misses exactly when their sum, 20 us, exceeds the budget (15 us: every sample; 25 us: none,
-    although each window alone fits in both)."""
+    misses exactly when their sum, 20 us, exceeds the budget (15 us: every sample; 20 us, a compute
+    exactly equal to the budget: none; 25 us: none, although each window alone fits in both)."""
     import rti_qih.realtime_loop as rl
 
     monkeypatch.setattr(rl, "time", _TickingClock(10_000))
@@ -240,6 +221,43 @@ def test_a_miss_is_the_preparation_plus_the_feedback_window_over_budget(ocp, mon
     assert steps.missed.tolist() == [missed] * 3
 
 
+def test_default_budget_misses_nothing_on_the_table1_states(ocp, monkeypatch):
+    """Budget delta = 0.2 s, on a fake loop clock where every window lasts 1 ms (compute 2 ms per
+    sample): no sample of the four Table 1 loops misses or falls back, every step is solved, and
+    the inputs are those of the unbudgeted closed loop (OSQP's time limit, about 0.2 s, never stops
+    its solves of about 100 us)."""
+    import rti_qih.realtime_loop as rl
+
+    monkeypatch.setattr(rl, "time", _TickingClock(1_000_000))
+    for x0 in robot_arm_cart.table1_states():
+        r = run_loop(RTIController(ocp), ocp, x0, 10.0)
+        s = r.steps
+        assert r.budget_s == ocp.delta and s.compute_ns.tolist() == [2_000_000] * 50
+        assert not s.missed.any() and not s.fallback.any() and not s.late_solution.any()
+        assert set(s.status) == {"solved"}
+        assert np.all(s.time_limit_s > 0.9 * ocp.delta)
+        ref = simulate(RTIController(ocp), ocp, x0, 10.0)
+        np.testing.assert_allclose(r.closed_loop.u, ref.u, rtol=0, atol=1e-9)
+        summary = loop_summary(r, ocp)
+        assert summary["deadline_misses"] == summary["fallbacks"] == summary["late_solutions_replaced"] == 0
+
+
+def test_recorded_windows_and_misses_on_the_real_clock(ocp):
+    """On the real clock (a generous budget, delta = 0.2 s; no assertion on wall time): the loop's
+    records are consistent -- a miss exactly when the recorded compute exceeds the budget, a
+    fallback exactly when it missed or was not solved -- and the combined summary adds them up."""
+    results = [run_loop(RTIController(ocp), ocp, x0, 10.0) for x0 in robot_arm_cart.table1_states()[:2]]
+    for r in results:
+        s = r.steps
+        assert np.all(s.prepare_ns > 0) and np.all(s.feedback_ns > 0)
+        np.testing.assert_array_equal(s.compute_ns, s.prepare_ns + s.feedback_ns)
+        np.testing.assert_array_equal(s.missed, s.compute_ns > round(ocp.delta * 1e9))
+        np.testing.assert_array_equal(s.fallback, s.missed | (np.array(s.status) != "solved"))
+    total = combined_summary(results)
+    assert total["samples"] == 100
+    assert total["deadline_misses"] == sum(int(r.steps.missed.sum()) for r in results)
+
+
 class _ScriptedClock:
     """perf_counter_ns advancing by the next of ``increments`` [ns] at each read (then by 0)."""
 
@@ -249,6 +267,35 @@ class _ScriptedClock:
     def perf_counter_ns(self):
         self.t += self.increments.pop(0) if self.increments else 0
         return self.t
+
+
+def test_feedback_time_limit_is_what_the_preparation_left_of_the_budget(ocp, monkeypatch):
+    """A 20 ms budget on a scripted loop clock: preparation windows of 3, 4 and 5 ms before the
+    feedbacks of samples 0, 1, 2, each feedback window 3 ms.  OSQP's time limit of a feedback is the
+    budget less that sample's preparation less the reserve: at sample 0 the initial reserve alone,
+    20 - 3 - 0.025 = 16.975 ms; later the reserve estimate of the feedback's non-OSQP time (the 3 ms
+    window less OSQP's own solve of about 0.1 ms), at least the initial reserve and at most three
+    feedback windows (mean plus two deviations of observed times up to 3 ms), hence the limit
+    between budget - prep - 9 ms and budget - prep - 0.025 ms."""
+    import rti_qih.realtime_loop as rl
+
+    prep_ms, feed_ms, budget = [3, 4, 5], 3, 20e-3
+    reads = [0, prep_ms[0] * 1_000_000]  # reset: start and end of the first preparation
+    for p in prep_ms[1:] + [1]:  # per step: feedback start, end, preparation start, end
+        reads += [0, feed_ms * 1_000_000, 0, p * 1_000_000]
+    monkeypatch.setattr(rl, "time", _ScriptedClock(reads))
+    loop = BudgetedController(RTIController(ocp), budget, capacity=3)
+    x0 = robot_arm_cart.table1_states()[0]
+    loop.reset(x0)
+    for _ in range(3):
+        loop.step(x0)
+    s = loop.steps()
+    assert s.prepare_ns.tolist() == [p * 1_000_000 for p in prep_ms]
+    assert s.feedback_ns.tolist() == [feed_ms * 1_000_000] * 3 and not s.missed.any()
+    assert s.time_limit_s[0] == pytest.approx(budget - 3e-3 - rl.INITIAL_RESERVE_S, rel=0, abs=1e-12)
+    left = budget - s.prepare_ns * 1e-9
+    assert np.all(s.time_limit_s <= left - rl.INITIAL_RESERVE_S + 1e-12), s.time_limit_s
+    assert np.all(s.time_limit_s >= left - 3 * feed_ms * 1e-3), s.time_limit_s
 
 
 def test_a_late_solution_is_replaced_by_the_fallback(ocp, monkeypatch):

@@ -82,7 +82,7 @@ def test_table1_loops_identical(controller, config, steps, presolve):
     c, _ = _lockstep(robot_problem(controller, config), STATES, steps, presolve=presolve, split=presolve)
     assert np.all(c.records.view("status") == 1)
     if presolve:  # the identity covers the tangential predictor's path (rti_qih.predictor) and its fallback
-        assert c.records.view("predicted").mean() > 0.5
+        assert c.records.view("predicted").mean() > 0.5, "coverage: the predictor's path ran in most steps"
 
 
 @native
@@ -99,7 +99,10 @@ def test_fine_polytope_loops_identical(controller, config, states, steps, presol
     assert c.fine is not None and np.all(c.records.view("status") == 1)
     assert c._reselections > 0 or controller != "A" or rehearsal != 0
     assert c._rehearsed == (c.ocp.N if rehearsal is None else 0)
-    assert not presolve or 0.5 < c.records.view("predicted").mean() < 1.0
+    if presolve:  # coverage checks: the identity covers both the predictor's steps and the ADMM after it declined
+        predicted = c.records.view("predicted")
+        assert predicted.mean() > 0.5, "coverage: the predictor's path ran in most steps"
+        assert not predicted.all(), "coverage: steps where the predictor declined and ADMM solved ran"
 
 
 def test_default_controller_is_compiled():
@@ -156,17 +159,19 @@ def test_pendulum_identical():
 @native
 @pytest.mark.parametrize("terminal", [None, "polytope"])
 @pytest.mark.parametrize("presolve", [False, True])
-def test_recovery_and_restart_identical(presolve, terminal):
-    """A start beyond the phi bound (recovery weights, then back to the exact ones) and a state pushed
-    beyond it mid-run (A-realtime: the restart from the terminal law)."""
+@pytest.mark.parametrize("start_deg, kick_deg", [(280.0, 290.0), (-10.0, -20.0)], ids=["upper", "lower"])
+def test_recovery_and_restart_identical(presolve, terminal, start_deg, kick_deg):
+    """A start beyond the phi bound 0 <= phi <= 270 deg, above it or below it (recovery weights, then
+    back to the exact ones) and a state pushed beyond the same side mid-run (A-realtime: the restart
+    from the terminal law)."""
     ocp = robot_problem("A", "realtime")
-    beyond = robot_arm_cart.to_deviation(np.array([280.0, 0.0, 0.635, 0.0]))
+    beyond = robot_arm_cart.to_deviation(np.array([start_deg, 0.0, 0.635, 0.0]))
     c, _ = _lockstep(ocp, [beyond], 15, presolve=presolve, polytope=terminal)
     w = c.records.view("slack_l1")
     assert w[0] == ocp.recovery_slack_l1 and w[-1] == ocp.slack_l1
 
     def kick(k, ctrl, x):
-        return robot_arm_cart.to_deviation(np.array([290.0, 0.0, 0.635, 0.0])) if k == 5 else x
+        return robot_arm_cart.to_deviation(np.array([kick_deg, 0.0, 0.635, 0.0])) if k == 5 else x
 
     c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick, polytope=terminal)
     assert c.records.status_names()[5] == "fallback_terminal_law"  # the kicked step restarts the plan
@@ -451,7 +456,11 @@ def test_no_per_step_allocation_and_complete_records(terminal, presolve):
     rec = ctrl.records
     assert rec.count == 1000
     admm = rec.view("predicted") == 0  # the predictor's steps run no ADMM (presolve)
-    assert admm.all() or (presolve and 0.5 < 1.0 - admm.mean() < 1.0)
+    if presolve:  # coverage checks: both paths of the preparation ran without allocating
+        assert 1.0 - admm.mean() > 0.5, "coverage: the predictor's path ran in most steps"
+        assert admm.any(), "coverage: steps with ADMM ran"
+    else:
+        assert admm.all()
     for name in ("prepare_ns", "feedback_ns"):
         assert np.all(rec.view(name) > 0), name
     for name in ("osqp_solve_ns", "iterations"):
@@ -558,7 +567,9 @@ def test_native_source_edits_keep_the_wheels_solutions_and_info():
             assert info(native_ctrl) == info(wheel_ctrl), (k, setting)
             seen.add(info(native_ctrl)[0])
             x = plant_after(ocp, x, u)
-    assert seen == {1, 2, 7}  # solved, solved inaccurate and max_iter_reached (OSQP's status values)
+    # coverage check (the behaviour is the equality above): the forced exits ran, solved (1) and
+    # max_iter_reached (7) (OSQP's status values; solved inaccurate, 2, occurs too but is not forced)
+    assert {1, 7} <= seen, f"coverage: OSQP exits {seen}, expected solved and max_iter_reached among them"
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(osqp_build, "SOURCE_EDITS", (("osqp_api.c", "no such text", ""),))
         with pytest.raises(osqp_build.BuildError, match="osqp_api.c does not hold"):

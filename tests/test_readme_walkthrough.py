@@ -2,11 +2,15 @@
 
 Each fenced block after a ``<!-- walkthrough: KIND -->`` marker is taken verbatim: ``file NAME``
 blocks are written to NAME, consecutive ``python`` blocks run as one session (the walkthrough
-continues its variables), ``shell`` blocks run in bash, all in the README's order."""
+continues its variables), ``shell`` blocks run in bash, all in the README's order.  The blocks'
+``python`` and ``rti-qih`` are the running interpreter (``sys.executable``, also when a venv's
+interpreter is called by its path without the venv on PATH) and the console script installed next
+to it, through two wrapper scripts first on PATH."""
 import json
 import os
 import re
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +20,33 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 MARKED = re.compile(r"<!-- walkthrough: (file \S+|python|shell) -->\n```\w*\n(.*?)```", re.S)
+
+
+def console_script(name: str) -> Path:
+    """The console script ``name`` of the running interpreter's installation: next to
+    sys.executable (a venv, a system install) or in the scripts folder of its install scheme (the
+    user scheme of ``pip install --user``)."""
+    import sysconfig
+
+    folders = [Path(sys.executable).parent, Path(sysconfig.get_path("scripts"))]
+    if sys.platform != "win32":
+        folders.append(Path(sysconfig.get_path("scripts", f"{os.name}_user")))
+    for folder in folders:
+        if (folder / name).is_file():
+            return folder / name
+    raise AssertionError(f"console script {name!r} not found in {[str(f) for f in folders]}; install the project "
+                         f"(pip install -e .) with this interpreter, {sys.executable}")
+
+
+def commands_of_this_interpreter(folder: Path) -> Path:
+    """folder/bin holding `python` (exec sys.executable) and `rti-qih` (exec its console script)."""
+    bin_dir = folder / "bin"
+    bin_dir.mkdir(parents=True)
+    for name, target in (("python", Path(sys.executable)), ("rti-qih", console_script("rti-qih"))):
+        wrapper = bin_dir / name
+        wrapper.write_text(f'#!/bin/sh\nexec "{target}" "$@"\n')
+        wrapper.chmod(wrapper.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
+    return bin_dir
 
 
 def walkthrough() -> list[tuple[str, str]]:
@@ -32,7 +63,9 @@ def test_walkthrough_has_every_step():
 
 @pytest.mark.skipif(shutil.which("make") is None or shutil.which("gcc") is None, reason="needs make and gcc")
 def test_walkthrough_runs_as_printed(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "RTI_QIH_CACHE_DIR": str(tmp_path / "cache")}
+    tools = commands_of_this_interpreter(tmp_path / "tools")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RTI_QIH_CACHE_DIR": str(tmp_path / "cache"),
+           "PATH": f"{tools}{os.pathsep}{os.environ.get('PATH', '')}"}
     outputs, session = [], []
 
     def run(cmd):

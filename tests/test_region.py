@@ -241,6 +241,29 @@ def test_resume_after_a_kill_loses_nothing_and_recomputes_nothing(maps, tmp_path
     assert d["min_horizon_s"] == maps["B"]["min_horizon_s"]
 
 
+def test_resume_fills_the_gaps_that_out_of_order_chunks_leave(tmp_path):
+    """A record file as processes (workers > 1) leave it when killed: points 0, 1 and 4 of five
+    recorded, out of order, the points 2 and 3 in the middle missing.  The resumed map computes
+    exactly those two, appends them after the kept lines, and equals the uninterrupted map (which
+    needs 0.4 s at point 2: the gap is not a copy of its neighbours)."""
+    phys = np.array([[45.0, 0.0, r, 0.0] for r in (0.3, 0.65, 1.0)] + [[135.0, 0.0, r, 0.0] for r in (0.3, 1.0)])
+    states = robot_arm_cart.to_deviation(phys)
+    problem = RobotProblem("A", "realtime")
+    full = tmp_path / "full.jsonl"
+    whole = minimal_horizon_map(problem, states, 0.4, workers=1, resume=full)
+    assert whole.computed == 5 and whole.min_horizon_s[2] == 0.4
+    header, *records = full.read_text().splitlines()
+    by_index = {json.loads(line)["i"]: line for line in records}
+    f = tmp_path / "gaps.jsonl"
+    kept = [header, by_index[4], by_index[0], by_index[1]]
+    f.write_text("\n".join(kept) + "\n")
+    resumed = minimal_horizon_map(problem, states, 0.4, workers=1, resume=f)
+    assert resumed.computed == 2, "the two points of the gap, and only those, computed"
+    np.testing.assert_array_equal(resumed.min_horizon_s, whole.min_horizon_s)
+    after = f.read_text().splitlines()
+    assert after[:4] == kept and sorted(json.loads(line)["i"] for line in after[4:]) == [2, 3]
+
+
 def test_torn_last_record_is_dropped(tmp_path):
     f = tmp_path / "log.jsonl"
     header = {"format": "test/1", "points": 3}

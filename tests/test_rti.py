@@ -325,6 +325,104 @@ def test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan(ter
     assert np.abs((ctrl.q_s + A.T @ copied)[cols]).max() > 1e-3
 
 
+def _rows_by_meaning(nx, nu, nh, N, G, nf):
+    """(kind, interval, index) of every row of the RTI QP in the documented order (rti_qih.qp):
+    nx initial-state rows, N dynamics blocks of nx, N input blocks of nu, N path blocks of G nh,
+    nf terminal rows, N + 1 slack rows (the terminal slack's last), from the counts alone."""
+    rows = [("x0", 0, i) for i in range(nx)]
+    rows += [("dyn", k, i) for k in range(N) for i in range(nx)]
+    rows += [("input", k, i) for k in range(N) for i in range(nu)]
+    rows += [("path", k, i) for k in range(N) for i in range(G * nh)]
+    rows += [("term", 0, f) for f in range(nf)]
+    rows += [("slack", k, 0) for k in range(N)] + [("slack_T", 0, 0)]
+    return rows
+
+
+def _shift_sources(rows, N):
+    """The row of the previous QP whose dual warm-starts each row after a shift by one interval:
+    interval k of the new plan is interval k + 1 of the old one (the last interval, appended,
+    starts from the old last interval's); dx_0 = x is what dx_1 was, so the initial-state rows take
+    the duals of the old interval 0's dynamics (which carried dx_1); the terminal rows and the
+    terminal slack keep their own."""
+    where = {meaning: r for r, meaning in enumerate(rows)}
+    src = []
+    for kind, k, i in rows:
+        if kind == "x0":
+            src.append(where["dyn", 0, i])
+        elif kind in ("dyn", "input", "path", "slack"):
+            src.append(where[kind, min(k + 1, N - 1), i])
+        else:
+            src.append(where[kind, k, i])
+    return np.array(src)
+
+
+@pytest.mark.parametrize("controller, config, terminal", [("A", "realtime", "polytope"), ("A", "realtime", "ellipsoid"),
+                                                          ("B", "paper", "polytope")])
+def test_dual_shift_map_moves_every_row_one_interval_forward(controller, config, terminal):
+    """QPLayout.dual_shift against the map built from the rows' meaning (_shift_sources)."""
+    ocp = robot_problem(controller, config)
+    lay = RTIController(ocp, terminal, compiled=False).layout
+    rows = _rows_by_meaning(lay.nx, lay.nu, lay.nh, ocp.N, lay.G, lay.nf)
+    assert len(rows) == lay.m
+    np.testing.assert_array_equal(lay.dual_shift, _shift_sources(rows, ocp.N))
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("terminal", ["polytope", "ellipsoid"])
+def test_dual_warm_start_after_a_shift_is_the_previous_duals_one_interval_on(terminal, compiled):
+    """After a step and the shifted preparation (no start-up rehearsal: the shift's warm start),
+    the workspace's dual warm start y_ws is, in constraint units (the scaled duals times the row
+    scaling E; OSQP's cost factor is common), the solved step's dual of the same row one interval
+    later (_shift_sources) in every row outside the appended end (the terminal rows, zero, and the
+    costates of its last two nodes, tested by stationarity in
+    test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan)."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, terminal, compiled=compiled, rehearsal_steps=0)
+    x = STATES[2]
+    ctrl.reset(x)
+    ctrl.step(x)
+    lay, E = ctrl.layout, ctrl.scaling.E
+    y_before = ctrl.y.copy()
+    ctrl.prepare()
+    src = _shift_sources(_rows_by_meaning(lay.nx, lay.nu, lay.nh, ocp.N, lay.G, lay.nf), ocp.N)
+    appended = np.zeros(lay.m, dtype=bool)
+    appended[lay.row_term:lay.row_term + lay.nf] = True
+    appended[lay.costate_row] = True
+    expected = (E * y_before)[src]
+    np.testing.assert_allclose((E * ctrl.y_ws)[~appended], expected[~appended], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(ctrl.y_ws[lay.row_term:lay.row_term + lay.nf], 0.0)
+    assert np.abs(expected[~appended]).max() > 1e-3, "coverage: the compared duals are not all zero"
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_reselected_terminal_rows_are_scaled_like_every_row(compiled):
+    """The fine polytope's rows rewritten by a reselection within a step (A-realtime from the Table 1
+    states, no start-up rehearsal: steps that reselect) reach OSQP in the frozen scaling of the QP
+    (rti_qih.qp, "Scaling"): after each feedback, every entry of the terminal rows is
+    Ahat = E A D and every bound uhat = E u of the rewritten unscaled row, the scaling's own D and E."""
+    ocp = robot_problem("A", "realtime")
+    ctrl = RTIController(ocp, "polytope", compiled=compiled, rehearsal_steps=0)
+    lay, D, E = ctrl.layout, ctrl.scaling.D, ctrl.scaling.E
+    terminal = np.arange(lay.row_term, lay.row_term + lay.nf)
+    cols = np.repeat(np.arange(lay.n), np.diff(lay.A_indptr))
+    entries = np.isin(lay.A_indices, terminal)
+    reselecting_steps = 0
+    for x0 in STATES:
+        x = x0.copy()
+        ctrl.reset(x)
+        for k in range(12):
+            before = ctrl._reselections
+            ctrl.prepare()
+            u = ctrl.feedback(x)
+            reselecting_steps += ctrl._reselections > before
+            np.testing.assert_allclose(ctrl.Ax_s[entries], (E[lay.A_indices] * ctrl.Ax * D[cols])[entries],
+                                       rtol=1e-14, atol=0, err_msg=f"terminal rows of A at step {k} from {x0}")
+            np.testing.assert_allclose(ctrl.u_s[terminal], E[terminal] * ctrl.u[terminal], rtol=1e-14, atol=0,
+                                       err_msg=f"terminal bounds at step {k} from {x0}")
+            x = _model_step(ocp, x, u)
+    assert reselecting_steps >= 2, "coverage: steps that reselected facets (the rows under test) ran"
+
+
 def _model_step(ocp, x, u):
     """The controller's own integrator over delta (the start-up rehearsal's plant)."""
     out = np.empty_like(x)
