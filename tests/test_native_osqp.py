@@ -159,11 +159,11 @@ def test_pendulum_identical():
 @native
 @pytest.mark.parametrize("terminal", [None, "polytope"])
 @pytest.mark.parametrize("presolve", [False, True])
-@pytest.mark.parametrize("start_deg, kick_deg", [(280.0, 290.0), (-10.0, -20.0)], ids=["upper", "lower"])
-def test_recovery_and_restart_identical(presolve, terminal, start_deg, kick_deg):
+@pytest.mark.parametrize("start_deg, kicked, kick_deg", [(280.0, 0, 290.0), (-10.0, 1, -20.0)], ids=["upper", "lower"])
+def test_recovery_and_restart_identical(presolve, terminal, start_deg, kicked, kick_deg):
     """A start beyond the phi bound 0 <= phi <= 270 deg, above it or below it (recovery weights, then
-    back to the exact ones) and a state pushed beyond the same side mid-run (A-realtime: the restart
-    from the terminal law)."""
+    back to the exact ones) and a state pushed beyond the same side mid-run, far from the plan
+    (A-realtime from the Table 1 state `kicked`: the restart from the terminal law)."""
     ocp = robot_problem("A", "realtime")
     beyond = robot_arm_cart.to_deviation(np.array([start_deg, 0.0, 0.635, 0.0]))
     c, _ = _lockstep(ocp, [beyond], 15, presolve=presolve, polytope=terminal)
@@ -173,7 +173,7 @@ def test_recovery_and_restart_identical(presolve, terminal, start_deg, kick_deg)
     def kick(k, ctrl, x):
         return robot_arm_cart.to_deviation(np.array([kick_deg, 0.0, 0.635, 0.0])) if k == 5 else x
 
-    c, _ = _lockstep(ocp, [STATES[0]], 15, presolve=presolve, events=kick, polytope=terminal)
+    c, _ = _lockstep(ocp, [STATES[kicked]], 15, presolve=presolve, events=kick, polytope=terminal)
     assert c.records.status_names()[5] == "fallback_terminal_law"  # the kicked step restarts the plan
     assert c.records.view("slack_l1")[5] == ocp.recovery_slack_l1  # at the recovery weights
 

@@ -6,6 +6,7 @@ from rti_qih.closed_loop import simulate
 from rti_qih.models import robot_arm_cart
 from rti_qih.osqp_solver import REALTIME_SETTINGS, SOLVED
 from rti_qih.robot_example import robot_problem, terminal_polytope
+from rti_qih.qp import OSQP_INFTY
 from rti_qih.rti import RTIController, StepRecords
 
 STATES = robot_arm_cart.table1_states()
@@ -399,7 +400,8 @@ def test_reselected_terminal_rows_are_scaled_like_every_row(compiled):
     """The fine polytope's rows rewritten by a reselection within a step (A-realtime from the Table 1
     states, no start-up rehearsal: steps that reselect) reach OSQP in the frozen scaling of the QP
     (rti_qih.qp, "Scaling"): after each feedback, every entry of the terminal rows is
-    Ahat = E A D and every bound uhat = E u of the rewritten unscaled row, the scaling's own D and E."""
+    Ahat = E A D and every finite bound uhat = E u of the rewritten unscaled row, the scaling's own D
+    and E (rows without a facet keep OSQP's infinity)."""
     ocp = robot_problem("A", "realtime")
     ctrl = RTIController(ocp, "polytope", compiled=compiled, rehearsal_steps=0)
     lay, D, E = ctrl.layout, ctrl.scaling.D, ctrl.scaling.E
@@ -417,7 +419,9 @@ def test_reselected_terminal_rows_are_scaled_like_every_row(compiled):
             reselecting_steps += ctrl._reselections > before
             np.testing.assert_allclose(ctrl.Ax_s[entries], (E[lay.A_indices] * ctrl.Ax * D[cols])[entries],
                                        rtol=1e-14, atol=0, err_msg=f"terminal rows of A at step {k} from {x0}")
-            np.testing.assert_allclose(ctrl.u_s[terminal], E[terminal] * ctrl.u[terminal], rtol=1e-14, atol=0,
+            bound = terminal[ctrl.u[terminal] < OSQP_INFTY]  # the others: unused rows, infinite in both
+            assert bound.size >= 1 and np.all(ctrl.u_s[np.setdiff1d(terminal, bound)] >= OSQP_INFTY)
+            np.testing.assert_allclose(ctrl.u_s[bound], E[bound] * ctrl.u[bound], rtol=1e-14, atol=0,
                                        err_msg=f"terminal bounds at step {k} from {x0}")
             x = _model_step(ocp, x, u)
     assert reselecting_steps >= 2, "coverage: steps that reselected facets (the rows under test) ran"
