@@ -1,6 +1,8 @@
-"""Shared fixtures (models built once per session; kernels come from Numba's cache) and helpers."""
+"""Shared fixtures (models built once per session; kernels come from Numba's cache), helpers, and
+the default parallel run."""
 import contextlib
 import io
+import os
 
 import numpy as np
 import pytest
@@ -9,6 +11,31 @@ from rti_qih import cli
 from rti_qih.models import cart_pendulum, chen_allgower, robot_arm_cart
 from rti_qih.ocp import make_ocp
 from rti_qih.terminal import design_B
+
+
+#: Most pytest-xdist workers of a run without -n: Numba compiles each kernel in every worker that
+#: needs it before it reaches the cache, so more workers than cores only repeat compilations.
+MAX_WORKERS = 4
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """``pytest`` alone runs on pytest-xdist workers, one per available core (at most MAX_WORKERS),
+    with --dist loadgroup (the tests of one xdist_group, e.g. one compiled user model, on one
+    worker); -n, --dist or --tx given, -p no:xdist, or a single core: as asked, in this process
+    when nothing asks otherwise.  The same as passing ``-n N --dist loadgroup``, kept out of
+    addopts so that ``-p no:xdist`` stays a valid command line."""
+    if "PYTEST_XDIST_WORKER" in os.environ or hasattr(config, "workerinput"):
+        return  # a worker: its controller decided
+    if not config.pluginmanager.hasplugin("xdist") or config.getoption("numprocesses", None) is not None \
+            or config.getoption("dist") != "no" or config.getoption("tx") or config.getoption("collectonly"):
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = min(cores, MAX_WORKERS)
+    if workers > 1:
+        config.option.numprocesses = workers
+        config.option.dist = "loadgroup"
+        config.option.tx = ["popen"] * workers
 
 
 @pytest.fixture(scope="session")

@@ -435,7 +435,7 @@ def _model_step(ocp, x, u):
 
 
 @pytest.mark.parametrize("controller, config, terminal", [("A", "realtime", "polytope"), ("A", "realtime", "ellipsoid"),
-                                                          ("B", "paper", "polytope")])
+                                                          pytest.param("B", "paper", "polytope", marks=pytest.mark.slow)])
 def test_startup_rehearsal_holds_the_loops_steps_on_the_model_and_restores_the_start(controller, config, terminal):
     """reset's rehearsal (no converged steps) against an unrehearsed controller run by hand on the model
     for N + 1 steps: entry k - 1 holds step k's plan, scaled duals and primal and the facets of its
@@ -489,7 +489,7 @@ def test_startup_rehearsal_cuts_the_first_steps_iterations(converged):
         assert converged is None or np.max(np.abs(u_with - u_without) / (ocp.u_max - ocp.u_min)) <= 1e-2
 
 
-@pytest.mark.parametrize("controller, config", [("A", "realtime"), ("A", "paper")])
+@pytest.mark.parametrize("controller, config", [("A", "realtime"), pytest.param("A", "paper", marks=pytest.mark.slow)])
 def test_converged_rehearsal_steps_hold_the_nmpc_plans_at_the_predicted_states(controller, config):
     """The first converged_steps entries of the rehearsal are the converged start-up SQP's plans at
     the states the model predicts (an independent reset at that state gives the same plan to 1e-6),

@@ -24,8 +24,12 @@ ROOT = Path(__file__).resolve().parent.parent
 C_COMPILER = __import__("rti_qih.c_harness", fromlist=["compiler"]).compiler()
 needs_cc = pytest.mark.skipif(C_COMPILER is None, reason="no C compiler")
 #: (nx, nu, nh, feedback linearisation); each new model costs ~25 s of Numba compilation, so the
-#: model with the map also runs design B (the quadratic kind), and nx = 4 is the shipped models'
-SHAPES = [(2, 1, 0, True), (5, 2, 2, True), (8, 2, 1, False)]
+#: model with the map also runs design B (the quadratic kind), and nx = 4 is the shipped models'.
+#: The default suite compiles one of them (nx = 2: nh = 0, designs A and B); the others: -m slow.
+SHAPES = [(2, 1, 0, True), pytest.param((5, 2, 2, True), marks=pytest.mark.slow),
+          pytest.param((8, 2, 1, False), marks=pytest.mark.slow)]
+#: The tests sharing a compiled model run on one pytest-xdist worker (its kernel cache is per session).
+pytestmark = pytest.mark.xdist_group("user_models")
 
 
 @pytest.fixture(scope="session")
@@ -103,7 +107,8 @@ def test_profile_of_a_model_without_path_constraints(kernel_cache):
 
 
 @needs_cc
-@pytest.mark.parametrize("shape", [(2, 1, 0, True), (8, 2, 1, False)], ids=["nx2-nh0-A", "nx8-nh1-B"])
+@pytest.mark.parametrize("shape", [pytest.param((2, 1, 0, True), id="nx2-nh0-A"),
+                                   pytest.param((8, 2, 1, False), id="nx8-nh1-B", marks=pytest.mark.slow)])
 def test_c_export_of_a_spec_model_matches_python(shape, kernel_cache, tmp_path):
     from rti_qih.c_harness import CController, lockstep
 
@@ -241,7 +246,7 @@ def test_export_c_of_a_model_from_a_module_on_disk_needs_its_spec(tmp_path):
     loader.loader.exec_module(module)
     model = Model(module)
     ocp = make_ocp(model, design_B(model, np.eye(1), np.eye(1), 1.0), 0.1, 0.02, 5)
-    ctrl = RTIController(ocp)
+    ctrl = RTIController(ocp, compiled=False)  # the export reads the problem, not the compiled phases
     with pytest.raises(ValueError, match="its spec is unknown"):
         export_c(ctrl, tmp_path / "c")
     export_c(ctrl, tmp_path / "c", spec=spec)

@@ -273,8 +273,9 @@ CL_BOUNDS = {("A", "realtime"): (4e-4, 4e-3), ("A", "paper"): (1e-2, 4e-3), ("B"
 ROLLOUT_EXCESS = {("A", "realtime"): 1e-6, ("A", "paper"): 0.035, ("B", "paper"): 0.01}
 
 
-@pytest.mark.parametrize("index", range(4))
-@pytest.mark.parametrize("controller,config", list(CL_BOUNDS))
+@pytest.mark.parametrize("controller,config,index", [
+    pytest.param(c, cfg, i, marks=[] if cfg == "realtime" or i == 0 else pytest.mark.slow)
+    for c, cfg in CL_BOUNDS for i in range(4)])  # the paper's configurations from state 0 (the rest: -m slow)
 def test_closed_loop_rti_matches_nlp(controller, config, index):
     """10 s closed loop, RTI with the linearised ellipsoid row (one QP per sample after a converged
     start-up and its rehearsal) vs the exact NMPC (NLP to tol 1e-6 at every sample); the fine
