@@ -87,6 +87,9 @@ MAX_RESELECTIONS = 3
 RELAX_LEVEL = 0.99
 #: The offset of a relaxed row: OSQP treats a row with both bounds at its infinity as free.
 RELAXED_OFFSET = 1e30
+#: The most candidate cells the selection scores per call: the block (2 r + 1)^(n - 1) of the default
+#: grid stays within it up to n = 8 (default_terminal_set; above it the grid-free set).
+MAX_CANDIDATES = 3 ** 7
 #: Above this many cell-corner evaluations the exact certificate gives way to the rigorous bound.
 _EXACT_CERTIFICATE_LIMIT = 4_000_000
 _MAX_CELLS = 4096
@@ -190,52 +193,111 @@ class FinePolytope:
         return np.asarray(y, dtype=float) @ self.S
 
 
-def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int = DEFAULT_CARRIED,
+def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int | None = None,
                   cells: int | None = None) -> FinePolytope:
     """P_fine inside {y' P y <= alpha} reaching ``level`` alpha in every direction (module docstring).
 
     P (n, n) symmetric positive definite, n >= 2; alpha > 0.  level in (0, 1): the certified fraction
-    of alpha reached in every direction (default 0.999); the grid is the coarsest that certifies it
+    of alpha reached in every direction (default 0.9999); the grid is the coarsest that certifies it
     (``cells`` fixes G instead, and level is then what that grid certifies).  carried: facets per QP
-    (K >= n).  Deterministic: the same inputs give the same polytope.
+    (K >= n; None: max(DEFAULT_CARRIED, n)).  ``cells=0`` is the grid-free set of any dimension: one row
+    per QP, the half-space of the terminal node's own whitened direction at the offset sqrt(level)
+    (module docstring, "Without a grid"; carried must then be None or 1).  Deterministic: the same
+    inputs give the same polytope.
     """
     P = check_ellipsoid_matrix(P)
     alpha = positive_float(alpha, "alpha")
     n = P.shape[0]
     m = n - 1
-    carried = positive_int(carried, "carried")
+    level = positive_float(level, "level")
+    if level >= 1.0:
+        raise ValueError(f"level: expected a fraction of alpha in (0, 1), got {level!r}")
+    if cells is not None and not isinstance(cells, (bool, np.bool_)) and cells == 0:
+        if carried not in (None, 1):
+            raise ValueError(f"carried: the grid-free set (cells=0) carries 1 row per QP, got {carried}")
+        return _polytope(P, alpha, 0, math.sqrt(level) * (1.0 - COVERING_MARGIN), 1, 0)
+    carried = max(DEFAULT_CARRIED, n) if carried is None else positive_int(carried, "carried")
     if carried < n:
         raise ValueError(f"carried: expected at least n = {n} facets (a vertex of P_fine has n), got {carried}")
     if carried > MAX_CARRIED:
         raise ValueError(f"carried: at most {MAX_CARRIED} facets per QP (each is a QP row), got {carried}")
-    reach = 1
-    while (reach + 1) ** m < carried:  # the main face's quadrant of the block holds at least K cells
-        reach += 1
+    reach = _reach(carried, m)
     if cells is None:
-        level = positive_float(level, "level")
-        if level >= 1.0:
-            raise ValueError(f"level: expected a fraction of alpha in (0, 1), got {level!r}")
-        target = math.sqrt(level)
-        G = max(2 * reach + 2, int(math.ceil(math.sqrt(m) * math.pi / (4.0 * math.acos(target)))))
-        while covering_cosine(G, m) * (1.0 - COVERING_MARGIN) < target:
-            G += 1
-            if G > _MAX_CELLS:
-                raise ValueError(f"level: {level!r} needs more than {_MAX_CELLS} cells per face axis")
+        G = grid_cells(level, m, reach)
     else:
         G = positive_int(cells, "cells")
         if G < 2 * reach + 2:
             raise ValueError(f"cells: expected at least {2 * reach + 2} for carried={carried}, got {G}")
-    if 2 * n * float(G) ** m >= 2.0 ** 62:
-        raise ValueError(f"cells: {G} cells per axis in {n} dimensions give more facets than int64 ids hold")
-    edges, centres = _grid(G)
+    if not _ids_fit(n, G):
+        raise ValueError(f"cells: {G} cells per axis in {n} dimensions give more facets than int64 ids hold "
+                         f"(cells=0: the grid-free set)")
+    return _polytope(P, alpha, G, covering_cosine(G, m) * (1.0 - COVERING_MARGIN), carried, reach)
+
+
+def default_terminal_set(P, alpha) -> tuple[FinePolytope, str | None]:
+    """The default terminal set of the RTI for the ellipsoid {y' P y <= alpha} (P (n, n), n >= 2), and
+    why it is not the fine polytope (None when it is).
+
+    The fine polytope at DEFAULT_LEVEL with max(DEFAULT_CARRIED, n) facets carried, where its grid's
+    facet ids fit int64 and the selection's candidate block, (2 r + 1)^(n - 1) cells, stays within
+    MAX_CANDIDATES (n <= 8: 3^7 = 2187 cells, each scored in O(n)); else the grid-free set
+    (``fine_polytope(P, alpha, cells=0)``), which reaches the same level with one row and no geometry
+    beyond S.  Bounded in time and memory for any n: the grid is O(G) numbers and its certificate
+    O(G) (the rigorous bound) or at most _EXACT_CERTIFICATE_LIMIT corner evaluations."""
+    P = check_ellipsoid_matrix(P)
+    n = P.shape[0]
+    m = n - 1
+    carried = max(DEFAULT_CARRIED, n)
+    reach = _reach(carried, m) if carried <= MAX_CARRIED else 0
+    if reach == 0 or (2 * reach + 1) ** m > MAX_CANDIDATES:
+        why = f"its candidate search scores (2 r + 1)^(n - 1) = {3 ** m:.3g} cells per step" if reach else \
+            f"it would carry {carried} > {MAX_CARRIED} rows"
+    else:
+        G = grid_cells(DEFAULT_LEVEL, m, reach)
+        if _ids_fit(n, G):
+            return fine_polytope(P, alpha), None
+        why = f"its grid of {G} cells per face axis needs more facet ids than int64 holds"
+    return fine_polytope(P, alpha, cells=0), (
+        f"the fine polytope does not scale to n = {n} ({why}); the terminal set is the grid-free one: the "
+        f"half-space of the terminal node's own direction at level {DEFAULT_LEVEL}, one row, the solution "
+        f"checked and projected as for P_fine")
+
+
+def _reach(carried: int, m: int) -> int:
+    """The candidate block's half-width r: the main face's quadrant of the block holds at least K cells."""
+    reach = 1
+    while (reach + 1) ** m < carried:
+        reach += 1
+    return reach
+
+
+def _ids_fit(n: int, G: int) -> bool:
+    """The 2 n G^(n - 1) facet ids of the grid fit int64 (below 2^62, exact integer arithmetic)."""
+    return 2 * n * G ** (n - 1) < 2 ** 62
+
+
+def grid_cells(level: float, m: int, reach: int) -> int:
+    """The coarsest G (cells per face axis, at least 2 reach + 2) whose certified covering cosine
+    (times 1 - COVERING_MARGIN) reaches sqrt(level), in m = n - 1 face dimensions."""
+    target = math.sqrt(level)
+    G = max(2 * reach + 2, int(math.ceil(math.sqrt(m) * math.pi / (4.0 * math.acos(target)))))
+    while covering_cosine(G, m) * (1.0 - COVERING_MARGIN) < target:
+        G += 1
+        if G > _MAX_CELLS:
+            raise ValueError(f"level: {level!r} needs more than {_MAX_CELLS} cells per face axis")
+    return G
+
+
+def _polytope(P, alpha, G, offset, carried, reach) -> FinePolytope:
+    """The FinePolytope of grid G (0: grid-free) at the given offset: S = P^(1/2) / sqrt(alpha)."""
     w, V = np.linalg.eigh(P)
     S = (V * np.sqrt(w / alpha)) @ V.T
     S = 0.5 * (S + S.T)
-    offset = covering_cosine(G, m) * (1.0 - COVERING_MARGIN)
+    edges, centres = _grid(G) if G else (np.zeros(1), np.zeros(0))
     for arr in (S, edges, centres):
         arr.setflags(write=False)
     return FinePolytope(S=S, alpha=alpha, cells=G, edges=edges, centres=centres, offset=offset, carried=carried,
-                        reach=reach, edge_ratio=float(edges[G - 1 - reach]))
+                        reach=reach, edge_ratio=float(edges[G - 1 - reach]) if G else 0.0)
 
 
 @functools.lru_cache(maxsize=64)
@@ -360,6 +422,8 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     for _ in range(m):
         Gm *= G
     a, wa = _whitened(y, S, w)
+    if G == 0:
+        return _own_direction_row(y, J, x, S, offset, w, ids, H, h)
     count = 0
     for b in range(n):
         wb = abs(w[b])
@@ -418,6 +482,48 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
                 cell[k] = -reach
                 k += 1
     return carry_facets(ids, y, J, x, geometry, igeometry, y_ids, H, h, y_ws, row_term, work, iwork)
+
+
+@nb.njit(cache=True, inline="always")
+def _own_direction_row(y, J, x, S, offset, w, ids, H, h):
+    """The grid-free set's one row at a linearisation point (y, J, x as for :func:`select_facets`, w
+    (n,) = S y written by _whitened): the half-space of y's own whitened direction w^ = w / |w| at the
+    offset c, w^' S (y + J (x' - x)) <= c, with a unit normal in x' (H[0] of H (1, nx), h[0]); ids (1,)
+    = [-1] (no grid facet; the terminal row's dual stays where it is).  The same half-space as
+    :func:`radial_row` (which reads the terminal cost instead).  Returns 0 (nothing lost)."""
+    n = w.shape[0]
+    nx = x.shape[0]
+    r = 0.0
+    for i in range(n):
+        r += w[i] * w[i]
+    r = math.sqrt(r)
+    for i in range(n):  # S w^ (S symmetric), overwriting w^
+        w[i] /= r
+    nrm = 0.0
+    for c in range(nx):
+        acc = 0.0
+        for i in range(n):
+            acc2 = 0.0
+            for o in range(n):
+                acc2 += S[i, o] * w[o]
+            acc += acc2 * J[i, c]
+        H[0, c] = acc
+        nrm += acc * acc
+    nrm = max(math.sqrt(nrm), 1e-300)
+    rhs = offset
+    for i in range(n):
+        acc2 = 0.0
+        for o in range(n):
+            acc2 += S[i, o] * w[o]
+        lin = y[i]
+        for c in range(nx):
+            lin -= J[i, c] * x[c]
+        rhs -= acc2 * lin
+    for c in range(nx):
+        H[0, c] /= nrm
+    h[0] = rhs / nrm
+    ids[0] = -1
+    return 0
 
 
 @nb.njit(cache=True, inline="always")
@@ -644,6 +750,8 @@ def check_solution(zhat, D, c0, xbar, ybar, J, geometry, igeometry, ids, x, ylin
         select_facets(ylin, J, x, geometry, igeometry, top_id, top_id, top_H, top_h, work[n + 2:n + 3], 0, work[:n + 2],
                       iwork)
         if not level <= 1.0 + PROJECTION_LEVEL_TOL:
+            if igeometry[1] == 0:
+                return 1  # grid-free: the carried row is the linearisation point's direction, not the node's
             for f in range(ids.shape[0]):
                 if ids[f] == top_id[0]:
                     return 0  # carried and violated by more than ADMM's tolerance: the slack's doing

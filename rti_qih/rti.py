@@ -94,7 +94,7 @@ import numpy as np
 
 from rti_qih import active_set, osqp_native, predictor, rti_phases
 from rti_qih.fine_polytope import (MAX_RESELECTIONS, FinePolytope, carries_rehearsal, carry_facets, check_solution,
-                                   enforced_facets, facet_multiplier, fine_polytope, inside_by_model, radial_row,
+                                   default_terminal_set, enforced_facets, facet_multiplier, inside_by_model, radial_row,
                                    relax_far_facets, relaxed, select_facets)
 from rti_qih.integrator import IntervalLinearisation
 from rti_qih.ocp import OCP
@@ -294,7 +294,16 @@ class StartupReport:
 
 def _terminal_set(ocp: OCP, terminal):
     """The terminal set argument of RTIController as a FinePolytope, a fixed Polytope or None (the
-    linearised ellipsoid); TypeError/ValueError naming ``terminal`` otherwise."""
+    linearised ellipsoid); TypeError/ValueError naming ``terminal`` otherwise.  "polytope" is
+    rti_qih.fine_polytope.default_terminal_set (with a one-line warning where that is the grid-free
+    set); any choice warns when the terminal law held over an interval does not keep Omega
+    (_sampled_law_growth)."""
+    growth = _sampled_law_growth(ocp)
+    if growth >= 1.0:
+        warnings.warn(f"rti_qih: the terminal law held over delta = {ocp.delta:g} s increases E by {growth:.3g}x per "
+                      f"interval near the origin (its fast modes outrun the hold): each shifted plan's appended node "
+                      f"leaves Omega; use a smaller delta or slower terminal weights (larger R)", RuntimeWarning,
+                      stacklevel=3)
     if terminal is None or (isinstance(terminal, str) and terminal == "ellipsoid"):
         return None
     if isinstance(terminal, str):
@@ -307,7 +316,10 @@ def _terminal_set(ocp: OCP, terminal):
             r = math.sqrt(ocp.terminal.alpha / float(ocp.terminal.P[0, 0]))
             return Polytope(H=np.array([[1.0], [-1.0]]), h=np.array([r, r]), vertices=np.array([[r], [-r]]),
                             method="interval", volume_ratio=1.0, volume_ratio_se=0.0)
-        return fine_polytope(ocp.terminal.P, ocp.terminal.alpha)
+        polytope, why = default_terminal_set(ocp.terminal.P, ocp.terminal.alpha)
+        if why is not None:
+            warnings.warn(f"rti_qih: {why}", RuntimeWarning, stacklevel=3)
+        return polytope
     if isinstance(terminal, FinePolytope):
         if terminal.n != ocp.model.nx:
             raise ValueError(f"terminal: a FinePolytope of dimension {terminal.n} for a model with nx={ocp.model.nx}")
@@ -321,6 +333,33 @@ def _terminal_set(ocp: OCP, terminal):
         raise ValueError(f"terminal: expected H of shape (facets, {ocp.model.nx}) and h of shape (facets,), "
                          f"got {H.shape} and {h.shape}")
     return terminal
+
+
+def _sampled_law_growth(ocp: OCP) -> float:
+    """The largest factor by which one interval of the shifted plan's appended law (the terminal law
+    at the interval's start, held over delta, integrated as the shift does: the model's
+    rollout_terminal_law) multiplies E near the origin: the largest generalised eigenvalue of
+    (F' HE F, HE) with F the interval's map linearised at 0 (central differences) and HE = J' P J the
+    terminal cost's Hessian there.  Below 1 the held law keeps the small level sets of E invariant, as
+    the continuous law of (10) does; the design's decrease is a property of the continuous law, which
+    a hold over delta keeps only while delta is short against its closed loop's time constants."""
+    model, term = ocp.model, ocp.terminal
+    nx, nu = model.nx, model.nu
+    xs, us = np.zeros((2, nx)), np.zeros((1, nu))
+    _, J = model.terminal_output(np.zeros(nx), term.kind)
+    HE = J.T @ term.P @ J
+    F = np.empty((nx, nx))
+    for i in range(nx):
+        step = math.sqrt(1e-10 * term.alpha / HE[i, i])  # E(step e_i) = 1e-10 alpha: inside U, nearly linear
+        for sign in (1.0, -1.0):
+            x0 = np.zeros(nx)
+            x0[i] = sign * step
+            model.kernels.rollout_terminal_law(int(term.kind), x0, term.K, model.p, ocp.h, ocp.M, ocp.u_min,
+                                               ocp.u_max, xs, us)
+            F[:, i] = xs[1] if sign > 0 else (F[:, i] - xs[1]) / (2.0 * step)
+    import scipy.linalg as sla
+
+    return float(sla.eigh(F.T @ HE @ F, HE, eigvals_only=True)[-1])
 
 
 class _Entries:
