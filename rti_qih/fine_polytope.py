@@ -234,11 +234,13 @@ def fine_polytope(P, alpha, level: float = DEFAULT_LEVEL, carried: int | None = 
     return _polytope(P, alpha, G, covering_cosine(G, m) * (1.0 - COVERING_MARGIN), carried, reach)
 
 
-def default_terminal_set(P, alpha) -> tuple[FinePolytope, str | None]:
+def default_terminal_set(P, alpha, level: float | None = None, carried: int | None = None
+                         ) -> tuple[FinePolytope, str | None]:
     """The default terminal set of the RTI for the ellipsoid {y' P y <= alpha} (P (n, n), n >= 2), and
     why it is not the fine polytope (None when it is).
 
-    The fine polytope at DEFAULT_LEVEL with max(DEFAULT_CARRIED, n) facets carried, where its grid's
+    The fine polytope at ``level`` (None: DEFAULT_LEVEL) with ``carried`` facets (None:
+    max(DEFAULT_CARRIED, n)) carried, where its grid's
     facet ids fit int64 and the selection's candidate block, (2 r + 1)^(n - 1) cells, stays within
     MAX_CANDIDATES (n <= 8: 3^7 = 2187 cells, each scored in O(n)); else the grid-free set
     (``fine_polytope(P, alpha, cells=0)``), which reaches the same level with one row and no geometry
@@ -247,20 +249,25 @@ def default_terminal_set(P, alpha) -> tuple[FinePolytope, str | None]:
     P = check_ellipsoid_matrix(P)
     n = P.shape[0]
     m = n - 1
-    carried = max(DEFAULT_CARRIED, n)
-    reach = _reach(carried, m) if carried <= MAX_CARRIED else 0
+    level = DEFAULT_LEVEL if level is None else level
+    requested = carried
+    carried = max(DEFAULT_CARRIED, n) if carried is None else positive_int(carried, "carried")
+    reach = _reach(carried, m) if n <= carried <= MAX_CARRIED else 0
     if reach == 0 or (2 * reach + 1) ** m > MAX_CANDIDATES:
-        why = f"its candidate search scores (2 r + 1)^(n - 1) = {3 ** m:.3g} cells per step" if reach else \
+        if reach == 0 and requested is not None:  # the user's count: fine_polytope names what is wrong with it
+            fine_polytope(P, alpha, level, carried)
+        why = f"its candidate search would score {(2 * reach + 1) ** m:.3g} cells per step" if reach else \
             f"it would carry {carried} > {MAX_CARRIED} rows"
     else:
-        G = grid_cells(DEFAULT_LEVEL, m, reach)
-        if _ids_fit(n, G):
-            return fine_polytope(P, alpha), None
-        why = f"its grid of {G} cells per face axis needs more facet ids than int64 holds"
-    return fine_polytope(P, alpha, cells=0), (
+        fp = fine_polytope(P, alpha, level, carried, cells=None) if _ids_fit(n, grid_cells(level, m, reach)) else None
+        if fp is not None:
+            return fp, None
+        why = f"its grid of {grid_cells(level, m, reach)} cells per face axis needs more facet ids than int64 holds"
+    unused = f"; carried={requested} does not apply" if requested is not None else ""
+    return fine_polytope(P, alpha, level, cells=0), (
         f"the fine polytope does not scale to n = {n} ({why}); the terminal set is the grid-free one: the "
-        f"half-space of the terminal node's own direction at level {DEFAULT_LEVEL}, one row, the solution "
-        f"checked and projected as for P_fine")
+        f"half-space of the terminal node's own direction at level {level:g}, one row per QP, each solution "
+        f"checked and projected as with P_fine{unused}")
 
 
 def _reach(carried: int, m: int) -> int:
