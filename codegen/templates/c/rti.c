@@ -341,6 +341,42 @@ static int cell_of(double p)
     return lo;
 }
 
+/* The grid-free set's one row at (y, J, x), w = S y on entry (overwritten): the half-space of y's own
+ * whitened direction at the offset c with a unit normal in x, ids[0] = -1, the dual left where it is
+ * (rti_qih.fine_polytope._own_direction_row, operation for operation).  Returns 0. */
+static int own_direction_row(const double *yv, const double *J, const double *x, double *w, long long *ids,
+                             double *H, double *h)
+{
+    const int n = RTI_NX;
+    const double *S = rti_fine_geometry + 2;
+    double r = 0.0, nrm = 0.0, rhs = rti_fine_geometry[0];
+    int i, o, c;
+    for (i = 0; i < n; ++i) r += w[i] * w[i];
+    r = sqrt(r);
+    for (i = 0; i < n; ++i) w[i] /= r;
+    for (c = 0; c < RTI_NX; ++c) {
+        double acc = 0.0;
+        for (i = 0; i < n; ++i) {
+            double acc2 = 0.0;
+            for (o = 0; o < n; ++o) acc2 += S[i * n + o] * w[o];
+            acc += acc2 * J[i * RTI_NX + c];
+        }
+        H[c] = acc;
+        nrm += acc * acc;
+    }
+    nrm = dmax(sqrt(nrm), 1e-300);
+    for (i = 0; i < n; ++i) {
+        double acc2 = 0.0, lin = yv[i];
+        for (o = 0; o < n; ++o) acc2 += S[i * n + o] * w[o];
+        for (c = 0; c < RTI_NX; ++c) lin -= J[i * RTI_NX + c] * x[c];
+        rhs -= acc2 * lin;
+    }
+    for (c = 0; c < RTI_NX; ++c) H[c] /= nrm;
+    h[0] = rhs / nrm;
+    ids[0] = -1;
+    return 0;
+}
+
 /* The K facets of P_fine carried at (y, J, x): rti_qih.fine_polytope.select_facets, operation for
  * operation.  ids, H (rows x nx), h: the rows of the first rows <= K facets (1 when the others are
  * relaxed); the terminal rows' duals y_w carried over by facet from y_ids.  Returns how many facets
@@ -357,6 +393,7 @@ static int select_facets(const double *yv, const double *J, const double *x, con
     int i, b, count = 0;
     double wa;
     const int a = whitened(yv, w, &wa);
+    if (G == 0) return own_direction_row(yv, J, x, w, ids, H, h);
     for (i = 0; i < m; ++i) Gm *= G;
     for (b = 0; b < n; ++b) {
         const double wb = fabs(w[b]);
@@ -584,6 +621,7 @@ static int check_solution(double *x, double *ylin)
         top_yw[0] = 0.0;
         select_facets(ylin, JN, x, top_id, top_id, top_H, top_h, top_yw, 1, 1);
         if (!(level <= 1.0 + RTI_FINE_PROJECTION_LEVEL_TOL)) {
+            if (RTI_FINE_CELLS == 0) return 1; /* grid-free: the carried row is xbar_N's direction */
             for (f = 0; f < RTI_NF && h_fine[f] < RTI_FINE_RELAXED_OFFSET; ++f) /* the enforced rows */
                 if (facet_ids[f] == top_id[0]) return 0;
             return 1;
