@@ -46,6 +46,20 @@ solution's node is checked against P_fine as on every step: within ADMM's tolera
 projected onto its most violated facet, beyond it (E / alpha > 1 + PROJECTION_LEVEL_TOL) the QP is
 re-solved with the K facets nearest to it enforced (:func:`check_solution`).
 
+Without a grid (``cells=0``, the default above n = 8: :func:`default_terminal_set`).  The grid does
+not scale with n: at the default level it needs G ~ 80 sqrt(n - 1) cells per face axis, so its
+2 n G^(n - 1) ids leave int64 at n = 9, and the candidate block (2 r + 1)^(n - 1) is 3^11 = 177 147
+cells at n = 12.  The grid-free set keeps what the guarantee needs and drops the rest: each QP carries
+one row, the half-space of the linearisation point's own whitened direction w^ at the offset
+c = sqrt(level), w^' w <= c (the relaxing step's row, :func:`radial_row`, at every step).  At a fixed
+point |wbar| = w^' wbar <= c: the terminal state lies in Omega at level c^2.  Between fixed points the
+row is tangent to the ball of radius c, an outer approximation, so every solution is checked as with
+the grid: a node beyond 1 + PROJECTION_LEVEL_TOL is solved again with the row of its own direction (at
+most MAX_RESELECTIONS times), one within it is projected onto the row of its own direction until
+E / alpha <= 1 + LEVEL_TOL.  What it gives up is the grid's local cap (K facets around the direction,
+inside the ball): far from a fixed point a step can slide along the one row, which the second solves
+then undo.  Construction is O(n^3) (S) for any n.
+
 The rows are the facets linearised in x at the linearisation point (exact when Phi is linear, as
 for the robot and the pendulum): d' S (Phi(xbar) + J dx) <= c with S = P^(1/2) / sqrt(alpha) and J
 the Jacobian of Phi, each normalised to a unit normal in x, so the frozen row scaling of the QP

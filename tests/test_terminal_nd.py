@@ -6,6 +6,7 @@ growth of E, and the reference NLP (rti_qih.nlp, exact terminal ellipsoid) for t
 The closed loops of the shipped user-style models (rti_qih/problems: a 12-state quadrotor, an 18-state
 chain of masses) compile a model each (minutes on a cold cache) and are marked slow.
 """
+import importlib.util
 import math
 import time
 import tracemalloc
@@ -189,20 +190,18 @@ def test_a_terminal_law_that_the_hold_destabilises_is_reported_at_construction()
 
 # -- closed loops of the shipped user-style models (slow: a model compile each) ----------------------
 def _user_problem(name, cache):
-    model = Model.from_spec(PROBLEMS / f"{name}.py", cache_dir=cache)
-    nx, nu = model.nx, model.nu
-    if name == "quadrotor":  # slow rates' weight and costly torques: the held terminal law keeps Omega
-        Q, R = np.diag([1.0] * 9 + [0.1] * 3), np.diag([1.0, 10.0, 10.0, 10.0])
-        x0 = np.zeros(nx)
-        x0[:3] = [0.5, -0.3, 0.2]
-    else:
-        Q, R = np.eye(nx), np.eye(nu)
-        x0 = np.zeros(nx)
-        x0[:9] = 0.2 * np.sin(np.arange(1, 10))
-    A, B = model.jacobians(np.zeros(nx), np.zeros(nu))
+    """The shipped spec file's model, its weights and initial state (Q_DIAG, R_DIAG, X0), controller B
+    with kappa half the LQR loop's decay rate, delta = 0.1 s, h = 0.02 s, N = 10."""
+    path = PROBLEMS / f"{name}.py"
+    loader = importlib.util.spec_from_file_location(f"problem_{name}", path)
+    constants = importlib.util.module_from_spec(loader)
+    loader.loader.exec_module(constants)
+    model = Model.from_spec(path, cache_dir=cache)
+    Q, R = np.diag(constants.Q_DIAG), np.diag(constants.R_DIAG)
+    A, B = model.jacobians(np.zeros(model.nx), np.zeros(model.nu))
     K, _ = lqr_gain(A, B, Q, R)
     d = design_B(model, Q, R, -0.5 * float(np.max(np.linalg.eigvals(A + B @ K).real)))
-    return make_ocp(model, d, 0.1, 0.02, 10), x0
+    return make_ocp(model, d, 0.1, 0.02, 10), np.array(constants.X0, dtype=float)
 
 
 @pytest.fixture(scope="module")

@@ -7,12 +7,20 @@ and each mass has viscous damping c to the ground:
   m d_i'' = F(d_(i+1) - d_i) - F(d_i - d_(i-1)) - c d_i' + (u_j on masses 3, 6, 9)
 Constraints: |u| <= 1 N; the displacements of masses 1..9 within +-0.5 m (the path).
 """
+import math
+
 import sympy as sp
 
 from codegen.spec import ModelSpec
 
 MASSES = 9
 ACTUATED = (3, 6, 9)
+
+#: Weights of the stage cost (diagonals of Q, R) and an initial state of the shipped closed-loop tests and
+#: terminal-set benchmark (tests/test_terminal_nd.py, scripts/bench_terminal_set.py).
+Q_DIAG = [1.0] * 18
+R_DIAG = [1.0] * 3
+X0 = [round(0.2 * math.sin(i), 6) for i in range(1, 10)] + [0.0] * 9
 
 
 def spec() -> ModelSpec:

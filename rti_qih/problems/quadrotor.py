@@ -14,6 +14,12 @@ import sympy as sp
 
 from codegen.spec import ModelSpec
 
+#: Weights of the stage cost (diagonals of Q, R) and an initial state of the shipped closed-loop tests and
+#: terminal-set benchmark (tests/test_terminal_nd.py, scripts/bench_terminal_set.py).
+Q_DIAG = [1.0] * 9 + [0.1] * 3
+R_DIAG = [1.0, 10.0, 10.0, 10.0]
+X0 = [0.5, -0.3, 0.2] + [0.0] * 9
+
 
 def spec() -> ModelSpec:
     px, py, pz, phi, th, psi, vx, vy, vz, p, q, r = sp.symbols("x1:13", real=True)
