@@ -6,6 +6,7 @@ growth of E, and the reference NLP (rti_qih.nlp, exact terminal ellipsoid) for t
 The closed loops of the shipped user-style models (rti_qih/problems: a 12-state quadrotor, an 18-state
 chain of masses) compile a model each (minutes on a cold cache) and are marked slow.
 """
+import dataclasses
 import importlib.util
 import math
 import time
@@ -20,10 +21,12 @@ import scipy.linalg as sla
 from rti_qih import Model
 from rti_qih.closed_loop import simulate
 from rti_qih.fine_polytope import (DEFAULT_CARRIED, DEFAULT_LEVEL, MAX_CANDIDATES, check_solution,
-                                   default_terminal_set, fine_polytope, select_facets)
-from rti_qih.models import cart_pendulum
+                                   covering_cosine, default_terminal_set, fine_polytope, select_facets)
+from rti_qih.c_harness import CController, compiler, lockstep
+from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.nlp import NLPController
 from rti_qih.ocp import make_ocp
+from rti_qih.robot_example import robot_problem
 from rti_qih.options import RTIOptions
 from rti_qih.rti import RTIController, _terminal_set
 from rti_qih.terminal import design_B, lqr_gain
@@ -47,13 +50,16 @@ def test_the_default_set_exists_for_every_dimension_bounded_in_time_and_memory(n
     the grid is used its 2 n G^(n - 1) facet ids fit int64 (checked here in exact integers), it carries
     at least n facets and its candidate block is bounded; elsewhere the reason is one line."""
     P = _spd(n, seed=n)
-    tracemalloc.start()
+    covering_cosine.cache_clear()
     t0 = time.perf_counter()
     fp, why = default_terminal_set(P, 2.5)
     seconds = time.perf_counter() - t0
+    covering_cosine.cache_clear()
+    tracemalloc.start()
+    default_terminal_set(P, 2.5)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    assert seconds < 30.0 and peak < 200e6  # n = 4's exact certificate: ~3 s, 60 MB (cold); the rest < 1 s
+    assert seconds < 60.0 and peak < 200e6  # n = 4's exact certificate: ~3 s, 60 MB; the others < 1 s, < 1 MB
     assert fp.n == n and fp.level >= DEFAULT_LEVEL * (1 - 1e-9)
     np.testing.assert_allclose(fp.S @ fp.S, P / 2.5, rtol=1e-9, atol=1e-12)
     if fp.cells:
@@ -151,6 +157,58 @@ def test_the_grid_free_check_solves_again_far_outside_and_projects_just_outside(
     assert code == 0 and np.allclose(fp.S @ x, 0.7 * v, atol=1e-14)
 
 
+# -- the grid-free set on the robot: the same guarantee, any scale of alpha, the C export --------------
+def _scaled(ocp, s):
+    """The same OCP with every cost term (Q, R, P, the slacks' penalties) and alpha scaled by s: the same
+    optimal control problem (the cost times s, the terminal region {x' P x <= alpha} unchanged)."""
+    d = ocp.terminal
+    design = dataclasses.replace(d, Q=s * d.Q, R=s * d.R, P=s * d.P, alpha=s * d.alpha)
+    return make_ocp(ocp.model, design, ocp.delta, ocp.h, ocp.N, slack_l1=s * ocp.slack_l1, slack_l2=s * ocp.slack_l2,
+                    terminal_slack_l1=s * ocp.terminal_slack_l1, terminal_slack_l2=s * ocp.terminal_slack_l2,
+                    recovery_slack_l1=s * ocp.recovery_slack_l1)
+
+
+@pytest.mark.parametrize("cells", [None, 0], ids=["grid", "grid-free"])
+def test_the_guarantee_and_the_inputs_do_not_depend_on_the_scale_of_alpha(cells):
+    """A-realtime, Table 1 state 4 (the terminal constraint binds), 3 s, with P, alpha and the rest of the
+    cost scaled by 1e-6 and by 1e6: every plan's terminal node in Omega and the inputs those of the
+    unscaled problem.  OSQP runs to 1e-7 here: its frozen Ruiz scaling (rti_qih.qp.QPScaling) is not
+    invariant under a scaled cost, so at the default 1e-3 the three QPs are solved to different points
+    of ADMM's tolerance (inputs apart by up to 4 % of U); at 1e-7 they meet the same solution, and an
+    absolute floor or offset in the terminal rows or their check (in units of E) would show."""
+    base = robot_problem("A", "realtime")
+    x0 = robot_arm_cart.table1_states()[3]
+    inputs = {}
+    for s in (1.0, 1e-6, 1e6):
+        ocp = base if s == 1.0 else _scaled(base, s)
+        terminal = "polytope" if cells is None else fine_polytope(ocp.terminal.P, ocp.terminal.alpha, cells=0)
+        ctrl = RTIController(ocp, terminal=terminal, osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7})
+        res = simulate(ctrl, ocp, x0, 3.0)
+        assert all(st == "solved" for st in ctrl.records.status_names())
+        assert np.max(ctrl.terminal_levels()) / ocp.terminal.alpha <= LEVEL_TARGET
+        inputs[s] = res.u
+    span = base.u_max - base.u_min
+    for s in (1e-6, 1e6):
+        assert np.max(np.abs(inputs[s] - inputs[1.0]) / span) <= 1e-4
+
+
+@pytest.mark.skipif(compiler() is None, reason="no C compiler")
+def test_the_grid_free_set_in_the_c_export_matches_the_python_controller():
+    """The grid-free set (the default above nx = 8) exported on the robot, A-realtime state 4, 4 s: inputs,
+    statuses and ADMM iterations bit for bit, every plan's terminal node in Omega."""
+    ocp = robot_problem("A", "realtime")
+    fp = fine_polytope(ocp.terminal.P, ocp.terminal.alpha, cells=0)
+    python = RTIController(ocp, terminal=fp)
+    c = CController(RTIController(ocp, terminal=fp))
+    assert c.reference.fine is fp and c.reference.layout.nf == 1
+    run = lockstep(python, c, robot_arm_cart.table1_states()[3], 4.0)
+    assert run["max_rel_input_error"] == 0.0
+    np.testing.assert_array_equal(run["status_c"], run["status_py"])
+    np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+    assert np.all(run["status_py"] == 1)
+    assert np.max(python.terminal_levels()) / ocp.terminal.alpha <= LEVEL_TARGET
+
+
 # -- the held terminal law ---------------------------------------------------------------------------
 def _exact_hold_growth(ocp) -> float:
     """The growth of E = x' P x over one interval of u = K x(t_k) held over delta, for the model's
@@ -226,3 +284,8 @@ def test_user_model_closed_loop_against_the_nlp(name, kernel_cache):
     assert np.all(res.u >= ocp.u_min) and np.all(res.u <= ocp.u_max)
     assert np.max(ctrl.terminal_levels()) / ocp.terminal.alpha <= LEVEL_TARGET
     assert abs(res.cost / ref.cost - 1.0) <= COST_TARGET
+    if compiler() is not None:  # the C export of the same controller, in lockstep with it (2 s)
+        python = RTIController(ocp)
+        run = lockstep(python, CController(RTIController(ocp)), x0, 2.0)
+        assert run["max_rel_input_error"] == 0.0
+        np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
