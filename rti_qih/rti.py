@@ -637,7 +637,7 @@ class RTIController:
                 self._same_facets += 1
             else:
                 self._same_facets = 0
-            if self._in_startup:
+            if self._in_startup and self.fine.cells:  # the grid-free row is the ball's tangent: its curvature stays
                 mu *= self.options.startup_flat_decay ** self._same_facets
             else:  # away from the boundary only the radial row (the first) is enforced
                 relax_far_facets(self._last_level, self.ocp.terminal.alpha, self.H_poly, self.h_poly, self.y_ws,

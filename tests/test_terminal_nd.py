@@ -169,27 +169,39 @@ def _scaled(ocp, s):
 
 
 @pytest.mark.parametrize("cells", [None, 0], ids=["grid", "grid-free"])
-def test_the_guarantee_and_the_inputs_do_not_depend_on_the_scale_of_alpha(cells):
-    """A-realtime, Table 1 state 4 (the terminal constraint binds), 3 s, with P, alpha and the rest of the
-    cost scaled by 1e-6 and by 1e6: every plan's terminal node in Omega and the inputs those of the
-    unscaled problem.  OSQP runs to 1e-7 here: its frozen Ruiz scaling (rti_qih.qp.QPScaling) is not
-    invariant under a scaled cost, so at the default 1e-3 the three QPs are solved to different points
-    of ADMM's tolerance (inputs apart by up to 4 % of U); at 1e-7 they meet the same solution, and an
-    absolute floor or offset in the terminal rows or their check (in units of E) would show."""
-    base = robot_problem("A", "realtime")
+def test_the_set_built_at_any_scale_of_alpha_gives_the_same_inputs(cells):
+    """A-realtime, Table 1 state 4 (the terminal constraint binds), 3 s: the terminal set built from
+    (1e-6 P, 1e-6 alpha) and from (1e6 P, 1e6 alpha) -- the same ellipsoid -- gives the inputs of the set
+    built from (P, alpha) to round-off, every plan's terminal node in Omega."""
+    ocp = robot_problem("A", "realtime")
     x0 = robot_arm_cart.table1_states()[3]
+    P, alpha = ocp.terminal.P, ocp.terminal.alpha
     inputs = {}
     for s in (1.0, 1e-6, 1e6):
-        ocp = base if s == 1.0 else _scaled(base, s)
+        ctrl = RTIController(ocp, terminal=fine_polytope(s * P, s * alpha, cells=cells))
+        inputs[s] = simulate(ctrl, ocp, x0, 3.0).u
+        assert all(st == "solved" for st in ctrl.records.status_names())
+        assert np.max(ctrl.terminal_levels()) / alpha <= LEVEL_TARGET
+    span = ocp.u_max - ocp.u_min
+    for s in (1e-6, 1e6):
+        assert np.max(np.abs(inputs[s] - inputs[1.0]) / span) <= 1e-9
+
+
+@pytest.mark.parametrize("cells", [None, 0], ids=["grid", "grid-free"])
+def test_the_guarantee_holds_with_the_whole_problem_at_any_scale_of_alpha(cells):
+    """The same closed loop with the cost (Q, R, P, the slacks' penalties) and alpha scaled by 1e-6 and by
+    1e6: every QP solved, every plan's terminal node in Omega.  (The inputs are not the same: the QP's
+    frozen cost scaling, rti_qih.qp.QPScaling, is set by the slacks' unit cost coefficient, which does not
+    scale, so ADMM's tolerance weighs the trajectory's cost differently: up to 4 % of U apart.)"""
+    base = robot_problem("A", "realtime")
+    x0 = robot_arm_cart.table1_states()[3]
+    for s in (1e-6, 1e6):
+        ocp = _scaled(base, s)
         terminal = "polytope" if cells is None else fine_polytope(ocp.terminal.P, ocp.terminal.alpha, cells=0)
-        ctrl = RTIController(ocp, terminal=terminal, osqp_settings={"eps_abs": 1e-7, "eps_rel": 1e-7})
-        res = simulate(ctrl, ocp, x0, 3.0)
+        ctrl = RTIController(ocp, terminal=terminal)
+        simulate(ctrl, ocp, x0, 3.0)
         assert all(st == "solved" for st in ctrl.records.status_names())
         assert np.max(ctrl.terminal_levels()) / ocp.terminal.alpha <= LEVEL_TARGET
-        inputs[s] = res.u
-    span = base.u_max - base.u_min
-    for s in (1e-6, 1e6):
-        assert np.max(np.abs(inputs[s] - inputs[1.0]) / span) <= 1e-4
 
 
 @pytest.mark.skipif(compiler() is None, reason="no C compiler")
