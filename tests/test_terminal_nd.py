@@ -180,6 +180,7 @@ def test_the_set_built_at_any_scale_of_alpha_gives_the_same_inputs(cells):
     for s in (1.0, 1e-6, 1e6):
         ctrl = RTIController(ocp, terminal=fine_polytope(s * P, s * alpha, cells=cells))
         inputs[s] = simulate(ctrl, ocp, x0, 3.0).u
+        assert ctrl.startup.converged  # the grid-free start-up keeps its curvature (a flat row would cycle)
         assert all(st == "solved" for st in ctrl.records.status_names())
         assert np.max(ctrl.terminal_levels()) / alpha <= LEVEL_TARGET
     span = ocp.u_max - ocp.u_min
