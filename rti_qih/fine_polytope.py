@@ -119,7 +119,8 @@ class FinePolytope:
     (times 1 - COVERING_MARGIN); level = c^2, the fraction of alpha reached in every direction.
     carried: K, the facets each QP carries; reach: r, the candidate block half-width in cells;
     edge_ratio: a face other than the main one is searched when |w_b| >= edge_ratio |w_a|.
-    facets: 2 n G^(n-1), the number of facets of P_fine.
+    facets: 2 n G^(n-1), the number of facets of P_fine.  cells = 0: the grid-free set (module
+    docstring, "Without a grid"): no edges or centres, carried = 1, reach = 0, offset sqrt(level).
     """
 
     S: np.ndarray
