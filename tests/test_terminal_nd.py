@@ -302,3 +302,28 @@ def test_user_model_closed_loop_against_the_nlp(name, kernel_cache):
         run = lockstep(python, CController(RTIController(ocp)), x0, 2.0)
         assert run["max_rel_input_error"] == 0.0
         np.testing.assert_array_equal(run["iter_c"], run["iter_py"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("nx", [1, 9, 30])
+def test_the_default_controller_runs_for_any_dimension(nx, kernel_cache):
+    """RTIController(ocp) with no arguments on integrator chains of nx = 1, 9 and 30 states (controller B,
+    tests/model_shapes.py): no error, the grid-free note exactly where the grid does not scale, every QP
+    of a 1 s closed loop solved and every plan's terminal node in Omega."""
+    from model_shapes import chain_spec
+
+    nu = max(1, nx // 6)
+    model = Model.from_spec(chain_spec(nx, nu, 0, False), cache_dir=kernel_cache)
+    Q, R = np.eye(nx), np.eye(nu)
+    A, B = model.jacobians(np.zeros(nx), np.zeros(nu))
+    K, _ = lqr_gain(A, B, Q, R)
+    ocp = make_ocp(model, design_B(model, Q, R, -0.5 * float(np.max(np.linalg.eigvals(A + B @ K).real))),
+                   0.1, 0.02, 10)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ctrl = RTIController(ocp)
+    notes = [str(w.message) for w in caught if str(w.message).startswith("rti_qih:")]
+    assert notes == ([] if nx <= 8 else [notes[0]]) and all("grid-free" in n for n in notes)
+    simulate(ctrl, ocp, np.full(nx, 0.05), 1.0)
+    assert all(s == "solved" for s in ctrl.records.status_names())
+    assert np.max(ctrl.terminal_levels()) / ocp.terminal.alpha <= LEVEL_TARGET
