@@ -282,7 +282,8 @@ def kernel_cache(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["quadrotor", pytest.param("mass_chain", marks=pytest.mark.xfail(
-    strict=True, reason="from the spec's X0: 6 of 50 QPs unsolved, plans up to 66 alpha (not diagnosed yet)"))])
+    strict=True, reason="from the spec's X0: 6 of 50 QPs unsolved, plans up to 66 alpha, cost +383 % against the "
+    "feasible NLP (not diagnosed yet)"))])
 def test_user_model_closed_loop_against_the_nlp(name, kernel_cache):
     """RTIController(ocp) with no arguments: every QP solved, every input in U, every plan's terminal node
     in Omega (E / alpha <= 1 + 1e-6), closed-loop cost within 1 % of the exact NMPC's."""
