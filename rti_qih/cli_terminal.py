@@ -41,18 +41,19 @@ def problem_report(problem, facets: int | None = None) -> dict:
 def design_report(controller: str, design, facets: int | None = None, level: float | None = None) -> dict:
     """The report of a terminal design of controller "A" or "B".
 
-    facets: the fine polytope's facets carried per QP (None: the default, 8); level: the fraction of
-    alpha it reaches in every direction (None: the default).
+    facets: the fine polytope's facets carried per QP (None: the default for the dimension); level: the
+    fraction of alpha it reaches in every direction (None: the default).  The polytope is the controller's
+    default terminal set (rti_qih.fine_polytope.default_terminal_set): above nx = 8 the grid-free set
+    (cells 0, facets 0: one row in the node's own direction).
     Returns {"controller", "P" (nx x nx list), "K" (nu x nx list), "alpha", "kappa" (None for A),
     "polytope": {"facets" (of P_fine, 2 n G^(n-1)), "volume_ratio" (its certified lower bound c^n:
     P_fine contains the ball of radius c in whitened coordinates), "level" (c^2: the fraction of alpha
     reached in every direction), "carried" (facets per QP), "cells" (G)}, "binding_constraint",
     "alpha_seconds" [s]}.
     """
-    from rti_qih.fine_polytope import DEFAULT_CARRIED, fine_polytope
+    from rti_qih.fine_polytope import default_terminal_set
 
-    poly = fine_polytope(design.P, design.alpha, carried=DEFAULT_CARRIED if facets is None else facets,
-                         **({} if level is None else {"level": level}))
+    poly, _ = default_terminal_set(design.P, design.alpha, level=level, carried=facets)  # the controller's default
     return {
         "controller": controller,
         "P": np.asarray(design.P).tolist(),

@@ -331,7 +331,9 @@ def linearise(ws, rehearsed):
     mu = fs[F_MU]
     if ws.fine:  # directly after the terminal cost: its output and Jacobian are in ws.work
         _select_carried_facets(ws, rehearsed)
-        if ws.istate[I_STARTUP]:  # the start-up fades the curvature of facets carried again and again
+        # the start-up fades the curvature of grid facets carried again and again (the grid-free set's
+        # row is the ball's tangent at the node's own direction: its curvature stays)
+        if ws.istate[I_STARTUP] and ws.igeometry[1] != 0:
             mu *= math.pow(ws.startup_flat_decay, float(ws.istate[I_SAME_FACETS]))
     fs[F_TERM_NORM] = write_qp_values(
         fs[F_LEVEL], mu, fs[F_W_PATH], fs[F_W_TERM], ws.Ssub, ws.g, ws.H, ws.hsub, ws.Jhsub, ws.defects,
