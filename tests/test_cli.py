@@ -482,7 +482,7 @@ def test_demo_margins_of_every_state_from_its_own_closed_loop(tmp_path, monkeypa
     d = run_json(["demo", "--duration", "2", "--no-plot"])
     ocp = robot_problem("A", "realtime")
     for e, phys in zip(d["states"], robot_arm_cart.TABLE1_STATES, strict=True):
-        res = simulate(RTIController(ocp, terminal_set("A", "polytope")), ocp, robot_arm_cart.to_deviation(phys), 2.0)
+        res = simulate(RTIController(ocp, terminal=terminal_set("A", "polytope")), ocp, robot_arm_cart.to_deviation(phys), 2.0)
         T1, T2 = np.abs(res.u).max(axis=0)
         x1_deg = math.degrees(np.abs(res.x_fine[:, 0]).max())
         assert (e["max_abs_T1"], e["max_abs_T2"]) == pytest.approx((T1, T2), rel=0, abs=1e-9), phys

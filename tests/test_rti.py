@@ -363,7 +363,7 @@ def _shift_sources(rows, N):
 def test_dual_shift_map_moves_every_row_one_interval_forward(controller, config, terminal):
     """QPLayout.dual_shift against the map built from the rows' meaning (_shift_sources)."""
     ocp = robot_problem(controller, config)
-    lay = RTIController(ocp, terminal, compiled=False).layout
+    lay = RTIController(ocp, terminal=terminal, compiled=False).layout
     rows = _rows_by_meaning(lay.nx, lay.nu, lay.nh, ocp.N, lay.G, lay.nf)
     assert len(rows) == lay.m
     np.testing.assert_array_equal(lay.dual_shift, _shift_sources(rows, ocp.N))
@@ -379,7 +379,7 @@ def test_dual_warm_start_after_a_shift_is_the_previous_duals_one_interval_on(ter
     costates of its last two nodes, tested by stationarity in
     test_shift_warm_start_of_the_appended_interval_is_stationary_at_the_plan)."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, terminal, compiled=compiled, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal=terminal, compiled=compiled, rehearsal_steps=0)
     x = STATES[2]
     ctrl.reset(x)
     ctrl.step(x)
@@ -404,7 +404,7 @@ def test_reselected_terminal_rows_are_scaled_like_every_row(compiled):
     Ahat = E A D and every finite bound uhat = E u of the rewritten unscaled row, the scaling's own D
     and E (rows without a facet keep OSQP's infinity)."""
     ocp = robot_problem("A", "realtime")
-    ctrl = RTIController(ocp, "polytope", compiled=compiled, rehearsal_steps=0)
+    ctrl = RTIController(ocp, terminal="polytope", compiled=compiled, rehearsal_steps=0)
     lay, D, E = ctrl.layout, ctrl.scaling.D, ctrl.scaling.E
     terminal = np.arange(lay.row_term, lay.row_term + lay.nf)
     cols = np.repeat(np.arange(lay.n), np.diff(lay.A_indptr))
