@@ -435,7 +435,6 @@ def select_facets(y, J, x, geometry, igeometry, y_ids, ids, H, h, y_ws, row_term
     S = geometry[2:2 + n * n].reshape((n, n))
     edges = geometry[2 + n * n:3 + n * n + G]
     centres = geometry[3 + n * n + G:3 + n * n + 2 * G]
-    nx = x.shape[0]
     K = ids.shape[0]
     w, score = work[:n], work[n:n + K]
     base, cell = iwork[:n], iwork[n:2 * n]

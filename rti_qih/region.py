@@ -329,13 +329,7 @@ def robot_region(controller: str, config: str, phi_deg, r, *, dphi: float = 0.0,
              "dphi": dphi, "dr": dr}
     m = minimal_horizon_map(RobotProblem(controller, config), robot_arm_cart.to_deviation(phys), max_horizon_s,
                             label=label, **options)
-    grid = m.min_horizon_s.reshape(phi_deg.size, r.size)
-    return {**label,
-            "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],
-            "max_horizon_s": m.max_horizon_s,
-            "feasible_fraction": {f"{T:g}": f for T, f in m.feasible_fraction().items()},
-            "points": m.points, "wall_time_s": m.wall_time_s, "workers": m.workers, "engine": m.engine,
-            "scheduler": m.scheduler}
+    return _map_report(label, m, (phi_deg.size, r.size))
 
 
 def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, tol: float = 1e-6, workers: int | None = None,
@@ -380,7 +374,14 @@ def problem_region(path, axes, x0, *, max_horizon_s: float = 4.0, tol: float = 1
                        "values": v.tolist()} for k, v in grids], "x0": x0.tolist()}
     m = minimal_horizon_map(ProblemHorizon(str(problem.path)), states, max_horizon_s, tol=tol, workers=workers,
                             scheduler=scheduler, resume=resume, label=label, progress=progress, chunk_size=chunk_size)
-    grid = m.min_horizon_s.reshape(a.size, b.size)
+    return _map_report(label, m, (a.size, b.size))
+
+
+def _map_report(label: dict, m, shape: tuple[int, int]) -> dict:
+    """The JSON-ready report of a minimal-horizon map over a 2-D grid of ``shape``: the label's keys,
+    then min_horizon_s [i][j] (None where infeasible up to max_horizon_s), max_horizon_s,
+    feasible_fraction, points, wall_time_s, workers, engine, scheduler."""
+    grid = m.min_horizon_s.reshape(shape)
     return {**label,
             "min_horizon_s": [[None if math.isnan(v) else float(v) for v in row] for row in grid],
             "max_horizon_s": m.max_horizon_s,

@@ -26,7 +26,7 @@ from rti_qih.horizon import minimal_horizon
 from rti_qih.models import cart_pendulum, robot_arm_cart
 from rti_qih.ocp import configuration, make_ocp
 from rti_qih.reproduction import min_horizons
-from rti_qih.region import RobotProblem, minimal_horizon_map, robot_region
+from rti_qih.region import RobotProblem, minimal_horizon_map
 from rti_qih.resume_log import ResumeLog
 from rti_qih.robot_example import terminal_design
 from rti_qih import terminal as T
