@@ -251,7 +251,7 @@ def _closed_loops(controller: str, config: str, index: int) -> dict:
     """RTI and NLP closed loops of 10 s from Table 1 state ``index``, and derived gaps (cached)."""
     ocp = robot_problem(controller, config)
     x0 = STATES[index]
-    rti = _RecordingRTI(ocp, None)
+    rti = _RecordingRTI(ocp, terminal="ellipsoid")
     r_rti = simulate(rti, ocp, x0, 10.0)
     nlp = _RecordingNLP(ocp, tol=CL_NLP_TOL)
     r_nlp = simulate(nlp, ocp, x0, 10.0)
