@@ -14,8 +14,8 @@ update (preparation phase: re-scaling and refactorisation happen here), one vect
 
 The per-step calls go to the solver object of the ``osqp`` extension that ``osqp.OSQP.setup``
 creates (``OSQP._solver``, OSQP 1.x): the documented Python methods wrap the same calls but
-add array clamping, result namespaces and derivative caches on every call (tens of
-microseconds at this problem size, docs/design.md §6).  Bounds are passed already clamped to
+add array clamping, result namespaces and derivative caches on every call (their cost at this
+problem size: docs/benchmarks.md).  Bounds are passed already clamped to
 ``OSQP_INFTY`` by the QP assembly; shapes are fixed at setup.
 
 Real-time settings (each overridable):

@@ -30,8 +30,8 @@ problem file's path: the workers read the file, and its spec file, at that path)
 module, so a script that maps with workers > 1 keeps its work under ``if __name__ == "__main__":``.
 
 BLAS threads: SLSQP's subproblems are small dense least-squares problems, for which a
-multi-threaded BLAS only adds synchronisation; on a loaded machine it is ruinous (measured on 2
-shared cores: 21 points in 30-36 s with OpenBLAS's default 2 threads against 2.7-3.5 s with 1).
+multi-threaded BLAS only adds synchronisation, which on a loaded machine costs several times the
+work itself (docs/benchmarks.md, region maps).
 The map therefore runs with single-threaded BLAS in every engine (threadpoolctl): in this process
 for the duration of the call, in worker processes for their lifetime.  The same thread count in
 every engine also keeps their floating-point operations identical.

@@ -918,7 +918,7 @@ def vector_abi() -> tuple[int, int] | None:
         return id(np.ndarray), id(np.dtype(np.float64))
     if _CPYTHON_64:
         warnings.warn("rti_qih: NumPy's array layout is not the one expected; the state is checked in Python "
-                      "(about 1 us more per feedback)", RuntimeWarning, stacklevel=2)
+                      "(slower per feedback; docs/benchmarks.md)", RuntimeWarning, stacklevel=2)
     return None
 
 
